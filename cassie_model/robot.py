@@ -45,6 +45,7 @@ OUTPUT_TORQUE_LIMIT = MOTOR_TORQUE_LIMIT * GEAR
 
 TOTAL_MASS = 33.3  # kg, published figure
 HOME_PELVIS_HEIGHT = 1.0059301
+FOOT_SITE_REST_HEIGHT = 0.0196  # m, foot site above the floor when standing (home keyframe)
 HOLD_LIFT = 0.3  # m, pelvis lift of the held-in-the-air checks
 
 

@@ -1,0 +1,411 @@
+"""Cassie tracking environment as pure functions over pytrees.
+
+    params = make_params(EnvConfig(...))      # validated before anything compiles
+    state = reset(params, key)                # one robot; jax.vmap for many
+    state = step(params, state, action)       # 30 ms of control, PD at the sim rate
+    state = step_autoreset(params, state, a)  # for batched training: resets ended episodes
+
+Per-robot settings (commanded speed, action noise, pelvis mass scale, pushes) live in `state.task`,
+so one vmapped call can hold different settings per robot; `reset(..., task=...)` sets them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+import cassie_model as cm
+from dass_mjx import reference as ref_lib
+from dass_mjx import rewards as rewards_lib
+from dass_mjx.geometry import quat_mul, rotate_z, yaw_quat
+
+PHASES = ref_lib.CYCLE_PHASES
+HALF = PHASES // 2
+OBS_SIZE = 85
+ROBOT_OBS_SIZE = 46
+# Reference part of the observation: qpos without pelvis x/y, and qvel, at the robot's observed joints.
+_L = cm.layout()
+REF_QPOS_OBS = np.concatenate([[2, 3, 4, 5, 6], *[np.r_[_L.motor_qpos[5 * s : 5 * s + 4], _L.passive_qpos[3 * s : 3 * s + 3]] for s in (0, 1)]])
+REF_QVEL_OBS = np.concatenate([np.arange(6), *[np.r_[_L.motor_qvel[5 * s : 5 * s + 4], _L.passive_qvel[3 * s : 3 * s + 3]] for s in (0, 1)]])
+assert len(REF_QPOS_OBS) + len(REF_QVEL_OBS) == OBS_SIZE - ROBOT_OBS_SIZE
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of range; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    gaits: tuple[str, ...] = ("forward",)  # reference gaits; the commanded speed picks one
+    speed_range: tuple[float, float] | None = None  # None: the union of the gaits' ranges
+    speeds: tuple[float, ...] | None = None  # a discrete set to sample from instead (DASS grids)
+    control_dt: float = ref_lib.CONTROL_DT
+    model_variant: str = "feet"
+    sim_dt: float | None = None  # None: the model's timestep
+    reward: tuple[tuple[str, float], ...] = (("tracking", 1.0),)
+    min_reward: float | None = 0.3  # end the episode when the step reward falls below (None: never)
+    min_height: float = 0.4
+    max_steps: int = 400
+    mirror: bool = True
+    random_yaw: bool = True
+    obs_delay_ms: float = 0.0  # robot observation taken this long before the end of the control step
+    obs_noise: float = 0.0  # std of Gaussian noise on the robot observation
+    # Perturbation defaults, copied into each robot's task at reset.
+    action_noise: float = 0.0
+    pelvis_mass_scale: float = 1.0
+    push_force: float = 0.0  # N, forward in the heading frame
+    push_duration: float = 0.2  # s
+    push_period: float = 3.0  # s
+    clearance_height: float = 0.20  # m, swing apex the foot-clearance reward asks for
+
+    def validate(self) -> "EnvConfig":
+        for g in self.gaits:
+            if g not in ref_lib.GAITS:
+                raise ConfigError(f"gaits: unknown gait {g!r}; expected any of {sorted(ref_lib.GAITS)}")
+        if not self.gaits:
+            raise ConfigError("gaits: at least one gait is needed")
+        lo, hi = self.gait_speed_span()
+        for name, value in (("speed_range", self.speed_range), ("speeds", self.speeds)):
+            if value is None:
+                continue
+            if name == "speed_range" and (len(value) != 2 or value[0] > value[1]):
+                raise ConfigError(f"speed_range must be (low, high) with low <= high, got {value}")
+            if min(value) < lo - 1e-9 or max(value) > hi + 1e-9:
+                raise ConfigError(f"{name} {value} lies outside the gaits' speed range [{lo}, {hi}] of {self.gaits}")
+        for term, _ in self.reward:
+            if term not in rewards_lib.TERMS:
+                raise ConfigError(f"reward: unknown term {term!r}; expected any of {sorted(rewards_lib.TERMS)}")
+        if self.model_variant not in cm.VARIANTS:
+            raise ConfigError(f"model_variant must be one of {cm.VARIANTS}, got {self.model_variant!r}")
+        positive = {"control_dt": self.control_dt, "max_steps": self.max_steps, "push_period": self.push_period,
+                    "pelvis_mass_scale": self.pelvis_mass_scale}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"{name} must be > 0, got {value}")
+        non_negative = {"push_duration": self.push_duration, "action_noise": self.action_noise,
+                        "obs_noise": self.obs_noise, "obs_delay_ms": self.obs_delay_ms}
+        for name, value in non_negative.items():
+            if value < 0:
+                raise ConfigError(f"{name} must be >= 0, got {value}")
+        if self.obs_delay_ms > 10.0:
+            raise ConfigError(f"obs_delay_ms must be within [0, 10], got {self.obs_delay_ms}")
+        sim_dt = self.sim_dt or 0.002
+        ratio = self.control_dt / sim_dt
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(f"control_dt {self.control_dt} must be a multiple of the sim timestep {sim_dt}")
+        if self.obs_delay_ms / 1000.0 >= self.control_dt:
+            raise ConfigError("obs_delay_ms must be shorter than control_dt")
+        return self
+
+    def gait_speed_span(self) -> tuple[float, float]:
+        ranges = [ref_lib.GAITS[g].speed_range for g in self.gaits if g in ref_lib.GAITS]
+        return min(r[0] for r in ranges), max(r[1] for r in ranges)
+
+
+@struct.dataclass
+class Task:
+    """Per-robot settings; batched like the state."""
+
+    speed: jax.Array
+    action_noise: jax.Array
+    pelvis_mass_scale: jax.Array
+    push_force: jax.Array
+    push_duration: jax.Array
+    push_period: jax.Array
+
+
+@struct.dataclass
+class EnvParams:
+    model: mjx.Model
+    ref_qpos: jax.Array  # (G, 28, nq): one cycle per gait at the policy rate
+    ref_qvel: jax.Array  # (G, 28, nv)
+    gait_design_speed: jax.Array  # (G,)
+    gait_speed_lo: jax.Array
+    gait_speed_hi: jax.Array
+    speed_lo: jax.Array
+    speed_hi: jax.Array
+    speed_set: jax.Array  # (S,) or (0,) when sampling uniformly
+    cfg: EnvConfig = struct.field(pytree_node=False)
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.cfg.control_dt / float(self.model.opt.timestep)))
+
+
+@struct.dataclass
+class EnvState:
+    data: mjx.Data
+    obs: jax.Array  # (85,) what the policy sees (mirrored in the second half cycle)
+    reward: jax.Array
+    done: jax.Array  # episode ended on this step (fall, low reward, time limit or NaN)
+    truncated: jax.Array  # ended by the time limit only (for value bootstrapping)
+    step_count: jax.Array
+    phase: jax.Array  # 0..27, the reference phase the robot is at
+    cycle: jax.Array  # completed reference cycles (for the reference's translation)
+    yaw: jax.Array  # target heading
+    origin: jax.Array  # (2,) world x/y of the reference's origin
+    task: Task
+    prev_motor_vel: jax.Array
+    swing_apex: jax.Array  # (2,) highest foot height since each foot last touched the ground
+    rng: jax.Array
+    # Logging: the return/length of the last finished episode of this robot, and counters.
+    episode_return: jax.Array
+    episode_length: jax.Array
+    last_return: jax.Array
+    last_length: jax.Array
+    episodes_done: jax.Array
+    nan_resets: jax.Array
+    info: dict[str, Any] = struct.field(default_factory=dict)
+
+
+def make_params(cfg: EnvConfig) -> EnvParams:
+    cfg.validate()
+    model = cm.load_mjx_model(cfg.model_variant, cfg.sim_dt)
+    qpos, qvel, design, lo, hi = [], [], [], [], []
+    for name in cfg.gaits:
+        traj = ref_lib.load_gait(name)
+        q, v = traj.policy_rate(cfg.control_dt)
+        qpos.append(q), qvel.append(v)
+        spec = ref_lib.GAITS[name]
+        design.append(spec.design_speed), lo.append(spec.speed_range[0]), hi.append(spec.speed_range[1])
+    speed_lo, speed_hi = cfg.speed_range or cfg.gait_speed_span()
+    f32 = lambda x: jp.asarray(np.asarray(x, dtype=np.float32))  # noqa: E731
+    return EnvParams(
+        model=model,
+        ref_qpos=f32(qpos),
+        ref_qvel=f32(qvel),
+        gait_design_speed=f32(design),
+        gait_speed_lo=f32(lo),
+        gait_speed_hi=f32(hi),
+        speed_lo=f32(speed_lo),
+        speed_hi=f32(speed_hi),
+        speed_set=f32(cfg.speeds or ()),
+        cfg=cfg,
+    )
+
+
+def default_task(params: EnvParams, speed) -> Task:
+    cfg = params.cfg
+    f = lambda x: jp.asarray(x, dtype=jp.float32)  # noqa: E731
+    return Task(f(speed), f(cfg.action_noise), f(cfg.pelvis_mass_scale), f(cfg.push_force), f(cfg.push_duration),
+                f(cfg.push_period))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference motion at a phase, for a commanded speed, in the world frame.
+
+
+def gait_index(params: EnvParams, speed):
+    inside = (speed >= params.gait_speed_lo - 1e-6) & (speed <= params.gait_speed_hi + 1e-6)
+    return jp.argmax(inside)
+
+
+def reference_state(params: EnvParams, speed, phase, cycle, yaw, origin):
+    """qpos, qvel of the reference at `phase` of cycle `cycle`, translation scaled to `speed`."""
+    g = gait_index(params, speed)
+    qpos, qvel = params.ref_qpos[g, phase], params.ref_qvel[g, phase]
+    design = params.gait_design_speed[g]
+    # The paper's speed scaling: translation and forward velocity scale with speed / design speed.
+    scale = jp.where(jp.abs(design) > 1e-6, speed / jp.where(jp.abs(design) > 1e-6, design, 1.0), 0.0)
+    x = qpos[0] * scale + cycle * speed * ref_lib.CYCLE_TIME
+    xy = rotate_z(jp.stack([x, qpos[1]]), yaw) + origin
+    qpos = qpos.at[0:2].set(xy).at[3:7].set(quat_mul(yaw_quat(yaw), qpos[3:7]))
+    vxy = rotate_z(jp.stack([qvel[0] * scale, qvel[1]]), yaw)
+    qvel = qvel.at[0:2].set(vxy)
+    return qpos, qvel
+
+
+# ---------------------------------------------------------------------------------------------
+# Observation. On hardware: pelvis height and linear velocity come from the state estimator (EKF);
+# orientation from the IMU's orientation filter; angular velocity from the IMU gyro; linear
+# acceleration from the IMU accelerometer; motor positions/velocities from the motor encoders;
+# shin, tarsus and foot from the joint encoders.
+
+
+def robot_observation(qpos, qvel, accel, yaw):
+    quat = quat_mul(yaw_quat(-yaw), qpos[3:7])  # orientation relative to the target heading
+    lin_vel = rotate_z(qvel[0:3], -yaw)  # world velocity in the heading frame
+    return jp.concatenate([qpos[2:3], quat, qpos[_L.motor_qpos], lin_vel, qvel[3:6], qvel[_L.motor_qvel], accel,
+                           qpos[_L.passive_qpos], qvel[_L.passive_qvel]])
+
+
+def mirror_robot_observation(o):
+    quat = o[1:5] * jp.array([1.0, -1.0, 1.0, -1.0])
+    motors, lin_vel, ang_vel = cm.mirror_motor(o[5:15]), o[15:18] * jp.array([1.0, -1.0, 1.0]), o[18:21] * jp.array([-1.0, 1.0, -1.0])
+    motor_vel, accel = cm.mirror_motor(o[21:31]), o[31:34] * jp.array([1.0, -1.0, 1.0])
+    passive_q, passive_v = o[34:40][cm.MIRROR_PASSIVE_PERM], o[40:46][cm.MIRROR_PASSIVE_PERM]
+    return jp.concatenate([o[0:1], quat, motors, lin_vel, ang_vel, motor_vel, accel, passive_q, passive_v])
+
+
+def reference_observation(ref_qpos, ref_qvel, yaw, mirrored):
+    # The reference in the heading frame, as the robot's own values are.
+    q = ref_qpos.at[3:7].set(quat_mul(yaw_quat(-yaw), ref_qpos[3:7]))
+    v = ref_qvel.at[0:3].set(rotate_z(ref_qvel[0:3], -yaw))
+    q = jp.where(mirrored, cm.mirror_qpos(q), q)
+    v = jp.where(mirrored, cm.mirror_qvel(v), v)
+    return jp.concatenate([q[REF_QPOS_OBS], v[REF_QVEL_OBS]])
+
+
+def is_mirrored(params: EnvParams, phase):
+    return jp.asarray(params.cfg.mirror) & (phase >= HALF)
+
+
+def observe(params, robot_obs, phase, cycle, yaw, origin, speed):
+    """Full 85-number observation: robot values and the reference at the next phase."""
+    mirrored = is_mirrored(params, phase)
+    nphase, ncycle = next_phase(phase, cycle)
+    rq, rv = reference_state(params, speed, nphase, ncycle, yaw, origin)
+    robot = jp.where(mirrored, mirror_robot_observation(robot_obs), robot_obs)
+    return jp.concatenate([robot, reference_observation(rq, rv, yaw, mirrored)])
+
+
+def next_phase(phase, cycle):
+    nxt = phase + 1
+    return nxt % PHASES, cycle + nxt // PHASES
+
+
+def foot_heights(data):
+    return data.site_xpos[_L.foot_sites, 2] - cm.FOOT_SITE_REST_HEIGHT
+
+
+# ---------------------------------------------------------------------------------------------
+# reset / step
+
+
+def sample_speed(params: EnvParams, key):
+    if params.speed_set.shape[0] > 0:
+        return jax.random.choice(key, params.speed_set)
+    return jax.random.uniform(key, (), minval=params.speed_lo, maxval=params.speed_hi)
+
+
+def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
+    """Reference state initialization: random phase, random heading, state from the reference."""
+    k_speed, k_phase, k_yaw, k_next = jax.random.split(key, 4)
+    if task is None:
+        task = default_task(params, sample_speed(params, k_speed))
+    phase = jax.random.randint(k_phase, (), 0, PHASES)
+    yaw = jax.random.uniform(k_yaw, (), minval=-jp.pi, maxval=jp.pi) if params.cfg.random_yaw else jp.float32(0.0)
+    cycle, origin = jp.int32(0), jp.zeros(2)
+    qpos, qvel = reference_state(params, task.speed, phase, cycle, yaw, origin)
+    # Start each episode with the reference's origin under the robot: x offset of this phase removed.
+    origin = -qpos[0:2]
+    qpos = qpos.at[0:2].set(0.0)
+    data = mjx.make_data(params.model).replace(qpos=qpos, qvel=qvel)
+    data = mjx.forward(params.model, data)
+    robot_obs = robot_observation(data.qpos, data.qvel, data.sensordata[_ACCEL], yaw)
+    zero = jp.float32(0.0)
+    return EnvState(
+        data=data, obs=observe(params, robot_obs, phase, cycle, yaw, origin, task.speed), reward=zero,
+        done=jp.bool_(False), truncated=jp.bool_(False), step_count=jp.int32(0), phase=phase, cycle=cycle, yaw=yaw,
+        origin=origin, task=task, prev_motor_vel=data.qvel[_L.motor_qvel], swing_apex=jp.zeros(2), rng=k_next,
+        episode_return=zero, episode_length=jp.int32(0), last_return=zero, last_length=jp.int32(0),
+        episodes_done=jp.int32(0), nan_resets=jp.int32(0),
+        info={"speed_forward": zero, "foot_lift": jp.zeros(2), "tracking": zero},
+    )
+
+
+_ACCEL = slice(7, 10)  # accelerometer rows of sensordata (framequat 4, gyro 3, accelerometer 3)
+
+
+def _push_force(params, state, t):
+    """Forward push (heading frame) on the pelvis for `push_duration` every `push_period` seconds."""
+    task = state.task
+    in_push = (t >= task.push_period) & ((t % task.push_period) < task.push_duration)
+    force = jp.where(in_push, task.push_force, 0.0)
+    f = rotate_z(jp.stack([force, 0.0, 0.0]), state.yaw)
+    return jp.zeros((params.model.nbody, 6)).at[_L.pelvis_body, 0:3].set(f)
+
+
+def _model_for(params: EnvParams, task: Task) -> mjx.Model:
+    body_mass = params.model.body_mass.at[_L.pelvis_body].multiply(task.pelvis_mass_scale)
+    return params.model.replace(body_mass=body_mass)
+
+
+def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
+    """Apply one policy action (in the policy's, possibly mirrored, frame) for one control period."""
+    cfg = params.cfg
+    rng, k_act, k_obs = jax.random.split(state.rng, 3)
+    action = action + state.task.action_noise * jax.random.normal(k_act, action.shape)
+    mirrored = is_mirrored(params, state.phase)
+    action = jp.where(mirrored, cm.mirror_motor(action), action)
+    phase, cycle = next_phase(state.phase, state.cycle)
+    ref_q, ref_v = reference_state(params, state.task.speed, phase, cycle, state.yaw, state.origin)
+    target = action + ref_q[_L.motor_qpos]  # PD targets = action + reference motor positions
+
+    model = _model_for(params, state.task)
+    n_sub = params.substeps
+    t0 = state.step_count * cfg.control_dt
+    delay_sub = int(round(cfg.obs_delay_ms / 1000.0 / float(params.model.opt.timestep)))
+
+    def substep(data, i):
+        ctrl = cm.pd_motor_command(target, data.qpos[_L.motor_qpos], data.qvel[_L.motor_qvel], xp=jp)
+        t = t0 + i * params.model.opt.timestep
+        data = data.replace(ctrl=ctrl, xfrc_applied=_push_force(params, state, t))
+        data = mjx.step(model, data)
+        apex = foot_heights(data)
+        return data, (data.qpos, data.qvel, data.sensordata[_ACCEL], apex)
+
+    data, (qs, vs, accs, heights) = jax.lax.scan(substep, state.data, jp.arange(n_sub))
+    k = n_sub - 1 - delay_sub  # the (possibly delayed) sample the robot observes
+    robot_obs = robot_observation(qs[k], vs[k], accs[k], state.yaw)
+    robot_obs = robot_obs + cfg.obs_noise * jax.random.normal(k_obs, robot_obs.shape)
+
+    finite = jp.all(jp.isfinite(data.qpos)) & jp.all(jp.isfinite(data.qvel))
+    # Contain a NaN: the state is replaced by the previous finite one, the episode ends and resets.
+    data = jax.tree.map(lambda new, old: jp.where(finite, new, old), data, state.data)
+    robot_obs = jp.where(finite, robot_obs, 0.0)
+
+    motor_vel = data.qvel[_L.motor_qvel]
+    on_ground = heights.max(axis=0) < 0.01  # feet that touched down during this control step
+    apex_now = jp.maximum(state.swing_apex, heights.max(axis=0))
+    inputs = rewards_lib.RewardInputs(
+        qpos=data.qpos, qvel=data.qvel, ref_qpos=ref_q, ref_qvel=ref_v, yaw=state.yaw, speed=state.task.speed,
+        motor_accel=(motor_vel - state.prev_motor_vel) / cfg.control_dt, touchdown=on_ground & (state.swing_apex > 0.03),
+        swing_apex=apex_now, clearance_height=cfg.clearance_height,
+    )
+    terms = rewards_lib.evaluate(cfg.reward, inputs)
+    reward = jp.where(finite, sum(w * terms[name] for name, w in cfg.reward), 0.0)
+
+    step_count = state.step_count + 1
+    fell = data.qpos[2] < cfg.min_height
+    low_reward = (reward < cfg.min_reward) if cfg.min_reward is not None else jp.bool_(False)
+    truncated = step_count >= cfg.max_steps
+    done = fell | low_reward | truncated | ~finite
+    episode_return = state.episode_return + reward
+    return state.replace(
+        data=data, obs=observe(params, robot_obs, phase, cycle, state.yaw, state.origin, state.task.speed),
+        reward=reward, done=done, truncated=truncated & ~(fell | low_reward | ~finite), step_count=step_count,
+        phase=phase, cycle=cycle, prev_motor_vel=motor_vel, swing_apex=jp.where(on_ground, 0.0, apex_now), rng=rng,
+        episode_return=episode_return, episode_length=state.episode_length + 1,
+        nan_resets=state.nan_resets + (~finite).astype(jp.int32),
+        info={"speed_forward": rotate_z(data.qvel[0:3], -state.yaw)[0], "foot_lift": apex_now,
+              "tracking": terms.get("tracking", rewards_lib.tracking(inputs))},
+    )
+
+
+def step_autoreset(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
+    """step, then reset the robots whose episode ended; the ended episode's return is kept for logging.
+
+    The returned state's reward/done belong to the step just taken; its obs is the new episode's first.
+    """
+    nxt = step(params, state, action)
+    key, k_reset = jax.random.split(nxt.rng)
+    fresh = reset(params, k_reset, task=_resample_speed(params, nxt.task, k_reset))
+    keep = dict(reward=nxt.reward, done=nxt.done, truncated=nxt.truncated, info=nxt.info,
+                last_return=jp.where(nxt.done, nxt.episode_return, nxt.last_return),
+                last_length=jp.where(nxt.done, nxt.episode_length, nxt.last_length),
+                episodes_done=nxt.episodes_done + nxt.done.astype(jp.int32), nan_resets=nxt.nan_resets)
+    fresh = fresh.replace(rng=key, **keep)
+    merged = jax.tree.map(lambda a, b: jp.where(nxt.done, a, b), fresh, nxt.replace(rng=key, **keep))
+    return merged
+
+
+def _resample_speed(params, task: Task, key) -> Task:
+    # A new episode draws a new commanded speed; the other per-robot settings stay.
+    return task.replace(speed=sample_speed(params, jax.random.fold_in(key, 1)))

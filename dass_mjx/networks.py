@@ -1,0 +1,148 @@
+"""Actor and critic MLPs, and the one policy format shared by PPO and supervised training.
+
+A `Policy` is what evaluation, DASS collection and export consume, whoever trained it:
+the actor's weights, the observation normalizer it was trained with, and the action std.
+Policies are saved as .npz (plain arrays + a JSON header with a schema version and a checksum).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jp
+import numpy as np
+from brax.training.acme import running_statistics
+from flax import struct
+
+POLICY_SCHEMA = "dass-mjx-policy/1"
+OBS_CLIP = 10.0  # z-scored observations are clipped to +-10, as the authors did
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    out_tanh: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for i, h in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(h, name=f"hidden_{i}")(x))
+        x = nn.Dense(self.out, name="out")(x)
+        return jp.tanh(x) if self.out_tanh else x
+
+
+def actor_net(hidden: Sequence[int], action_size: int = 10) -> MLP:
+    # tanh bounds the mean action (a PD-target offset, in rad) to +-1.
+    return MLP(tuple(hidden), action_size, out_tanh=True)
+
+
+def critic_net(hidden: Sequence[int]) -> MLP:
+    return MLP(tuple(hidden), 1)
+
+
+def normalize(obs, normalizer):
+    return running_statistics.normalize(obs, normalizer, max_abs_value=OBS_CLIP)
+
+
+@struct.dataclass
+class Policy:
+    actor: Any  # flax params of actor_net(hidden)
+    normalizer: running_statistics.RunningStatisticsState
+    log_std: jax.Array  # (10,)
+    hidden: tuple[int, ...] = struct.field(pytree_node=False)
+
+    def mean_action(self, obs):
+        """The deterministic action mu(s) for raw (unnormalized) observations."""
+        return actor_net(self.hidden).apply(self.actor, normalize(obs, self.normalizer))
+
+
+def init_normalizer(obs_size: int):
+    return running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jp.float32))
+
+
+def fitted_normalizer(observations) -> running_statistics.RunningStatisticsState:
+    """A normalizer fitted once to a set of observations (supervised training)."""
+    obs = jp.asarray(observations, jp.float32)
+    return running_statistics.update(init_normalizer(obs.shape[-1]), obs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Saving and loading.
+
+
+class PolicyFileError(ValueError):
+    """A policy file is missing, corrupted, or of another schema/shape."""
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}{k}"
+        out.update(_flatten(v, name + "/") if isinstance(v, dict) else {name: np.asarray(v)})
+    return out
+
+
+def _unflatten(flat: dict[str, np.ndarray]):
+    tree: dict = {}
+    for name, v in flat.items():
+        node = tree
+        *path, leaf = name.split("/")
+        for p in path:
+            node = node.setdefault(p, {})
+        node[leaf] = jp.asarray(v)
+    return tree
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(k.encode()), h.update(str(a.dtype).encode()), h.update(str(a.shape).encode()), h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
+    arrays = {f"actor/{k}": v for k, v in _flatten(jax.device_get(policy.actor)).items()}
+    arrays["obs_mean"] = np.asarray(policy.normalizer.mean, np.float32)
+    arrays["obs_std"] = np.asarray(policy.normalizer.std, np.float32)
+    arrays["log_std"] = np.asarray(policy.log_std, np.float32)
+    return arrays
+
+
+def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = policy_arrays(policy)
+    header = {"schema": POLICY_SCHEMA, "hidden": list(policy.hidden), "activation": "relu", "out": "tanh",
+              "obs_size": int(arrays["obs_mean"].shape[0]), "action_size": int(arrays["log_std"].shape[0]),
+              "obs_clip": OBS_CLIP, "checksum": checksum(arrays), "metadata": metadata or {}}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
+    tmp.replace(path)  # atomic: a crash never leaves a half-written policy
+    return path
+
+
+def load_policy(path: str | Path) -> tuple[Policy, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyFileError(f"policy file not found: {path}")
+    try:
+        with np.load(path) as f:
+            flat = {k: f[k] for k in f.files}
+        header = json.loads(bytes(flat.pop("header")).decode())
+    except Exception as err:
+        raise PolicyFileError(f"{path} is not a readable dass-mjx policy file: {err}") from err
+    if header.get("schema") != POLICY_SCHEMA:
+        raise PolicyFileError(f"{path}: schema {header.get('schema')!r}, expected {POLICY_SCHEMA!r}")
+    if checksum(flat) != header["checksum"]:
+        raise PolicyFileError(f"{path}: checksum mismatch, the file was modified or corrupted")
+    actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
+    mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])
+    normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std)
+    policy = Policy(actor=actor, normalizer=normalizer, log_std=jp.asarray(flat["log_std"]), hidden=tuple(header["hidden"]))
+    return policy, header

@@ -1,0 +1,275 @@
+"""PPO and the DASS regression loss, fused in one pure, jitted training iteration.
+
+    iteration: rollout (lax.scan over the unroll, vmapped envs) -> GAE -> epochs x minibatches
+    minibatch loss = rl_weight * (clipped surrogate + vf_coef * value loss - ent_coef * entropy)
+                     + dass_weight * mean ||mu_theta(s_D) - a_D||^2
+
+With dass_weight = 0 it is plain PPO, with rl_weight = 0 pure imitation: one code path.
+
+Normalizer and DASS: a DASS dataset stores raw observations. The learner normalizes them with its
+own running statistics (updated from its on-policy rollouts only), so the regression acts on the
+same inputs the policy sees at run time, and the dataset stays valid for any learner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jp
+import optax
+from brax.training.acme import running_statistics
+from flax import struct
+
+from dass_mjx import env as env_lib
+from dass_mjx import networks
+
+
+class ConfigError(ValueError):
+    """A hyperparameter is inconsistent; the message names it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 4096
+    unroll_length: int = 32
+    num_minibatches: int = 8
+    update_epochs: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0  # the paper uses no entropy bonus
+    actor_lr: float = 3e-4
+    critic_lr: float = 1e-3
+    max_grad_norm: float = 1.0
+    actor_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (256, 256)
+    log_std: float = -2.0  # fixed exp(-2) ~ 0.135 rad, as the paper
+    learn_std: bool = False
+    rl_weight: float = 1.0
+    dass_weight: float = 0.0  # the paper's w (10 when guided by DASS tuples)
+    dass_batch: int = 512  # DASS tuples per minibatch
+    reward_scale: float = 1.0
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    def validate(self, num_devices: int = 1) -> "PPOConfig":
+        positive_ints = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "dass_batch")
+        for name in positive_ints:
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.batch_size % self.num_minibatches:
+            raise ConfigError(f"num_minibatches {self.num_minibatches} must divide the batch "
+                              f"num_envs * unroll_length = {self.batch_size}")
+        if self.num_envs % num_devices:
+            raise ConfigError(f"num_envs {self.num_envs} must be divisible by the {num_devices} devices")
+        for name in ("actor_lr", "critic_lr"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("rl_weight", "dass_weight", "vf_coef", "ent_coef", "max_grad_norm", "clip_eps"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"{name} must be within [0, 1], got {getattr(self, name)}")
+        if self.rl_weight == 0 and self.dass_weight == 0:
+            raise ConfigError("rl_weight and dass_weight are both 0: nothing to learn from")
+        if not all(h > 0 for h in self.actor_hidden + self.critic_hidden):
+            raise ConfigError("hidden sizes must be positive")
+        return self
+
+
+@struct.dataclass
+class DassData:
+    """DASS tuples as the update consumes them: raw observations and deterministic actions."""
+
+    obs: jax.Array  # (N, 85)
+    action: jax.Array  # (N, 10)
+
+    @staticmethod
+    def empty(obs_size: int = env_lib.OBS_SIZE, action_size: int = 10) -> "DassData":
+        # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
+        return DassData(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
+
+
+@struct.dataclass
+class TrainState:
+    actor: Any
+    critic: Any
+    log_std: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    normalizer: running_statistics.RunningStatisticsState
+    env_state: env_lib.EnvState
+    rng: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+
+    def policy(self, hidden) -> networks.Policy:
+        return networks.Policy(self.actor, self.normalizer, self.log_std, tuple(hidden))
+
+
+def _optimizers(cfg: PPOConfig):
+    def make(lr):
+        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+
+    return make(cfg.actor_lr), make(cfg.critic_lr)
+
+
+def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
+    k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
+    dummy = jp.zeros((1, env_lib.OBS_SIZE))
+    actor = networks.actor_net(cfg.actor_hidden).init(k_actor, dummy)
+    critic = networks.critic_net(cfg.critic_hidden).init(k_critic, dummy)
+    log_std = jp.full((10,), cfg.log_std, jp.float32)
+    actor_tx, critic_tx = _optimizers(cfg)
+    env_state = jax.vmap(functools.partial(env_lib.reset, env_params))(jax.random.split(k_env, cfg.num_envs))
+    return TrainState(
+        actor=actor, critic=critic, log_std=log_std, actor_opt=actor_tx.init((actor, log_std)),
+        critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(env_lib.OBS_SIZE),
+        env_state=env_state, rng=k_next, iteration=jp.int32(0), env_steps=jp.int32(0),
+    )
+
+
+def gaussian_log_prob(x, mean, log_std):
+    return jp.sum(-0.5 * ((x - mean) / jp.exp(log_std)) ** 2 - log_std - 0.5 * jp.log(2 * jp.pi), axis=-1)
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncated: jax.Array
+
+
+def rollout(cfg: PPOConfig, env_params, ts: TrainState, key):
+    """Unroll the stochastic policy for cfg.unroll_length steps in all envs (auto-reset)."""
+    actor_apply = networks.actor_net(cfg.actor_hidden).apply
+    critic_apply = networks.critic_net(cfg.critic_hidden).apply
+    env_step = jax.vmap(functools.partial(env_lib.step_autoreset, env_params))
+
+    def one_step(env_state, k):
+        obs = env_state.obs
+        obs_n = networks.normalize(obs, ts.normalizer)
+        mean = actor_apply(ts.actor, obs_n)
+        action = mean + jp.exp(ts.log_std) * jax.random.normal(k, mean.shape)
+        value = critic_apply(ts.critic, obs_n)[..., 0]
+        nxt = env_step(env_state, action)
+        tr = Transition(obs, action, gaussian_log_prob(action, mean, ts.log_std), value, nxt.reward,
+                        nxt.done, nxt.truncated)
+        return nxt, (tr, nxt)
+
+    env_state, (traj, states) = jax.lax.scan(one_step, ts.env_state, jax.random.split(key, cfg.unroll_length))
+    last_value = critic_apply(ts.critic, networks.normalize(env_state.obs, ts.normalizer))[..., 0]
+    return env_state, traj, last_value, states
+
+
+def gae(cfg: PPOConfig, traj: Transition, last_value):
+    """Generalized advantage estimation; a time-limit end bootstraps with the current value."""
+    next_values = jp.concatenate([traj.value[1:], last_value[None]], axis=0)
+    terminal = traj.done & ~traj.truncated
+    next_values = jp.where(traj.truncated, traj.value, jp.where(terminal, 0.0, next_values))
+    deltas = traj.reward * cfg.reward_scale + cfg.gamma * next_values - traj.value
+
+    def back(adv, x):
+        delta, done = x
+        adv = delta + cfg.gamma * cfg.gae_lambda * (1.0 - done) * adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jp.zeros_like(last_value), (deltas, traj.done.astype(jp.float32)), reverse=True)
+    return adv, adv + traj.value
+
+
+def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
+    actor, log_std = actor_and_std
+    actor_apply = networks.actor_net(cfg.actor_hidden).apply
+    obs_n = networks.normalize(mb["obs"], normalizer)
+    mean = actor_apply(actor, obs_n)
+    value = networks.critic_net(cfg.critic_hidden).apply(critic, obs_n)[..., 0]
+    ratio = jp.exp(gaussian_log_prob(mb["action"], mean, log_std) - mb["log_prob"])
+    adv = mb["advantage"]
+    surrogate = -jp.mean(jp.minimum(ratio * adv, jp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    value_loss = 0.5 * jp.mean((value - mb["target"]) ** 2)
+    entropy = jp.sum(log_std + 0.5 * jp.log(2 * jp.pi * jp.e))
+    dass_mean = actor_apply(actor, networks.normalize(dass_mb.obs, normalizer))
+    dass_loss = jp.mean(jp.sum((dass_mean - dass_mb.action) ** 2, axis=-1))
+    rl_loss = surrogate + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+    total = cfg.rl_weight * rl_loss + cfg.dass_weight * dass_loss
+    return total, {"loss": total, "surrogate": surrogate, "value_loss": value_loss, "dass_loss": dass_loss,
+                   "approx_kl": jp.mean((ratio - 1) - jp.log(ratio)), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
+
+
+def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
+    """The whole training iteration as one pure function (ts, dass) -> (ts, metrics); jit it."""
+    actor_tx, critic_tx = _optimizers(cfg)
+    grad_fn = jax.grad(functools.partial(loss_fn, cfg), argnums=(0, 1), has_aux=True)
+
+    def sgd_step(carry, mb_and_key, dass: DassData, normalizer):
+        actor, log_std, critic, actor_opt, critic_opt = carry
+        mb, key = mb_and_key
+        idx = jax.random.randint(key, (cfg.dass_batch,), 0, dass.obs.shape[0])
+        dass_mb = DassData(dass.obs[idx], dass.action[idx])
+        (g_actor, g_critic), metrics = grad_fn((actor, log_std), critic, normalizer, mb, dass_mb)
+        if not cfg.learn_std:
+            g_actor = (g_actor[0], jp.zeros_like(g_actor[1]))
+        upd, actor_opt = actor_tx.update(g_actor, actor_opt, (actor, log_std))
+        actor, log_std = optax.apply_updates((actor, log_std), upd)
+        upd, critic_opt = critic_tx.update(g_critic, critic_opt, critic)
+        critic = optax.apply_updates(critic, upd)
+        return (actor, log_std, critic, actor_opt, critic_opt), metrics
+
+    def iteration(ts: TrainState, dass: DassData):
+        key, k_roll, k_epochs = jax.random.split(ts.rng, 3)
+        env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
+        advantage, target = gae(cfg, traj, last_value)
+        normalizer = running_statistics.update(ts.normalizer, traj.obs.reshape(-1, traj.obs.shape[-1]))
+        flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
+        batch = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
+                 "advantage": flat(advantage), "target": flat(target)}
+        batch["advantage"] = (batch["advantage"] - batch["advantage"].mean()) / (batch["advantage"].std() + 1e-8)
+
+        def epoch(carry, k):
+            k_perm, k_dass = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, cfg.batch_size)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), batch)
+            keys = jax.random.split(k_dass, cfg.num_minibatches)
+            step = functools.partial(sgd_step, dass=dass, normalizer=normalizer)
+            return jax.lax.scan(step, carry, (mbs, keys))
+
+        carry = (ts.actor, ts.log_std, ts.critic, ts.actor_opt, ts.critic_opt)
+        carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.update_epochs))
+        actor, log_std, critic, actor_opt, critic_opt = carry
+        metrics = jax.tree.map(jp.mean, metrics)
+        metrics.update(rollout_metrics(traj, states))
+        ts = ts.replace(actor=actor, log_std=log_std, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
+                        normalizer=normalizer, env_state=env_state, rng=key, iteration=ts.iteration + 1,
+                        env_steps=ts.env_steps + cfg.batch_size)
+        return ts, metrics
+
+    return iteration
+
+
+def rollout_metrics(traj: Transition, states: env_lib.EnvState) -> dict:
+    done = traj.done.astype(jp.float32)
+    n_done = jp.maximum(done.sum(), 1.0)
+    return {
+        "reward": traj.reward.mean(),
+        "episode_return": jp.sum(states.last_return * done) / n_done,
+        "episode_length": jp.sum(states.last_length * done) / n_done,
+        "episodes": done.sum(),
+        "nan_resets": jp.sum(states.nan_resets[-1] - states.nan_resets[0]),
+        "tracking": states.info["tracking"].mean(),
+    }
