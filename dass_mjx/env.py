@@ -132,10 +132,11 @@ class EnvParams:
     speed_hi: jax.Array
     speed_set: jax.Array  # (S,) or (0,) when sampling uniformly
     cfg: EnvConfig = struct.field(pytree_node=False)
+    sim_dt: float = struct.field(pytree_node=False)  # the model's timestep, static for the substep scan
 
     @property
     def substeps(self) -> int:
-        return int(round(self.cfg.control_dt / float(self.model.opt.timestep)))
+        return int(round(self.cfg.control_dt / self.sim_dt))
 
 
 @struct.dataclass
@@ -187,6 +188,7 @@ def make_params(cfg: EnvConfig) -> EnvParams:
         speed_hi=f32(speed_hi),
         speed_set=f32(cfg.speeds or ()),
         cfg=cfg,
+        sim_dt=float(model.opt.timestep),
     )
 
 
@@ -274,6 +276,10 @@ def foot_heights(data):
     return data.site_xpos[_L.foot_sites, 2] - cm.FOOT_SITE_REST_HEIGHT
 
 
+def foot_heights_batch(data):
+    return data.site_xpos[:, _L.foot_sites, 2] - cm.FOOT_SITE_REST_HEIGHT
+
+
 # ---------------------------------------------------------------------------------------------
 # reset / step
 
@@ -341,11 +347,11 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     model = _model_for(params, state.task)
     n_sub = params.substeps
     t0 = state.step_count * cfg.control_dt
-    delay_sub = int(round(cfg.obs_delay_ms / 1000.0 / float(params.model.opt.timestep)))
+    delay_sub = int(round(cfg.obs_delay_ms / 1000.0 / params.sim_dt))
 
     def substep(data, i):
         ctrl = cm.pd_motor_command(target, data.qpos[_L.motor_qpos], data.qvel[_L.motor_qvel], xp=jp)
-        t = t0 + i * params.model.opt.timestep
+        t = t0 + i * params.sim_dt
         data = data.replace(ctrl=ctrl, xfrc_applied=_push_force(params, state, t))
         data = mjx.step(model, data)
         apex = foot_heights(data)

@@ -42,7 +42,7 @@ class PPOConfig:
     clip_eps: float = 0.2
     vf_coef: float = 0.5
     ent_coef: float = 0.0  # the paper uses no entropy bonus
-    actor_lr: float = 3e-4
+    actor_lr: float = 2e-4
     critic_lr: float = 1e-3
     max_grad_norm: float = 1.0
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -235,7 +235,6 @@ def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
         key, k_roll, k_epochs = jax.random.split(ts.rng, 3)
         env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
         advantage, target = gae(cfg, traj, last_value)
-        normalizer = running_statistics.update(ts.normalizer, traj.obs.reshape(-1, traj.obs.shape[-1]))
         flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
         batch = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                  "advantage": flat(advantage), "target": flat(target)}
@@ -246,7 +245,9 @@ def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
             perm = jax.random.permutation(k_perm, cfg.batch_size)
             mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), batch)
             keys = jax.random.split(k_dass, cfg.num_minibatches)
-            step = functools.partial(sgd_step, dass=dass, normalizer=normalizer)
+            # The loss normalizes with the statistics that sampled the actions, so the PPO ratio
+            # compares like with like; the normalizer is updated after the epochs.
+            step = functools.partial(sgd_step, dass=dass, normalizer=ts.normalizer)
             return jax.lax.scan(step, carry, (mbs, keys))
 
         carry = (ts.actor, ts.log_std, ts.critic, ts.actor_opt, ts.critic_opt)
@@ -254,6 +255,7 @@ def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
         actor, log_std, critic, actor_opt, critic_opt = carry
         metrics = jax.tree.map(jp.mean, metrics)
         metrics.update(rollout_metrics(traj, states))
+        normalizer = running_statistics.update(ts.normalizer, traj.obs.reshape(-1, traj.obs.shape[-1]))
         ts = ts.replace(actor=actor, log_std=log_std, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         normalizer=normalizer, env_state=env_state, rng=key, iteration=ts.iteration + 1,
                         env_steps=ts.env_steps + cfg.batch_size)

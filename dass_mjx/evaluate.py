@@ -1,0 +1,127 @@
+"""Evaluation of a policy: batched episodes without auto-reset, and the paper's robustness protocol."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from dass_mjx import env as env_lib
+from dass_mjx.networks import Policy
+
+
+def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: int, steps: int | None = None,
+                 tasks: env_lib.Task | None = None, action_std: float = 0.0):
+    """Run num_envs episodes of up to `steps` control steps; per-episode arrays (numpy).
+
+    The deterministic policy acts (action_std 0) unless asked otherwise; perturbations come from
+    each robot's task (default: the env config's). An episode that ends is frozen from then on.
+    """
+    steps = steps or env_params.cfg.max_steps
+    return jax.device_get(_run(env_params, policy, key, num_envs, steps, tasks, action_std))
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
+    k_reset, k_act = jax.random.split(key)
+    keys = jax.random.split(k_reset, num_envs)
+    if tasks is None:
+        state = jax.vmap(functools.partial(env_lib.reset, env_params))(keys)
+    else:
+        state = jax.vmap(functools.partial(env_lib.reset, env_params))(keys, task=tasks)
+    env_step = jax.vmap(functools.partial(env_lib.step, env_params))
+
+    def one(carry, k):
+        state, alive = carry
+        mean = policy.mean_action(state.obs)
+        action = mean + action_std * jax.random.normal(k, mean.shape)
+        nxt = env_step(state, action)
+        # Frozen episodes keep their last state (no reset), and count nothing more.
+        nxt = jax.tree.map(lambda a, b: jp.where(_bcast(alive, a), a, b), nxt, state)
+        out = dict(reward=nxt.reward * alive, tracking=nxt.info["tracking"] * alive,
+                   speed=nxt.info["speed_forward"] * alive, alive=alive,
+                   pelvis_angvel=jp.linalg.norm(nxt.data.qvel[:, 3:6], axis=-1) * alive,
+                   foot_height=env_lib.foot_heights_batch(nxt.data))
+        fell = nxt.done & ~nxt.truncated
+        return (nxt, alive & ~nxt.done), (out, fell & alive)
+
+    (_, alive), (out, fell) = jax.lax.scan(one, (state, jp.ones(num_envs, bool)), jax.random.split(k_act, steps))
+    n = jp.maximum(out["alive"].sum(0), 1)
+    return {
+        "speed_command": state.task.speed,
+        "fell": fell.any(0),
+        "steps": out["alive"].sum(0),
+        "cumulative_reward": out["reward"].sum(0),
+        "mean_reward": out["reward"].sum(0) / n,
+        "mean_tracking": out["tracking"].sum(0) / n,
+        "mean_speed": out["speed"].sum(0) / n,
+        "pelvis_angvel": out["pelvis_angvel"].sum(0) / n,
+        "foot_height": out["foot_height"],  # (steps, envs, 2), for gait measures
+    }
+
+
+def _bcast(mask, x):
+    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+
+
+def summarize(ep: dict) -> dict:
+    """The metrics of the PPO issue's goal, as plain floats."""
+    return {
+        "episodes": int(len(ep["fell"])),
+        "fall_rate": float(np.mean(ep["fell"])),
+        "mean_step_tracking_reward": float(np.mean(ep["mean_tracking"])),
+        "mean_cumulative_reward": float(np.mean(ep["cumulative_reward"])),
+        "std_cumulative_reward": float(np.std(ep["cumulative_reward"])),
+        "mean_speed_error": float(np.mean(np.abs(ep["mean_speed"] - ep["speed_command"]))),
+        "mean_speed": float(np.mean(ep["mean_speed"])),
+        "mean_speed_command": float(np.mean(ep["speed_command"])),
+        "mean_episode_steps": float(np.mean(ep["steps"])),
+        "mean_pelvis_angvel": float(np.mean(ep["pelvis_angvel"])),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's robustness protocol (Table I): cumulative reward over 400 control steps.
+
+ROBUSTNESS_CONDITIONS = {
+    "no_noise": dict(),
+    "action_noise_0.1": dict(action_noise=0.1),
+    "pelvis_mass_+20%": dict(pelvis_mass_scale=1.2),
+    "push_50N": dict(push_force=50.0, push_duration=0.2, push_period=3.0),
+}
+
+
+def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int = 32) -> dict:
+    """All four conditions in one batched run: each robot's task carries its condition."""
+    names = list(ROBUSTNESS_CONDITIONS)
+    k_speed, k_run = jax.random.split(key)
+    speeds = jax.vmap(functools.partial(env_lib.sample_speed, env_params))(jax.random.split(k_speed, episodes))
+    tasks = []
+    for name in names:
+        base = env_lib.default_task(env_params, 0.0)
+        base = base.replace(**{k: jp.float32(v) for k, v in ROBUSTNESS_CONDITIONS[name].items()})
+        tasks.append(jax.tree.map(lambda x: jp.broadcast_to(x, (episodes,)), base).replace(speed=speeds))
+    tasks = jax.tree.map(lambda *xs: jp.concatenate(xs), *tasks)
+    ep = run_episodes(env_params, policy, k_run, episodes * len(names), tasks=tasks)
+    out = {}
+    for i, name in enumerate(names):
+        sl = slice(i * episodes, (i + 1) * episodes)
+        cum = ep["cumulative_reward"][sl]
+        out[name] = {"mean": float(cum.mean()), "std": float(cum.std()), "fall_rate": float(ep["fell"][sl].mean())}
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalCheck:
+    """The PPO issue's goal for the forward expert."""
+
+    max_fall_rate: float = 0.05
+    min_tracking: float = 0.75
+    max_speed_error: float = 0.1
+
+    def passed(self, summary: dict) -> bool:
+        return (summary["fall_rate"] <= self.max_fall_rate and summary["mean_step_tracking_reward"] >= self.min_tracking
+                and summary["mean_speed_error"] <= self.max_speed_error)
