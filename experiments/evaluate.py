@@ -1,0 +1,55 @@
+"""Evaluate a policy file: python -m experiments.evaluate --policy FILE [--episodes N] [--robustness] --json
+
+Runs the deterministic policy for N episodes of 400 control steps at speeds sampled over the
+range the policy was trained on (or --speed-range), and prints the PPO issue's goal metrics.
+--robustness adds the paper's four conditions (no noise, 0.1 action noise, +20 % pelvis mass,
+50 N pushes) in one batched run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import tyro
+
+from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
+from dass_mjx import networks
+
+
+@dataclasses.dataclass
+class Args:
+    policy: Path
+    episodes: int = 100
+    steps: int = 400
+    seed: int = 0
+    gaits: tuple[str, ...] | None = None  # default: the policy's training gaits
+    speed_range: tuple[float, float] | None = None
+    robustness: bool = False
+    json: bool = False
+
+
+def env_config_of(header: dict, args: Args) -> env_lib.EnvConfig:
+    saved = header.get("metadata", {}).get("config", {}).get("env", {})
+    gaits = tuple(args.gaits or saved.get("gaits") or ("forward",))
+    speed_range = args.speed_range or (tuple(saved["speed_range"]) if saved.get("speed_range") else None)
+    return env_lib.EnvConfig(gaits=gaits, speed_range=speed_range, max_steps=args.steps).validate()
+
+
+def main(args: Args) -> dict:
+    policy, header = networks.load_policy(args.policy)
+    params = env_lib.make_params(env_config_of(header, args))
+    ep = eval_lib.run_episodes(params, policy, jax.random.PRNGKey(args.seed), args.episodes, args.steps)
+    result = {"policy": str(args.policy), "gaits": params.cfg.gaits, **eval_lib.summarize(ep)}
+    result["goal_passed"] = eval_lib.GoalCheck().passed(result)
+    if args.robustness:
+        result["robustness"] = eval_lib.robustness(params, policy, jax.random.PRNGKey(args.seed + 1), args.episodes)
+    print(json.dumps(result, indent=None if args.json else 1))
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,147 @@
+"""Behaviour of the Cassie env: determinism, vmap, reward, termination, mirror, perturbations, NaN."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+import cassie_model as cm
+from dass_mjx import env as E
+from dass_mjx import reference as R
+from dass_mjx import rewards
+
+L = cm.layout()
+
+
+@pytest.fixture(scope="module")
+def params():
+    return E.make_params(E.EnvConfig(gaits=("forward",), speed_range=(0.4, 0.4), random_yaw=True))
+
+
+@pytest.fixture(scope="module")
+def run(params):
+    """Jitted vmapped step over a small batch: one compile shared by the tests."""
+    reset = jax.jit(jax.vmap(E.reset, in_axes=(None, 0)))
+    step = jax.jit(jax.vmap(E.step, in_axes=(None, 0, 0)))
+    return reset, step
+
+
+def test_obs_layout_and_reset_from_reference(params, run):
+    reset, _ = run
+    s = reset(params, jax.random.split(jax.random.PRNGKey(0), 4))
+    assert s.obs.shape == (4, E.OBS_SIZE)
+    assert np.all(np.isfinite(np.asarray(s.obs)))
+    # Reference state initialization: the pelvis starts at the reference height, upright.
+    np.testing.assert_allclose(np.asarray(s.data.qpos[:, 2]), 1.0, atol=1e-3)
+    assert len(set(np.asarray(s.phase).tolist())) > 1  # random phases
+
+
+def test_determinism_and_vmap_equals_single(params, run):
+    reset, step = run
+    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    actions = 0.05 * jax.random.normal(jax.random.PRNGKey(2), (4, 10))
+    s1 = step(params, reset(params, keys), actions)
+    s2 = step(params, reset(params, keys), actions)
+    np.testing.assert_array_equal(np.asarray(s1.data.qpos), np.asarray(s2.data.qpos))
+    single_reset, single_step = jax.jit(E.reset), jax.jit(E.step)
+    s_single = single_step(params, single_reset(params, keys[2]), actions[2])
+    # Same math, other XLA batch shapes: float32 reduction order differs, and the Newton solver
+    # (4 iterations, not converged to round-off at contact) carries that into ~1e-3 of the state
+    # after 15 substeps; far below the policy's own action noise (0.135 rad).
+    np.testing.assert_allclose(np.asarray(s1.data.qpos[2]), np.asarray(s_single.data.qpos), atol=5e-3)
+    np.testing.assert_allclose(float(s1.reward[2]), float(s_single.reward), atol=2e-3)
+    assert int(s1.phase[2]) == int(s_single.phase)
+
+
+def _inputs_from_reference(params, phase, joint_error=0.0):
+    q, v = E.reference_state(params, jp.float32(0.4), phase, 0, jp.float32(0.3), jp.zeros(2))
+    noisy = q.at[L.motor_qpos].add(joint_error)
+    return rewards.RewardInputs(qpos=noisy, qvel=v, ref_qpos=q, ref_qvel=v, yaw=jp.float32(0.3), speed=jp.float32(0.4),
+                                motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2))
+
+
+def test_tracking_reward_maximal_on_reference_and_falls_with_error(params):
+    r = [float(rewards.tracking(_inputs_from_reference(params, 5, e))) for e in (0.0, 0.05, 0.1, 0.2)]
+    # Playing the reference back gives the maximal reward (vz of the reference is ~0).
+    assert r[0] == pytest.approx(1.0, abs=1e-3)
+    assert r[0] > r[1] > r[2] > r[3]
+
+
+def test_mirror_twice_is_identity_and_matches_half_cycle(params):
+    o = jax.random.normal(jax.random.PRNGKey(3), (E.ROBOT_OBS_SIZE,))
+    np.testing.assert_allclose(E.mirror_robot_observation(E.mirror_robot_observation(o)), o, atol=1e-7)
+    a = jax.random.normal(jax.random.PRNGKey(4), (10,))
+    np.testing.assert_allclose(cm.mirror_motor(cm.mirror_motor(a)), a)
+    # The mirrored reference at phase p is the reference at phase p + 14.
+    g = params.ref_qpos[0]
+    for p in (0, 5, 13):
+        np.testing.assert_allclose(np.asarray(cm.mirror_qpos(g[p]))[2:], np.asarray(g[p + 14])[2:], atol=1e-4)
+    v = params.ref_qvel[0]
+    np.testing.assert_allclose(np.asarray(cm.mirror_qvel(v[3]))[2:], np.asarray(v[17])[2:], atol=1e-3)
+
+
+def test_mirrored_observation_of_reference_state(params):
+    """At phase p + 14 the policy sees (mirrored) what it sees at phase p: one half-cycle policy."""
+    obs = []
+    for p in (3, 17):
+        q, v = E.reference_state(params, jp.float32(0.4), p, 0, jp.float32(0.0), jp.zeros(2))
+        robot = E.robot_observation(q, v, jp.zeros(3), jp.float32(0.0))
+        obs.append(np.asarray(E.observe(params, robot, p, 0, jp.float32(0.0), jp.zeros(2), jp.float32(0.4))))
+    np.testing.assert_allclose(obs[0], obs[1], atol=2e-3)
+
+
+def test_terminations(params, run):
+    reset, step = run
+    s = reset(params, jax.random.split(jax.random.PRNGKey(5), 4))
+    # Height below 0.4 m ends the episode.
+    low = s.replace(data=s.data.replace(qpos=s.data.qpos.at[:, 2].set(0.3)))
+    assert bool(jp.all(step(params, low, jp.zeros((4, 10))).done))
+    # The time limit ends it as a truncation.
+    late = s.replace(step_count=jp.full(4, params.cfg.max_steps - 1, jp.int32))
+    out = step(params, late, jp.zeros((4, 10)))
+    assert bool(jp.all(out.done)) and bool(jp.all(out.truncated | (out.reward < 0.3)))
+    # A large action makes the step reward drop below 0.3.
+    bad = step(params, s, jp.ones((4, 10)))
+    assert bool(jp.all(bad.done[bad.reward < 0.3]))
+
+
+def test_nan_is_contained_and_resets(params):
+    s = jax.vmap(E.reset, in_axes=(None, 0))(params, jax.random.split(jax.random.PRNGKey(6), 2))
+    poisoned = s.replace(data=s.data.replace(qvel=s.data.qvel.at[0, 0].set(jp.nan)))
+    out = jax.jit(jax.vmap(E.step_autoreset, in_axes=(None, 0, 0)))(params, poisoned, jp.zeros((2, 10)))
+    assert bool(out.done[0]) and int(out.nan_resets[0]) == 1 and int(out.nan_resets[1]) == 0
+    assert np.all(np.isfinite(np.asarray(out.obs))) and np.all(np.isfinite(np.asarray(out.data.qpos)))
+    assert int(out.step_count[0]) == 0  # env 0 restarted
+
+
+def test_push_and_mass_perturbations(params):
+    task = E.default_task(params, 0.4).replace(push_force=jp.float32(50.0), push_period=jp.float32(3.0))
+    s = E.reset(params, jax.random.PRNGKey(7), task=task)
+    f_off = E._push_force(params, s, 1.0)
+    f_on = E._push_force(params, s, 3.1)
+    assert float(jp.abs(f_off).sum()) == 0.0
+    assert float(jp.linalg.norm(f_on[L.pelvis_body, :3])) == pytest.approx(50.0, rel=1e-5)
+    heavy = E._model_for(params, task.replace(pelvis_mass_scale=jp.float32(1.2)))
+    ratio = heavy.body_mass[L.pelvis_body] / params.model.body_mass[L.pelvis_body]
+    assert float(ratio) == pytest.approx(1.2, rel=1e-6)
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(gaits=("forward",), speed_range=(0.0, 1.0)), "outside the gaits' speed range"),
+    (dict(reward=(("tracking", 1.0), ("nope", 1.0))), "unknown term 'nope'"),
+    (dict(push_duration=-0.1), "push_duration must be >= 0"),
+    (dict(gaits=("sideways",)), "unknown gait"),
+    (dict(obs_delay_ms=20.0), "obs_delay_ms"),
+])
+def test_bad_env_config_is_rejected(change, match):
+    with pytest.raises(E.ConfigError, match=match):
+        dataclasses.replace(E.EnvConfig(), **change).validate()
+
+
+def test_reference_speed_scaling(params):
+    q0, _ = E.reference_state(params, jp.float32(0.8), 0, 0, jp.float32(0.0), jp.zeros(2))
+    q1, v1 = E.reference_state(params, jp.float32(0.8), 0, 1, jp.float32(0.0), jp.zeros(2))
+    assert float(q1[0] - q0[0]) == pytest.approx(0.8 * R.CYCLE_TIME, rel=1e-5)
+    assert float(jp.mean(params.ref_qvel[0, :, 0])) * 2 == pytest.approx(0.8, rel=0.05)

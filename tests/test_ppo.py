@@ -1,0 +1,121 @@
+"""The fused PPO + DASS update: GAE, the one loss for PPO / DASS / imitation, config errors, resume."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from dass_mjx import env as env_lib
+from dass_mjx import networks, ppo, train
+
+
+def test_gae_matches_a_plain_loop():
+    cfg = ppo.PPOConfig(gamma=0.9, gae_lambda=0.8)
+    T, N = 6, 3
+    rng = np.random.default_rng(0)
+    reward, value = rng.normal(size=(T, N)).astype(np.float32), rng.normal(size=(T, N)).astype(np.float32)
+    done = np.zeros((T, N), bool); done[2, 0] = True; done[4, 1] = True
+    trunc = np.zeros((T, N), bool); trunc[4, 1] = True
+    last = rng.normal(size=N).astype(np.float32)
+    tr = ppo.Transition(obs=None, action=None, log_prob=None, value=jp.asarray(value), reward=jp.asarray(reward),
+                        done=jp.asarray(done), truncated=jp.asarray(trunc))
+    adv, target = ppo.gae(cfg, tr, jp.asarray(last))
+    expected = np.zeros((T, N))
+    for n in range(N):
+        a = 0.0
+        for t in reversed(range(T)):
+            nxt = last[n] if t == T - 1 else value[t + 1, n]
+            if done[t, n]:
+                nxt = value[t, n] if trunc[t, n] else 0.0
+            a = reward[t, n] + cfg.gamma * nxt - value[t, n] + cfg.gamma * cfg.gae_lambda * (1 - done[t, n]) * a
+            expected[t, n] = a
+    np.testing.assert_allclose(np.asarray(adv), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(target), expected + value, rtol=1e-5, atol=1e-5)
+
+
+def _loss_setup(**cfg_changes):
+    cfg = ppo.PPOConfig(actor_hidden=(16,), critic_hidden=(16,), **cfg_changes)
+    k = jax.random.PRNGKey(0)
+    obs = jax.random.normal(k, (32, env_lib.OBS_SIZE))
+    actor = networks.actor_net(cfg.actor_hidden).init(k, obs)
+    critic = networks.critic_net(cfg.critic_hidden).init(jax.random.fold_in(k, 1), obs)
+    log_std = jp.full((10,), -2.0)
+    norm = networks.fitted_normalizer(obs)
+    mean = networks.actor_net(cfg.actor_hidden).apply(actor, networks.normalize(obs, norm))
+    action = mean + 0.1 * jax.random.normal(jax.random.fold_in(k, 2), mean.shape)
+    mb = {"obs": obs, "action": action, "log_prob": ppo.gaussian_log_prob(action, mean, log_std),
+          "advantage": jax.random.normal(jax.random.fold_in(k, 3), (32,)), "target": jp.zeros(32)}
+    dass = ppo.DassData(obs[:8], jp.zeros((8, 10)))
+    return cfg, (actor, log_std), critic, norm, mb, dass
+
+
+def test_one_loss_for_ppo_dass_and_imitation():
+    cfg, a, c, norm, mb, dass = _loss_setup(rl_weight=1.0, dass_weight=0.0)
+    ppo_only, m = ppo.loss_fn(cfg, a, c, norm, mb, dass)
+    # On-policy (ratio 1): the surrogate is -mean(advantage) and the KL is 0.
+    assert float(m["surrogate"]) == pytest.approx(-float(mb["advantage"].mean()), abs=1e-5)
+    assert float(m["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
+    rl = float(m["surrogate"] + cfg.vf_coef * m["value_loss"])
+    assert float(ppo_only) == pytest.approx(rl, rel=1e-5)
+    # The DASS term is mean ||mu(s_D) - a_D||^2, weighted by w, added to the same loss.
+    cfg_w = dataclasses.replace(cfg, dass_weight=10.0)
+    fused, m2 = ppo.loss_fn(cfg_w, a, c, norm, mb, dass)
+    mu = networks.actor_net(cfg.actor_hidden).apply(a[0], networks.normalize(dass.obs, norm))
+    expected_dass = float(jp.mean(jp.sum(mu**2, -1)))
+    assert float(m2["dass_loss"]) == pytest.approx(expected_dass, rel=1e-5)
+    assert float(fused) == pytest.approx(rl + 10.0 * expected_dass, rel=1e-5)
+    # rl_weight 0: pure imitation, the gradient comes from the DASS term alone.
+    cfg_im = dataclasses.replace(cfg, rl_weight=0.0, dass_weight=1.0)
+    imitation, _ = ppo.loss_fn(cfg_im, a, c, norm, mb, dass)
+    assert float(imitation) == pytest.approx(expected_dass, rel=1e-5)
+    g_critic = jax.grad(lambda cr: ppo.loss_fn(cfg_im, a, cr, norm, mb, dass)[0])(c)
+    assert all(float(jp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_critic))
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(num_envs=10, unroll_length=3, num_minibatches=4), "must divide the batch"),
+    (dict(actor_lr=-1e-3), "actor_lr must be > 0"),
+    (dict(rl_weight=0.0, dass_weight=0.0), "nothing to learn"),
+    (dict(gamma=1.5), "gamma"),
+])
+def test_bad_hyperparameters_fail_before_compile(change, match):
+    with pytest.raises(ppo.ConfigError, match=match):
+        dataclasses.replace(ppo.PPOConfig(), **change).validate()
+
+
+def test_unknown_preset_and_expert():
+    from experiments import train_expert
+
+    with pytest.raises(ppo.ConfigError, match="unknown preset"):
+        train_expert.preset_config("forward", "tpu-giant")
+    with pytest.raises(ppo.ConfigError, match="unknown expert"):
+        train_expert.preset_config("sideways", "cpu-smoke")
+
+
+TINY = train.TrainConfig(
+    env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
+    ppo=ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, update_epochs=1, actor_hidden=(16,),
+                      critic_hidden=(16,)),
+    iterations=3, checkpoint_every=1, eval_every=0,
+)
+
+
+def test_resume_continues_exactly_and_rejects_other_configs(tmp_path):
+    """Run 3 iterations straight; run 2, resume for the 3rd: same metrics and parameters."""
+    ts_full, hist_full = train.train(TINY, tmp_path / "full", progress=False)
+    train.train(dataclasses.replace(TINY, iterations=2), tmp_path / "split", progress=False)
+    ts_res, hist_res = train.train(TINY, tmp_path / "split", resume=True, progress=False)
+    assert [h["iteration"] for h in hist_res] == [3]
+    for key in ("loss", "reward", "surrogate", "value_loss"):
+        assert hist_res[-1][key] == pytest.approx(hist_full[-1][key], rel=1e-5, abs=1e-6)
+    for a, b in zip(jax.tree.leaves(ts_full.actor), jax.tree.leaves(ts_res.actor)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    lines = (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [1, 2, 3]
+    # A checkpoint from another config is refused with a clear error.
+    other = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, actor_lr=1e-3))
+    with pytest.raises(train.CheckpointMismatch, match="actor_lr"):
+        train.train(other, tmp_path / "split", resume=True, progress=False)
