@@ -1,0 +1,185 @@
+"""Shared pieces of the benchmarks: device description, result files, and the MuJoCo C checks
+(PD hold in the air, drop onto the floor, loop-closure error) that tests and the timestep study share.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import re
+import subprocess
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from cassie_model import robot
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+REPO_DIR = Path(__file__).resolve().parent.parent
+
+
+# ---------------------------------------------------------------------------------------------
+# Device and result files
+
+
+def configure_xla() -> None:
+    """Call before the first JAX computation. XLA's multi-threaded Eigen pool on CPU can wedge on
+    large vmapped graphs: block_until_ready never returns, all threads idle (seen here at MJX batch
+    64 on 2 cores; reported upstream, e.g. PyAutoLabs/PyAutoFit#1530). Single-threaded Eigen avoids
+    it; GPU kernels do not use that pool. An XLA_FLAGS that already sets the option wins."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
+
+
+def _version(package: str) -> str | None:
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_DIR, capture_output=True,
+                             text=True, timeout=5)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def device_info() -> dict:
+    """What ran the benchmark: jax backend and device kind, CPU, core count, package versions."""
+    import jax
+
+    devices = jax.devices()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "backend": jax.default_backend(),
+        "device_kind": devices[0].device_kind,
+        "device_count": len(devices),
+        "cpu": _cpu_model(),
+        "cpu_cores": cores,
+        "python": platform.python_version(),
+        "jax": _version("jax"),
+        "jaxlib": _version("jaxlib"),
+        "mujoco": _version("mujoco"),
+        "mujoco_mjx": _version("mujoco-mjx"),
+        "project": _version("dass-mjx"),
+        "git_commit": _git_commit(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def device_slug(info: dict | None = None) -> str:
+    """'cpu' on CPU, else the accelerator kind, e.g. 'nvidia-h100-80gb-hbm3'."""
+    info = info or device_info()
+    if info["backend"] == "cpu":
+        return "cpu"
+    return re.sub(r"[^a-z0-9]+", "-", info["device_kind"].lower()).strip("-")
+
+
+def print_device() -> dict:
+    info = device_info()
+    print(f"device: {info['backend']} {info['device_kind']} x{info['device_count']} | cpu: {info['cpu']} "
+          f"({info['cpu_cores']} cores) | jax {info['jax']} mujoco {info['mujoco']}", flush=True)
+    return info
+
+
+def write_result(name: str, payload: dict) -> Path:
+    """Write benchmarks/results/<name>-<device-slug>.json: the payload (with its 'config') plus
+    device info and a timestamp."""
+    info = device_info()
+    record = {
+        "name": name,
+        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": info,
+        **payload,
+    }
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    path = RESULTS_DIR / f"{name}-{device_slug(info)}.json"
+    path.write_text(json.dumps(record, indent=2, default=_to_json) + "\n")
+    print(f"wrote {path}", flush=True)
+    return path
+
+
+def _to_json(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x)}")
+
+
+# ---------------------------------------------------------------------------------------------
+# MuJoCo C checks of the model
+
+
+def home_data(model: mujoco.MjModel) -> mujoco.MjData:
+    """MjData at the home keyframe, with auto-reset off so that a divergence stays visible as NaN."""
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def closure_error(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """Largest loop-closure violation (m): norm of the efc_pos rows of each connect constraint.
+    The pelvis-hold weld of hold_pelvis models is left out."""
+    rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    rows = rows[model.eq_type[data.efc_id[rows]] == mujoco.mjtEq.mjEQ_CONNECT]  # efc_id: equality id here
+    pos = data.efc_pos[rows].reshape(-1, 3)  # connect constraints have 3 rows each
+    return float(np.linalg.norm(pos, axis=1).max()) if len(pos) else 0.0
+
+
+def is_finite(data: mujoco.MjData) -> bool:
+    return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+
+
+def simulate(model: mujoco.MjModel, seconds: float, pd_hold: bool, settle_s: float = 0.5) -> dict:
+    """Run MuJoCo C from the home keyframe for `seconds`, with PD hold of the home motor positions
+    (pd_hold) or ctrl 0. Returns finiteness, loop-closure errors, final motor error and state."""
+    lay = robot.layout()
+    data = home_data(model)
+    target = data.qpos[lay.motor_qpos].copy()
+    nstep = int(round(seconds / model.opt.timestep))
+    settle_from = nstep - int(round(settle_s / model.opt.timestep))
+    closures = np.full(nstep + 1, np.nan)  # closures[i]: state after i steps
+    finite = True
+    for i in range(nstep):
+        if pd_hold:
+            data.ctrl[:] = robot.pd_motor_command(target, data.qpos[lay.motor_qpos], data.qvel[lay.motor_qvel])
+        mujoco.mj_step(model, data)
+        if not is_finite(data):
+            finite = False
+            break
+        closures[i] = closure_error(model, data)  # efc_* describe the state this step started from
+    if finite:
+        mujoco.mj_forward(model, data)
+        closures[nstep] = closure_error(model, data)
+    return {
+        "finite": finite,
+        "steps": nstep,
+        "max_closure": float(np.nanmax(closures)) if finite else float("nan"),
+        "settled_closure": float(np.max(closures[settle_from:])) if finite else float("nan"),
+        "motor_error": float(np.abs(data.qpos[lay.motor_qpos] - target).max()) if finite else float("nan"),
+        "final_speed": float(np.abs(data.qvel).max()),  # ~0 once a PD hold has settled
+        "pelvis_height": float(data.qpos[2]),
+        "qpos": data.qpos.copy(),
+        "qvel": data.qvel.copy(),
+    }
