@@ -145,3 +145,17 @@ def test_reference_speed_scaling(params):
     q1, v1 = E.reference_state(params, jp.float32(0.8), 0, 1, jp.float32(0.0), jp.zeros(2))
     assert float(q1[0] - q0[0]) == pytest.approx(0.8 * R.CYCLE_TIME, rel=1e-5)
     assert float(jp.mean(params.ref_qvel[0, :, 0])) * 2 == pytest.approx(0.8, rel=0.05)
+
+
+def test_brax_adapter_steps_like_the_functional_env(params):
+    from dass_mjx.brax_adapter import CassieBraxEnv
+
+    brax_env = CassieBraxEnv(params.cfg)
+    key = jax.random.PRNGKey(9)
+    s = jax.jit(brax_env.reset)(key)
+    native = jax.jit(E.reset)(params, key)
+    # Same function, compiled separately: float32 rounding differs in the accelerometer (~1e-5).
+    np.testing.assert_allclose(np.asarray(s.obs), np.asarray(native.obs), atol=1e-4)
+    assert brax_env.observation_size == E.OBS_SIZE and brax_env.action_size == 10
+    s2 = jax.jit(brax_env.step)(s, jp.zeros(10))
+    assert s2.obs.shape == (E.OBS_SIZE,) and np.isfinite(float(s2.reward)) and "truncation" in s2.info

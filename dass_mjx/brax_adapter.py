@@ -1,0 +1,45 @@
+"""Brax `Env` interface over the functional env, so Brax's own PPO (or wrappers) can train it:
+
+    from brax.training.agents.ppo import train as brax_ppo
+    env = CassieBraxEnv(EnvConfig(gaits=("forward",)))
+    brax_ppo.train(environment=env, ...)
+
+Brax's wrappers add episode limits and auto-reset; the env's own 400-step limit is reported as
+`info["truncation"]`, which Brax's PPO uses for bootstrapping.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jp
+from brax.envs.base import Env, State
+
+from dass_mjx import env as env_lib
+
+
+class CassieBraxEnv(Env):
+    def __init__(self, cfg: env_lib.EnvConfig = env_lib.EnvConfig()):
+        self.params = env_lib.make_params(cfg)
+
+    def _wrap(self, s: env_lib.EnvState, metrics: dict) -> State:
+        return State(pipeline_state=s, obs=s.obs, reward=s.reward, done=s.done.astype(jp.float32), metrics=metrics,
+                     info={"truncation": s.truncated.astype(jp.float32)})
+
+    def reset(self, rng) -> State:
+        s = env_lib.reset(self.params, rng)
+        return self._wrap(s, {"tracking": s.info["tracking"]})
+
+    def step(self, state: State, action) -> State:
+        s = env_lib.step(self.params, state.pipeline_state, action)
+        return self._wrap(s, {"tracking": s.info["tracking"]})
+
+    @property
+    def observation_size(self) -> int:
+        return env_lib.OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return 10
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
