@@ -1,0 +1,427 @@
+"""Run an exported Cassie policy with numpy alone (the robot computer's side of deployment).
+
+    policy = DeployedPolicy.load("walk.deploy.npz")        # checks schema and checksum
+    ctrl = Controller(policy, speed=0.4, yaw=heading)       # phase clock + reference
+    ctrl.reset(phase=0, origin=xy)                          # per episode / start of walking
+    target = ctrl.act(qpos, qvel, accel)                    # every 30 ms: PD targets (10,)
+    torque = policy.pd_torque(target, motor_pos, motor_vel) # every sim/servo tick: motor ctrl
+
+This file needs only numpy and the standard library: it carries its own quaternion helpers and
+reads every number (layout, mirror tables, gains, reference gaits) from the deployment file, so it
+can be copied alone onto the robot. It must never import jax (a test checks).
+
+Conventions, identical to dass_mjx.env (tests compare both):
+  * qpos (35) / qvel (32) are MuJoCo's Cassie layout; the pelvis angular velocity in qvel[3:6] is
+    in the pelvis (local) frame; accel is the pelvis IMU accelerometer (3).
+  * phase 0..27 counts policy steps within the walking cycle; the observation holds the reference
+    at the *next* phase, and the PD targets are the action plus the next phase's motor positions.
+  * in the second half cycle (phase >= 14) the observation is mirrored (legs swapped, lateral
+    signs flipped) before the MLP and the action is mirrored back after it.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+DEPLOY_SCHEMA = "dass-mjx-deploy/1"
+OBS_LAYOUT = "cassie-obs/1"  # 46 robot values + 19 reference qpos + 20 reference qvel
+ACTION_LAYOUT = "cassie-pd-offset/1"  # 10 PD-target offsets (rad), left leg then right leg
+OBS_SIZE = 85
+ROBOT_OBS_SIZE = 46
+ACTION_SIZE = 10
+SPEED_TOLERANCE = 1e-6  # m/s, slack on a gait's speed range (as the env allows)
+
+
+class DeployFileError(ValueError):
+    """A deployment file is missing, corrupted, or of another schema or layout."""
+
+
+class ObservationError(ValueError):
+    """An input to the runtime has the wrong size or value."""
+
+
+# ---------------------------------------------------------------------------------------------
+# File format: one .npz, plain arrays plus a JSON header (uint8 bytes); no pickles.
+
+
+def content_checksum(arrays: dict[str, np.ndarray], header: dict) -> str:
+    """sha256 over every array (name, dtype, shape, bytes) and the header without its checksum,
+    so that neither the numbers nor the settings can change unnoticed."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        for part in (name, str(a.dtype), str(a.shape)):
+            h.update(part.encode())
+        h.update(a.tobytes())
+    settings = {k: v for k, v in header.items() if k != "checksum"}
+    h.update(json.dumps(settings, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def write_deploy_file(path, arrays: dict[str, np.ndarray], header: dict) -> Path:
+    """Write arrays + header with its checksum; atomic, so a crash leaves no half file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {**header, "schema": DEPLOY_SCHEMA}
+    header["checksum"] = content_checksum(arrays, header)
+    blob = np.frombuffer(json.dumps(header, sort_keys=True).encode(), dtype=np.uint8)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:  # a file object keeps the name exact (np.savez would add .npz)
+        np.savez(f, header=blob, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def read_deploy_file(path) -> tuple[dict[str, np.ndarray], dict]:
+    """Arrays and header of a deployment file, after checking schema and checksum."""
+    path = Path(path)
+    if not path.is_file():
+        raise DeployFileError(f"deployment file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        header = json.loads(bytes(arrays.pop("header")).decode())
+    except Exception as err:  # zip, npy and JSON errors all mean "not a deployment file"
+        raise DeployFileError(f"{path} is not a readable deployment file: {type(err).__name__}: {err}") from err
+    if header.get("schema") != DEPLOY_SCHEMA:
+        raise DeployFileError(f"{path}: schema {header.get('schema')!r}, this runtime reads {DEPLOY_SCHEMA!r}")
+    if header.get("checksum") != content_checksum(arrays, header):
+        raise DeployFileError(f"{path}: checksum mismatch, the file was modified or corrupted")
+    for key, expected in (("obs_layout", OBS_LAYOUT), ("action_layout", ACTION_LAYOUT)):
+        if header.get(key) != expected:
+            raise DeployFileError(f"{path}: {key} {header.get(key)!r}, this runtime expects {expected!r}")
+    return arrays, header
+
+
+# ---------------------------------------------------------------------------------------------
+# Quaternions (w, x, y, z) and heading frames, for float64 numpy arrays.
+
+
+def quat_mul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def yaw_quat(yaw: float):
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def rotate_z(v, yaw: float):
+    """v (2 or 3,) rotated by yaw about the vertical axis."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = np.array(v, dtype=np.float64)
+    out[0], out[1] = c * v[0] - s * v[1], s * v[0] + c * v[1]
+    return out
+
+
+def quat_yaw(q) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def wrap_angle(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+# ---------------------------------------------------------------------------------------------
+# The deployed policy: tables from the file, pure methods.
+
+
+@dataclass(frozen=True)
+class Gait:
+    """One reference walking cycle at the policy rate."""
+
+    name: str
+    qpos: np.ndarray  # (phases, nq)
+    qvel: np.ndarray  # (phases, nv)
+    design_speed: float
+    speed_range: tuple[float, float]
+
+
+def _index(arrays, name) -> np.ndarray:
+    return np.asarray(arrays[name], dtype=np.intp)
+
+
+@dataclass(frozen=True, eq=False)
+class DeployedPolicy:
+    header: dict
+    layers: list  # [(W (in, out) float32, b (out,) float32)], the last one with tanh
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+    obs_clip: float
+    action_scale: np.ndarray  # (10,) multiplies the network output
+    gaits: list  # [Gait], in the order the env picks them (first whose range holds the speed)
+    tables: dict = field(repr=False)  # index, sign and gain arrays by name
+
+    @classmethod
+    def load(cls, path) -> "DeployedPolicy":
+        arrays, header = read_deploy_file(path)
+        try:
+            return cls.from_arrays(arrays, header)
+        except (KeyError, ValueError, IndexError) as err:
+            raise DeployFileError(f"{path}: inconsistent contents: {type(err).__name__}: {err}") from err
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, header: dict) -> "DeployedPolicy":
+        net = header["network"]
+        if net["activation"] != "relu" or net["output"] != "tanh":
+            raise DeployFileError(f"network activation {net['activation']!r}/{net['output']!r}, "
+                                  "this runtime evaluates relu hidden layers with a tanh output")
+        layers = [(np.asarray(arrays[f"layer_{i}/weight"], np.float32), np.asarray(arrays[f"layer_{i}/bias"], np.float32))
+                  for i in range(net["num_layers"])]
+        if layers[0][0].shape[0] != OBS_SIZE or layers[-1][0].shape[1] != ACTION_SIZE:
+            raise DeployFileError(f"network maps {layers[0][0].shape[0]} -> {layers[-1][0].shape[1]}, "
+                                  f"expected {OBS_SIZE} -> {ACTION_SIZE}")
+        gaits = [Gait(g["name"], np.asarray(arrays[f"gait/{g['name']}/qpos"], np.float64),
+                      np.asarray(arrays[f"gait/{g['name']}/qvel"], np.float64), float(g["design_speed"]),
+                      (float(g["speed_range"][0]), float(g["speed_range"][1]))) for g in header["gaits"]]
+        int_tables = ("motor_qpos", "motor_qvel", "passive_qpos", "passive_qvel", "ref_qpos_obs", "ref_qvel_obs",
+                      "robot_obs_mirror_perm", "ref_obs_mirror_perm", "motor_mirror_perm",
+                      "qpos_mirror_perm", "qvel_mirror_perm")
+        float_tables = ("robot_obs_mirror_sign", "ref_obs_mirror_sign", "motor_mirror_sign", "qpos_mirror_sign",
+                        "qvel_mirror_sign", "kp", "kd", "gear", "motor_torque_limit", "no_load_speed",
+                        "tracking_joint_weights")
+        tables = {k: _index(arrays, k) for k in int_tables}
+        tables.update({k: np.asarray(arrays[k], np.float64) for k in float_tables})
+        return cls(header, layers, np.asarray(arrays["obs_mean"], np.float32), np.asarray(arrays["obs_std"], np.float32),
+                   float(header["obs_clip"]), np.asarray(arrays["action_scale"], np.float32), gaits, tables)
+
+    # -- timing ---------------------------------------------------------------------------------
+
+    @property
+    def control_dt(self) -> float:
+        return float(self.header["control_dt"])
+
+    @property
+    def phases(self) -> int:
+        return int(self.header["phases"])
+
+    @property
+    def cycle_time(self) -> float:
+        return self.phases * self.control_dt
+
+    @property
+    def mirror(self) -> bool:
+        return bool(self.header["mirror"])
+
+    def is_mirrored(self, phase: int) -> bool:
+        return self.mirror and phase >= self.phases // 2
+
+    def next_phase(self, phase: int, cycle: int) -> tuple[int, int]:
+        nxt = phase + 1
+        return nxt % self.phases, cycle + nxt // self.phases
+
+    # -- reference ------------------------------------------------------------------------------
+
+    def gait_for(self, speed: float) -> Gait:
+        for g in self.gaits:
+            if g.speed_range[0] - SPEED_TOLERANCE <= speed <= g.speed_range[1] + SPEED_TOLERANCE:
+                return g
+        ranges = {g.name: g.speed_range for g in self.gaits}
+        raise ObservationError(f"speed {speed} m/s is outside every exported gait's range: {ranges}")
+
+    def reference_state(self, speed: float, phase: int, cycle: int, yaw: float, origin) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame reference qpos, qvel at (phase, cycle) for the commanded speed and heading;
+        translation scaled by speed / design speed as in the paper."""
+        g = self.gait_for(speed)
+        return _scaled_reference(g, phase, self._scale(g, speed), self.cycle_time, speed, cycle, yaw, origin)
+
+    # -- observation ----------------------------------------------------------------------------
+    # The definitions first (reference_observation), then the fast path built from them at load:
+    # the robot computer calls observation() every 30 ms, so it gathers with precomputed indices.
+
+    def reference_observation(self, ref_qpos, ref_qvel, yaw: float, mirrored: bool) -> np.ndarray:
+        """The 39 reference values: qpos without pelvis x/y, qvel, in the heading frame."""
+        t = self.tables
+        q = ref_qpos.copy()
+        q[3:7] = quat_mul(yaw_quat(-yaw), ref_qpos[3:7])
+        v = ref_qvel.copy()
+        v[0:3] = rotate_z(ref_qvel[0:3], -yaw)
+        ref = np.concatenate([q[t["ref_qpos_obs"]], v[t["ref_qvel_obs"]]])
+        return t["ref_obs_mirror_sign"] * ref[t["ref_obs_mirror_perm"]] if mirrored else ref
+
+    @functools.cached_property
+    def _reference_observation_tables(self) -> dict:
+        """Per gait: (mirrored, phase) -> (base, slope) with reference obs = base + scale * slope.
+
+        In the heading frame the yaw cancels (the reference is rotated by yaw, then back), the
+        origin and the cycle only move x/y (not observed), and the speed scaling only multiplies
+        the forward velocity: so the 39 values are affine in scale = speed / design speed."""
+        tables = {}
+        for g in self.gaits:
+            base = np.zeros((2, self.phases, 39))
+            slope = np.zeros((2, self.phases, 39))
+            for mirrored in (0, 1):
+                for p in range(self.phases):
+                    q0, v0 = _scaled_reference(g, p, 0.0, self.cycle_time, 0.0, 0, 0.0, np.zeros(2))
+                    q1, v1 = _scaled_reference(g, p, 1.0, self.cycle_time, 0.0, 0, 0.0, np.zeros(2))
+                    base[mirrored, p] = self.reference_observation(q0, v0, 0.0, bool(mirrored))
+                    slope[mirrored, p] = self.reference_observation(q1, v1, 0.0, bool(mirrored)) - base[mirrored, p]
+            tables[g.name] = (base, slope, g.qpos[:, self.tables["motor_qpos"]].copy())
+        return tables
+
+    @functools.cached_property
+    def _robot_gather(self) -> np.ndarray:
+        """Indices into concat(qpos, qvel, accel) of the 46 robot values (before the heading
+        rotation), in env.robot_observation's order."""
+        t, nq, nv = self.tables, self.header["nq"], self.header["nv"]
+        return np.concatenate([[2, 3, 4, 5, 6], t["motor_qpos"], nq + np.arange(6), nq + t["motor_qvel"],
+                               nq + nv + np.arange(3), t["passive_qpos"], nq + t["passive_qvel"]]).astype(np.intp)
+
+    def robot_observation(self, qpos, qvel, accel, yaw: float) -> np.ndarray:
+        """The 46 robot values, in the heading frame, not mirrored."""
+        raw = np.concatenate((_checked(qpos, "qpos", self.header["nq"]), _checked(qvel, "qvel", self.header["nv"]),
+                              _checked(accel, "accel", 3)))
+        o = raw[self._robot_gather]
+        # Orientation relative to the heading: yaw_quat(-yaw) * q, written out (x=y=0 in yaw_quat).
+        c, s = math.cos(yaw / 2), math.sin(yaw / 2)
+        w, x, y, z = o[1:5].tolist()
+        o[1:5] = (c * w + s * z, c * x + s * y, c * y - s * x, c * z - s * w)
+        # World linear velocity in the heading frame: rotate by -yaw.
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy = o[15:17].tolist()
+        o[15:17] = (c * vx + s * vy, c * vy - s * vx)
+        return o
+
+    def _scale(self, g: Gait, speed: float) -> float:
+        return speed / g.design_speed if abs(g.design_speed) > 1e-6 else 0.0
+
+    def observation(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
+        """The policy's 85 inputs, exactly as dass_mjx.env.observe builds them. (cycle and origin
+        do not enter: the observation holds no world x/y; they are kept for one signature.)"""
+        t = self.tables
+        mirrored = self.is_mirrored(phase)
+        robot = self.robot_observation(qpos, qvel, accel, yaw)
+        if mirrored:
+            robot = t["robot_obs_mirror_sign"] * robot[t["robot_obs_mirror_perm"]]
+        g = self.gait_for(speed)
+        base, slope, _ = self._reference_observation_tables[g.name]
+        nphase = (phase + 1) % self.phases
+        return np.concatenate((robot, base[int(mirrored), nphase] + self._scale(g, speed) * slope[int(mirrored), nphase]))
+
+    # -- network --------------------------------------------------------------------------------
+
+    def mean_action(self, obs) -> np.ndarray:
+        """The deterministic action for one raw observation (85,), in the policy's (possibly
+        mirrored) frame: z-score, clip, relu MLP, tanh, action scale."""
+        obs = np.asarray(obs)
+        if obs.shape != (OBS_SIZE,):
+            raise ObservationError(f"observation must have shape ({OBS_SIZE},), got {obs.shape}")
+        x = (obs.astype(np.float32) - self.obs_mean) / self.obs_std
+        np.minimum(np.maximum(x, -self.obs_clip, out=x), self.obs_clip, out=x)  # np.clip costs more here
+        for w, b in self.layers[:-1]:
+            x = x @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        w, b = self.layers[-1]
+        return np.tanh(x @ w + b) * self.action_scale
+
+    def unmirror_action(self, action, phase: int) -> np.ndarray:
+        t = self.tables
+        return t["motor_mirror_sign"] * action[t["motor_mirror_perm"]] if self.is_mirrored(phase) else action
+
+    def pd_targets(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
+        """Joint-side PD targets (10,) for the control period that starts now: action (back in the
+        robot's frame) plus the next phase's reference motor positions (which no speed, heading
+        or origin changes)."""
+        obs = self.observation(qpos, qvel, accel, phase, cycle, yaw, origin, speed)
+        action = self.unmirror_action(self.mean_action(obs), phase)
+        ref_motors = self._reference_observation_tables[self.gait_for(speed).name][2]
+        return action + ref_motors[(phase + 1) % self.phases]
+
+    # -- PD at the servo rate -------------------------------------------------------------------
+
+    @functools.cached_property
+    def _pd_constants(self):
+        t = self.tables
+        return t["kp"], t["kd"], 1.0 / t["gear"], t["gear"] / t["no_load_speed"], 2.0 * t["motor_torque_limit"], \
+            t["motor_torque_limit"]
+
+    def pd_torque(self, target, motor_pos, motor_vel) -> np.ndarray:
+        """Motor-side torque command (MuJoCo ctrl) for joint-side targets: P/D on the output side,
+        divided by the gear, limited by the motor's torque-speed line; the formula of
+        cassie_model.pd_motor_command, no feed-forward."""
+        kp, kd, inv_gear, speed_ratio, twice_limit, limit_max = self._pd_constants
+        motor_torque = (kp * (target - motor_pos) - kd * motor_vel) * inv_gear
+        # limit = clip(2 tau_max (1 - |w_motor| / w_max), 0, tau_max)
+        limit = np.minimum(np.maximum(twice_limit * (1.0 - np.abs(motor_vel) * speed_ratio), 0.0), limit_max)
+        return np.minimum(np.maximum(motor_torque, -limit), limit)
+
+    # -- the 2019 tracking reward (for sim-to-sim checks) ---------------------------------------
+
+    def tracking_reward(self, qpos, qvel, ref_qpos, yaw: float) -> float:
+        """r = 0.5 exp(-J) + 0.3 exp(-C) + 0.2 exp(-10 O), as dass_mjx.rewards.tracking."""
+        m = self.tables["motor_qpos"]
+        joint = 30.0 * float(np.sum(self.tables["tracking_joint_weights"] * (ref_qpos[m] - qpos[m]) ** 2))
+        com = (qpos[0] - ref_qpos[0]) ** 2 + (qpos[1] - ref_qpos[1]) ** 2 + qvel[2] ** 2
+        rel = quat_mul(yaw_quat(-yaw), qpos[3:7])
+        orient = rel[1] ** 2 + rel[2] ** 2 + wrap_angle(quat_yaw(qpos[3:7]) - yaw) ** 2
+        return float(0.5 * math.exp(-joint) + 0.3 * math.exp(-com) + 0.2 * math.exp(-10.0 * orient))
+
+
+def _scaled_reference(g: Gait, phase: int, scale: float, cycle_time: float, speed: float, cycle: int, yaw: float,
+                      origin) -> tuple[np.ndarray, np.ndarray]:
+    """As dass_mjx.env.reference_state, for one gait and its speed scale."""
+    qpos, qvel = g.qpos[phase].copy(), g.qvel[phase].copy()
+    x = qpos[0] * scale + cycle * speed * cycle_time
+    qpos[0:2] = rotate_z((x, qpos[1]), yaw) + np.asarray(origin, dtype=np.float64)
+    qpos[3:7] = quat_mul(yaw_quat(yaw), qpos[3:7])
+    qvel[0:2] = rotate_z((qvel[0] * scale, qvel[1]), yaw)
+    return qpos, qvel
+
+
+def _checked(x, name: str, size: int) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape != (size,):
+        raise ObservationError(f"{name} must have shape ({size},), got {x.shape}")
+    return x
+
+
+# ---------------------------------------------------------------------------------------------
+# The control loop's state on the robot: phase clock, commanded speed and heading.
+
+
+@dataclass
+class Controller:
+    """Holds what changes between policy calls: phase, completed cycles, heading, reference origin.
+
+    act() is called once per control period with the latest robot state and advances the phase."""
+
+    policy: DeployedPolicy
+    speed: float
+    yaw: float = 0.0
+    phase: int = 0
+    cycle: int = 0
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+    def __post_init__(self):
+        self.policy.gait_for(self.speed)  # fail now on a speed no exported gait serves
+
+    def reset(self, phase: int = 0, origin=(0.0, 0.0), yaw: float | None = None) -> None:
+        if not 0 <= phase < self.policy.phases:
+            raise ObservationError(f"phase must be in [0, {self.policy.phases}), got {phase}")
+        self.phase, self.cycle, self.origin = int(phase), 0, np.asarray(origin, dtype=np.float64)
+        if yaw is not None:
+            self.yaw = float(yaw)
+
+    def observation(self, qpos, qvel, accel) -> np.ndarray:
+        return self.policy.observation(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
+
+    def act(self, qpos, qvel, accel) -> np.ndarray:
+        """PD targets for the next control period; the phase moves on by one."""
+        target = self.policy.pd_targets(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
+        self.phase, self.cycle = self.policy.next_phase(self.phase, self.cycle)
+        return target
+
+    def reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """The reference the robot should be at now (after act(): the period's target)."""
+        return self.policy.reference_state(self.speed, self.phase, self.cycle, self.yaw, self.origin)

@@ -1,0 +1,76 @@
+"""Sim-to-sim check of a deployed policy: python -m experiments.sim2sim --policy FILE [--deploy FILE.npz]
+
+Runs the exported policy in native MuJoCo (dass_mjx.sim2sim: C bindings, numpy runtime, PD at
+the sim rate, policy every 30 ms) and, unless --no-compare, the MJX evaluation of the same policy
+from the same episode starts, and prints both summaries side by side as JSON.
+
+    --policy FILE      the dass-mjx-policy/1 file (PPO or supervised); exported on the fly
+                       when --deploy is not given
+    --deploy FILE      its deployment file (from python -m experiments.export)
+    --model FILE       another MJCF of Cassie with the same joint, body and site names
+    --sim-dt 0.0005    the paper's 2 kHz instead of the model file's timestep
+    --action-latency-ms 2   new PD targets reach the motors 2 ms into each control period
+
+Acceptance (once a walking expert exists): the same survival over 400 steps, and the mean step
+tracking reward within 10 % of the MJX evaluation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from pathlib import Path
+
+import tyro
+
+from dass_mjx import sim2sim
+from dass_mjx.runtime import DeployedPolicy
+
+
+@dataclasses.dataclass
+class Args:
+    policy: Path | None = None  # needed for the MJX comparison and to export on the fly
+    deploy: Path | None = None
+    model: Path | None = None
+    sim_dt: float | None = None
+    action_latency_ms: float = 0.0
+    episodes: int = 16
+    steps: int | None = None  # default: the training env's 400
+    seed: int = 0
+    compare: bool = True  # also run the MJX evaluation (imports JAX, compiles MJX)
+    tracking_tolerance: float = 0.10  # relative, for the acceptance line
+
+
+def deploy_file(args: Args, workdir: Path) -> Path:
+    if args.deploy is not None:
+        return args.deploy
+    if args.policy is None:
+        raise SystemExit("give --policy FILE (a policy) or --deploy FILE (an exported policy)")
+    from dass_mjx import export  # JAX only here: exporting reads the policy with flax
+
+    return export.export_policy(args.policy, workdir / "policy.deploy.npz")
+
+
+def main(args: Args) -> dict:
+    cfg = sim2sim.Sim2SimConfig(model=args.model, sim_dt=args.sim_dt, action_latency_ms=args.action_latency_ms,
+                                steps=args.steps)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = deploy_file(args, Path(tmp))
+        if args.compare and args.policy is not None:
+            result = sim2sim.compare_with_mjx(args.policy, path, args.episodes, args.seed, cfg)
+            result["acceptance"] = {
+                "same_survival": result["same_survival"],
+                "tracking_within_tolerance": result["tracking_relative_difference"] <= args.tracking_tolerance,
+                "tracking_tolerance": args.tracking_tolerance,
+            }
+        else:
+            policy = DeployedPolicy.load(path)
+            episodes = sim2sim.run_episodes(policy, sim2sim.sample_starts(policy, args.episodes, args.seed), cfg)
+            result = {"deploy_file": str(args.deploy or args.policy), "sim2sim": sim2sim.summarize(episodes)}
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,235 @@
+"""Deployment: export file, numpy runtime (against the JAX policy and env), file checks, and the
+sim-to-sim run in native MuJoCo against the MJX evaluation of the same policy."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+import cassie_model as cm
+from dass_mjx import env as E
+from dass_mjx import networks, rewards
+from dass_mjx import runtime as R
+from dass_mjx import sim2sim as S
+from experiments import export as export_cli
+
+EXPERT = Path(__file__).resolve().parent.parent / "dass_mjx" / "data" / "experts" / "forward.npz"
+L = cm.layout()
+
+
+@pytest.fixture(scope="module")
+def deploy_path(tmp_path_factory):
+    out = tmp_path_factory.mktemp("deploy") / "forward.deploy.npz"
+    export_cli.main(export_cli.Args(policy=EXPERT, out=out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def deployed(deploy_path):
+    return R.DeployedPolicy.load(deploy_path)
+
+
+@pytest.fixture(scope="module")
+def env_params():
+    return E.make_params(E.EnvConfig(gaits=("forward",)))  # no compile: observe runs eagerly below
+
+
+def _random_state(deployed, rng, phase):
+    g = deployed.gaits[0]
+    qpos = g.qpos[phase] + 0.05 * rng.normal(size=L.nq)
+    qpos[3:7] /= np.linalg.norm(qpos[3:7])
+    return qpos, rng.normal(size=L.nv), 3.0 * rng.normal(size=3)
+
+
+def test_file_header_and_tables(deployed):
+    h = deployed.header
+    assert h["schema"] == R.DEPLOY_SCHEMA and h["obs_layout"] == R.OBS_LAYOUT
+    assert h["network"]["hidden"] == [256, 256] and h["control_dt"] == 0.03 and h["mirror"] is True
+    assert [g.name for g in deployed.gaits] == ["forward"] and deployed.gaits[0].qpos.shape == (28, L.nq)
+    np.testing.assert_array_equal(deployed.tables["kp"], cm.KP)
+    np.testing.assert_array_equal(deployed.tables["motor_mirror_perm"], cm.MIRROR_MOTOR_PERM)
+
+
+def test_numpy_mlp_matches_jax_policy(deployed):
+    policy, _ = networks.load_policy(EXPERT)
+    rng = np.random.default_rng(0)
+    # Around the normalizer's mean, and far out (the +-10 clip must act the same way).
+    obs = np.asarray(policy.normalizer.mean) + np.asarray(policy.normalizer.std) * rng.normal(size=(32, 85)) * \
+        np.r_[np.ones(16), 20 * np.ones(16)][:, None]
+    obs = obs.astype(np.float32)
+    expected = np.asarray(policy.mean_action(jp.asarray(obs)))
+    got = np.stack([deployed.mean_action(o) for o in obs])
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("phase", [0, 6, 13, 14, 21, 27])  # 13 -> 14 and 27 -> 0 cross the half/cycle
+def test_observation_matches_env_observe(deployed, env_params, phase):
+    rng = np.random.default_rng(phase)
+    for _ in range(3):
+        qpos, qvel, accel = _random_state(deployed, rng, phase)
+        yaw, speed, cycle, origin = rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 0.8), int(rng.integers(5)), rng.normal(size=2)
+        f32 = lambda x: jp.asarray(x, jp.float32)  # noqa: E731
+        robot = E.robot_observation(f32(qpos), f32(qvel), f32(accel), f32(yaw))
+        expected = E.observe(env_params, robot, jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin), f32(speed))
+        got = deployed.observation(qpos, qvel, accel, phase, cycle, yaw, origin, speed)
+        np.testing.assert_allclose(got, np.asarray(expected), atol=2e-5)
+        # The reference the sim-to-sim reward and targets use, against the env's.
+        eq, ev = E.reference_state(env_params, f32(speed), jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin))
+        rq, rv = deployed.reference_state(speed, phase, cycle, yaw, origin)
+        np.testing.assert_allclose(rq, np.asarray(eq), atol=1e-4)
+        np.testing.assert_allclose(rv, np.asarray(ev), atol=1e-4)
+
+
+def test_pd_targets_unmirror_the_action(deployed):
+    rng = np.random.default_rng(1)
+    for phase in (3, 17):
+        qpos, qvel, accel = _random_state(deployed, rng, phase)
+        obs = deployed.observation(qpos, qvel, accel, phase, 0, 0.2, np.zeros(2), 0.4)
+        action = deployed.mean_action(obs)
+        if phase >= 14:
+            action = cm.mirror_motor(action)
+        ref = deployed.gaits[0].qpos[phase + 1, L.motor_qpos]
+        np.testing.assert_allclose(deployed.pd_targets(qpos, qvel, accel, phase, 0, 0.2, np.zeros(2), 0.4),
+                                   action + ref, atol=1e-6)
+    ctrl = R.Controller(deployed, speed=0.4, yaw=0.2)
+    ctrl.reset(phase=27)
+    ctrl.act(qpos, qvel, accel)
+    assert (ctrl.phase, ctrl.cycle) == (0, 1)
+
+
+def test_pd_torque_matches_cassie_model(deployed):
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        target, pos, vel = rng.normal(size=10), rng.normal(size=10), 20 * rng.normal(size=10)
+        np.testing.assert_allclose(deployed.pd_torque(target, pos, vel), cm.pd_motor_command(target, pos, vel),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_tracking_reward_matches_rewards_tracking(deployed):
+    rng = np.random.default_rng(3)
+    for i in range(20):
+        qpos, qvel, _ = _random_state(deployed, rng, i % 28)
+        ref_qpos, _ = deployed.reference_state(0.4, (i + 1) % 28, 0, 0.5, np.zeros(2))
+        qpos[0:2] = ref_qpos[0:2] + 0.3 * rng.normal(size=2)
+        yaw = rng.uniform(-np.pi, np.pi)
+        inputs = rewards.RewardInputs(qpos=jp.asarray(qpos), qvel=jp.asarray(qvel), ref_qpos=jp.asarray(ref_qpos),
+                                      ref_qvel=jp.zeros(L.nv), yaw=jp.asarray(yaw), speed=jp.asarray(0.4),
+                                      motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2))
+        assert deployed.tracking_reward(qpos, qvel, ref_qpos, yaw) == pytest.approx(float(rewards.tracking(inputs)), abs=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad files and bad inputs
+
+
+def _rewrite(src, dst, edit_arrays=None, edit_header=None, fix_checksum=False):
+    with np.load(src) as f:
+        arrays = {k: f[k] for k in f.files}
+    header = json.loads(bytes(arrays.pop("header")).decode())
+    if edit_arrays:
+        edit_arrays(arrays)
+    if edit_header:
+        edit_header(header)
+    if fix_checksum:
+        header["checksum"] = R.content_checksum(arrays, header)
+    with open(dst, "wb") as f:
+        np.savez(f, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
+    return dst
+
+
+def test_tampered_weights_fail_the_checksum(deploy_path, tmp_path):
+    def nudge(arrays):
+        arrays["layer_0/weight"] = arrays["layer_0/weight"] + np.float32(1e-3)
+
+    bad = _rewrite(deploy_path, tmp_path / "bad.npz", edit_arrays=nudge)
+    with pytest.raises(R.DeployFileError, match="checksum mismatch"):
+        R.DeployedPolicy.load(bad)
+
+
+def test_tampered_settings_fail_the_checksum(deploy_path, tmp_path):
+    bad = _rewrite(deploy_path, tmp_path / "bad.npz", edit_header=lambda h: h.update(control_dt=0.025))
+    with pytest.raises(R.DeployFileError, match="checksum mismatch"):
+        R.DeployedPolicy.load(bad)
+
+
+def test_wrong_schema_and_layout_are_named(deploy_path, tmp_path):
+    bad = _rewrite(deploy_path, tmp_path / "s.npz", edit_header=lambda h: h.update(schema="dass-mjx-deploy/2"),
+                   fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match="schema 'dass-mjx-deploy/2'"):
+        R.DeployedPolicy.load(bad)
+    bad = _rewrite(deploy_path, tmp_path / "o.npz", edit_header=lambda h: h.update(obs_layout="cassie-obs/0"),
+                   fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match="obs_layout"):
+        R.DeployedPolicy.load(bad)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(R.DeployFileError, match="not a readable deployment file"):
+        R.DeployedPolicy.load(tmp_path / "junk.npz")
+    with pytest.raises(R.DeployFileError, match="not found"):
+        R.DeployedPolicy.load(tmp_path / "missing.npz")
+
+
+def test_wrong_input_sizes_and_speeds_are_named(deployed):
+    with pytest.raises(R.ObservationError, match=r"observation must have shape \(85,\), got \(84,\)"):
+        deployed.mean_action(np.zeros(84))
+    with pytest.raises(R.ObservationError, match=r"qpos must have shape \(35,\)"):
+        deployed.observation(np.zeros(34), np.zeros(32), np.zeros(3), 0, 0, 0.0, np.zeros(2), 0.4)
+    with pytest.raises(R.ObservationError, match="outside every exported gait's range"):
+        R.Controller(deployed, speed=2.0)
+
+
+def test_runtime_and_sim2sim_import_without_jax():
+    code = ("import sys; import dass_mjx.runtime, dass_mjx.sim2sim; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax')]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sim-to-sim in native MuJoCo
+
+
+def test_sim2sim_options_run(deployed):
+    start = S.EpisodeStart(speed=0.4, phase=5, yaw=0.7)
+    for cfg in (S.Sim2SimConfig(steps=3, sim_dt=0.0005, action_latency_ms=2.0),
+                S.Sim2SimConfig(steps=3, model=cm.MODEL_XML, action_latency_ms=1.0)):
+        model = S.load_model(deployed, cfg)
+        ep = S.run_episode(model, deployed, start, cfg, record=True)
+        assert ep["steps"] == 3 and ep["qpos"].shape == (4, L.nq) and np.all(ep["tracking"] > 0.3)
+    with pytest.raises(S.Sim2SimError, match="not a multiple"):
+        S.substeps(deployed, S.load_model(deployed, S.Sim2SimConfig(sim_dt=0.0007)))
+
+
+def _claims_walking(metadata: dict) -> bool:
+    """True once the expert's file records that it met the walking goal of the PPO issue."""
+    evaluation = metadata.get("evaluation", {})
+    return bool(metadata.get("goal_passed") or evaluation.get("goal_passed"))
+
+
+EXPERT_WALKS = _claims_walking(networks.load_policy(EXPERT)[1].get("metadata", {}))
+
+
+@pytest.fixture(scope="module")
+def comparison(deploy_path):
+    # One MJX compile. Episodes of the current (falling) expert end within ~70 steps, so 100
+    # steps cover them; a walking expert is checked over the full 400.
+    steps = 400 if EXPERT_WALKS else 100
+    return S.compare_with_mjx(EXPERT, deploy_path, episodes=4, seed=0, cfg=S.Sim2SimConfig(steps=steps))
+
+
+def test_sim2sim_agrees_with_mjx_evaluation(comparison):
+    mjx, sim = comparison["mjx"], comparison["sim2sim"]
+    assert comparison["paired_starts"], "the episode starts could not be replayed from the MJX evaluation"
+    assert sim["fall_rate"] == mjx["fall_rate"]
+    assert abs(sim["mean_episode_steps"] - mjx["mean_episode_steps"]) <= 0.15 * mjx["mean_episode_steps"] + 2
+    assert comparison["tracking_relative_difference"] <= 0.10
+
+
+@pytest.mark.skipif(not EXPERT_WALKS, reason="the shipped forward expert does not meet the walking goal yet "
+                                             "(its metadata has no goal_passed); it falls after ~45 steps")
+def test_walking_expert_survives_sim2sim(comparison):
+    assert comparison["sim2sim"]["fall_rate"] == 0.0 and comparison["same_survival"]
+    assert min(comparison["per_episode_steps"]["sim2sim"]) == comparison["steps"] == 400
