@@ -166,7 +166,11 @@ class DeployedPolicy:
     def load(cls, path) -> "DeployedPolicy":
         arrays, header = read_deploy_file(path)
         try:
-            return cls.from_arrays(arrays, header)
+            policy = cls.from_arrays(arrays, header)
+            policy.prepare()
+            return policy
+        except DeployFileError:
+            raise
         except (KeyError, ValueError, IndexError) as err:
             raise DeployFileError(f"{path}: inconsistent contents: {type(err).__name__}: {err}") from err
 
@@ -176,8 +180,8 @@ class DeployedPolicy:
         if net["activation"] != "relu" or net["output"] != "tanh":
             raise DeployFileError(f"network activation {net['activation']!r}/{net['output']!r}, "
                                   "this runtime evaluates relu hidden layers with a tanh output")
-        layers = [(np.asarray(arrays[f"layer_{i}/weight"], np.float32), np.asarray(arrays[f"layer_{i}/bias"], np.float32))
-                  for i in range(net["num_layers"])]
+        layers = [(np.asarray(arrays[f"layer_{i}/weight"], np.float32),
+                   np.asarray(arrays[f"layer_{i}/bias"], np.float32)) for i in range(net["num_layers"])]
         if layers[0][0].shape[0] != OBS_SIZE or layers[-1][0].shape[1] != ACTION_SIZE:
             raise DeployFileError(f"network maps {layers[0][0].shape[0]} -> {layers[-1][0].shape[1]}, "
                                   f"expected {OBS_SIZE} -> {ACTION_SIZE}")
@@ -192,8 +196,14 @@ class DeployedPolicy:
                         "tracking_joint_weights")
         tables = {k: _index(arrays, k) for k in int_tables}
         tables.update({k: np.asarray(arrays[k], np.float64) for k in float_tables})
-        return cls(header, layers, np.asarray(arrays["obs_mean"], np.float32), np.asarray(arrays["obs_std"], np.float32),
-                   float(header["obs_clip"]), np.asarray(arrays["action_scale"], np.float32), gaits, tables)
+        f32 = lambda name: np.asarray(arrays[name], np.float32)  # noqa: E731
+        return cls(header, layers, f32("obs_mean"), f32("obs_std"), float(header["obs_clip"]), f32("action_scale"),
+                   gaits, tables)
+
+    def prepare(self) -> None:
+        """Build the fast-path tables now: a bad table fails at load, and the first control call
+        costs no more than the others."""
+        self._reference_observation_tables, self._robot_gather, self._pd_constants  # noqa: B018
 
     # -- timing ---------------------------------------------------------------------------------
 
@@ -229,7 +239,8 @@ class DeployedPolicy:
         ranges = {g.name: g.speed_range for g in self.gaits}
         raise ObservationError(f"speed {speed} m/s is outside every exported gait's range: {ranges}")
 
-    def reference_state(self, speed: float, phase: int, cycle: int, yaw: float, origin) -> tuple[np.ndarray, np.ndarray]:
+    def reference_state(self, speed: float, phase: int, cycle: int, yaw: float,
+                        origin) -> tuple[np.ndarray, np.ndarray]:
         """World-frame reference qpos, qvel at (phase, cycle) for the commanded speed and heading;
         translation scaled by speed / design speed as in the paper."""
         g = self.gait_for(speed)
@@ -306,7 +317,8 @@ class DeployedPolicy:
         g = self.gait_for(speed)
         base, slope, _ = self._reference_observation_tables[g.name]
         nphase = (phase + 1) % self.phases
-        return np.concatenate((robot, base[int(mirrored), nphase] + self._scale(g, speed) * slope[int(mirrored), nphase]))
+        half = int(mirrored)
+        return np.concatenate((robot, base[half, nphase] + self._scale(g, speed) * slope[half, nphase]))
 
     # -- network --------------------------------------------------------------------------------
 

@@ -104,8 +104,8 @@ def sample_starts(policy: DeployedPolicy, n: int, seed: int) -> list[EpisodeStar
     """Random speed (uniform over the training range), phase and heading, as env.reset draws them."""
     rng = np.random.default_rng(seed)
     lo, hi = speed_range(policy)
-    return [EpisodeStart(float(rng.uniform(lo, hi)), int(rng.integers(policy.phases)), float(rng.uniform(-math.pi, math.pi)))
-            for _ in range(n)]
+    return [EpisodeStart(float(rng.uniform(lo, hi)), int(rng.integers(policy.phases)),
+                         float(rng.uniform(-math.pi, math.pi))) for _ in range(n)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -192,7 +192,8 @@ def summarize(episodes: list[dict]) -> dict:
         "mean_speed": float(mean_speed.mean()),
         "mean_speed_command": float(commands.mean()),
         "mean_episode_steps": float(steps.mean()),
-        "ends": {k: int(sum(e["end"] == k for e in episodes)) for k in ("max_steps", "fell", "low_reward", "non_finite")},
+        "ends": {k: int(sum(e["end"] == k for e in episodes))
+                 for k in ("max_steps", "fell", "low_reward", "non_finite")},
     }
 
 
@@ -218,7 +219,8 @@ def mjx_starts(env_params, key, n: int) -> list[EpisodeStart]:
     return starts
 
 
-def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0, cfg: Sim2SimConfig | None = None) -> dict:
+def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0,
+                     cfg: Sim2SimConfig | None = None) -> dict:
     """Run the MJX evaluation of the policy file and the sim-to-sim run of its deployment file
     from the same episode starts; both summaries and their differences."""
     import jax
@@ -232,8 +234,9 @@ def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0
     policy, _ = networks.load_policy(policy_path)
     train = deployed.header["training_env"]
     steps = int(_setting(cfg.steps, deployed, "max_steps"))
-    env_cfg = env_lib.EnvConfig(gaits=tuple(train["gaits"]), speed_range=tuple(train["speed_range"]) if train["speed_range"] else None,
-                                max_steps=steps, model_variant=train["model_variant"], sim_dt=train["sim_dt"],
+    speeds = tuple(train["speed_range"]) if train["speed_range"] else None
+    env_cfg = env_lib.EnvConfig(gaits=tuple(train["gaits"]), speed_range=speeds, max_steps=steps,
+                                model_variant=train["model_variant"], sim_dt=train["sim_dt"],
                                 min_height=train["min_height"], min_reward=train["min_reward"], mirror=train["mirror"])
     params = env_lib.make_params(env_cfg)
     key = jax.random.PRNGKey(seed)

@@ -72,7 +72,8 @@ def test_observation_matches_env_observe(deployed, env_params, phase):
     rng = np.random.default_rng(phase)
     for _ in range(3):
         qpos, qvel, accel = _random_state(deployed, rng, phase)
-        yaw, speed, cycle, origin = rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 0.8), int(rng.integers(5)), rng.normal(size=2)
+        yaw, speed, cycle = rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 0.8), int(rng.integers(5))
+        origin = rng.normal(size=2)
         f32 = lambda x: jp.asarray(x, jp.float32)  # noqa: E731
         robot = E.robot_observation(f32(qpos), f32(qvel), f32(accel), f32(yaw))
         expected = E.observe(env_params, robot, jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin), f32(speed))
@@ -120,7 +121,8 @@ def test_tracking_reward_matches_rewards_tracking(deployed):
         inputs = rewards.RewardInputs(qpos=jp.asarray(qpos), qvel=jp.asarray(qvel), ref_qpos=jp.asarray(ref_qpos),
                                       ref_qvel=jp.zeros(L.nv), yaw=jp.asarray(yaw), speed=jp.asarray(0.4),
                                       motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2))
-        assert deployed.tracking_reward(qpos, qvel, ref_qpos, yaw) == pytest.approx(float(rewards.tracking(inputs)), abs=1e-5)
+        expected = float(rewards.tracking(inputs))
+        assert deployed.tracking_reward(qpos, qvel, ref_qpos, yaw) == pytest.approx(expected, abs=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------
