@@ -94,24 +94,49 @@ ROBUSTNESS_CONDITIONS = {
 }
 
 
-def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int = 32) -> dict:
-    """All four conditions in one batched run: each robot's task carries its condition."""
+def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int = 32, seeds: int = 1,
+               speeds=None, steps: int = 400) -> dict:
+    """All four conditions and all seeds in one batched run: each robot's task carries its condition.
+
+    Each seed draws its own batch of `episodes` speeds (from the env's speed set or range, or from
+    `speeds`) and initial phases. Per condition: mean/std/fall rate over all episodes, each seed's
+    mean, and the mean of the seeds' means with the std across seeds (the paper's "mean +- std").
+    """
     names = list(ROBUSTNESS_CONDITIONS)
-    k_speed, k_run = jax.random.split(key)
-    speeds = jax.vmap(functools.partial(env_lib.sample_speed, env_params))(jax.random.split(k_speed, episodes))
-    tasks = []
-    for name in names:
-        base = env_lib.default_task(env_params, 0.0)
-        base = base.replace(**{k: jp.float32(v) for k, v in ROBUSTNESS_CONDITIONS[name].items()})
-        tasks.append(jax.tree.map(lambda x: jp.broadcast_to(x, (episodes,)), base).replace(speed=speeds))
+    seed_keys = jax.random.split(key, seeds + 1)
+    k_run = seed_keys[0]
+    speed_batches = [_robustness_speeds(env_params, k, episodes, speeds) for k in seed_keys[1:]]
+    tasks = [condition_tasks(env_params, name, jp.concatenate(speed_batches)) for name in names]
     tasks = jax.tree.map(lambda *xs: jp.concatenate(xs), *tasks)
-    ep = run_episodes(env_params, policy, k_run, episodes * len(names), tasks=tasks)
+    ep = run_episodes(env_params, policy, k_run, episodes * seeds * len(names), steps=steps, tasks=tasks)
     out = {}
     for i, name in enumerate(names):
-        sl = slice(i * episodes, (i + 1) * episodes)
-        cum = ep["cumulative_reward"][sl]
-        out[name] = {"mean": float(cum.mean()), "std": float(cum.std()), "fall_rate": float(ep["fell"][sl].mean())}
+        sl = slice(i * episodes * seeds, (i + 1) * episodes * seeds)
+        out[name] = condition_summary(ep["cumulative_reward"][sl].reshape(seeds, episodes),
+                                      ep["fell"][sl].reshape(seeds, episodes))
     return out
+
+
+def _robustness_speeds(env_params, key, episodes, speeds):
+    if speeds is None:
+        return jax.vmap(functools.partial(env_lib.sample_speed, env_params))(jax.random.split(key, episodes))
+    return jax.random.choice(key, jp.asarray(speeds, jp.float32), (episodes,))
+
+
+def condition_tasks(env_params: env_lib.EnvParams, condition: str, speeds) -> env_lib.Task:
+    """Per-robot tasks of one robustness condition at the given commanded speeds."""
+    base = env_lib.default_task(env_params, 0.0)
+    base = base.replace(**{k: jp.float32(v) for k, v in ROBUSTNESS_CONDITIONS[condition].items()})
+    return jax.tree.map(lambda x: jp.broadcast_to(x, speeds.shape), base).replace(speed=jp.asarray(speeds, jp.float32))
+
+
+def condition_summary(cumulative: np.ndarray, fell: np.ndarray) -> dict:
+    """cumulative, fell: (seeds, episodes). Over all episodes, and across the seeds' means."""
+    seed_means = cumulative.mean(axis=1)
+    return {"mean": float(cumulative.mean()), "std": float(cumulative.std()), "fall_rate": float(fell.mean()),
+            "seed_means": [float(m) for m in seed_means], "mean_of_seed_means": float(seed_means.mean()),
+            "std_across_seeds": float(seed_means.std()), "episodes": int(cumulative.size),
+            "seeds": int(cumulative.shape[0])}
 
 
 @dataclasses.dataclass(frozen=True)

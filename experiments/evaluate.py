@@ -3,7 +3,8 @@
 Runs the deterministic policy for N episodes of 400 control steps at speeds sampled over the
 range the policy was trained on (or --speed-range), and prints the PPO issue's goal metrics.
 --robustness adds the paper's four conditions (no noise, 0.1 action noise, +20 % pelvis mass,
-50 N pushes) in one batched run.
+50 N pushes) in one batched run; --seeds S runs S batches of N episodes each (own speeds and
+phases) and reports the mean of the seeds' means and the std across seeds beside the per-episode ones.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ class Args:
     gaits: tuple[str, ...] | None = None  # default: the policy's training gaits
     speed_range: tuple[float, float] | None = None
     robustness: bool = False
+    seeds: int = 1  # robustness batches, each with its own speeds and phases
     json: bool = False
 
 
@@ -46,7 +48,8 @@ def main(args: Args) -> dict:
     result = {"policy": str(args.policy), "gaits": params.cfg.gaits, **eval_lib.summarize(ep)}
     result["goal_passed"] = eval_lib.GoalCheck().passed(result)
     if args.robustness:
-        result["robustness"] = eval_lib.robustness(params, policy, jax.random.PRNGKey(args.seed + 1), args.episodes)
+        result["robustness"] = eval_lib.robustness(params, policy, jax.random.PRNGKey(args.seed + 1), args.episodes,
+                                                  seeds=args.seeds, steps=args.steps)
     print(json.dumps(result, indent=None if args.json else 1))
     return result
 

@@ -1,0 +1,357 @@
+"""DASS (Deterministic Action, Stochastic State) collection and datasets.
+
+    data = collect(env_params, expert, CollectConfig(speeds=(0.0,), tuples_per_speed=600), source=...)
+    save_dataset("in_place.npz", data); data = load_dataset("in_place.npz")
+    both = union([forward, backward])            # distillation = union, provenance kept per tuple
+    train, val = split(both, num_validation=300, seed=0)
+    dass = to_dass_data(train)                   # what ppo's fused PPO+DASS update consumes
+
+Collection runs the expert with Gaussian action noise in many auto-resetting envs (one jitted
+lax.scan) and stores, at every visited state, the raw observation and the expert's noise-free mean
+action there. Behaviour cloning is the same with no noise (states of the deterministic rollout).
+
+Keeping only tuples of rollouts that did not fall (survived_only): an episode's tuples are kept if
+the episode ended by the time limit (env max_steps) or was still running when the collection
+horizon ended; an episode that ended by a fall, low reward or NaN loses all its tuples.
+From the kept tuples of each speed, exactly `tuples_per_speed` are drawn at random without
+replacement (deterministic by seed), so every visited step of every episode is equally likely.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+from dass_mjx import env as env_lib
+from dass_mjx import networks
+
+DATASET_SCHEMA = "dass-mjx-dataset/1"
+# The meaning of the 85 observation numbers: env.observe (robot values of env.robot_observation,
+# mirrored in the second half cycle, then the reference at the next phase). Bump when env changes it.
+OBS_LAYOUT = "dass-mjx-obs/1"
+ACTION_SIZE = 10
+# Per-tuple arrays: name -> (dtype, trailing shape); obs and action are (N, 85) and (N, 10).
+TUPLE_FIELDS = {
+    "obs": (np.float32, (env_lib.OBS_SIZE,)),
+    "action": (np.float32, (ACTION_SIZE,)),
+    "speed": (np.float32, ()),  # commanded speed, m/s
+    "phase": (np.int32, ()),  # reference phase 0..27 at the state
+    "episode": (np.int32, ()),  # episode id, unique within its source
+    "step": (np.int32, ()),  # control step in the episode at the state
+    "episode_fell": (np.bool_, ()),  # the episode this tuple is from ended by a fall (survived_only: never)
+    "source": (np.int32, ()),  # index into Dataset.sources
+}
+
+
+class DatasetError(ValueError):
+    """A dataset file or array is missing, corrupted, or of another schema/shape; the message says which."""
+
+
+class CollectionError(ValueError):
+    """A collection setting is invalid, or the rollouts gave too few tuples; the message says which."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    speeds: tuple[float, ...]  # the speed grid; each speed gets exactly tuples_per_speed tuples
+    tuples_per_speed: int = 600
+    envs_per_speed: int = 4
+    steps: int = 300  # collection horizon, control steps per env (the authors: 300-step rollouts)
+    action_std: float | None = None  # None: the expert's own exp(log_std); 0: behaviour cloning
+    survived_only: bool = True
+    seed: int = 0
+
+    def validate(self, env_params: env_lib.EnvParams | None = None) -> "CollectConfig":
+        if not self.speeds:
+            raise CollectionError("speeds: at least one speed is needed")
+        if len(set(self.speeds)) != len(self.speeds):
+            raise CollectionError(f"speeds must be distinct, got {self.speeds}")
+        for name in ("tuples_per_speed", "envs_per_speed", "steps"):
+            if int(getattr(self, name)) < 1:
+                raise CollectionError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.tuples_per_speed > self.envs_per_speed * self.steps:
+            raise CollectionError(f"tuples_per_speed {self.tuples_per_speed} exceeds the envs_per_speed * steps = "
+                                  f"{self.envs_per_speed * self.steps} states visited per speed")
+        if self.action_std is not None and self.action_std < 0:
+            raise CollectionError(f"action_std must be >= 0 or None, got {self.action_std}")
+        if env_params is not None:
+            if env_params.cfg.action_noise != 0:
+                raise CollectionError(f"the env config's action_noise is {env_params.cfg.action_noise}; the "
+                                      "collector adds the noise (action_std), so the env's must be 0")
+            lo, hi = env_params.cfg.gait_speed_span()
+            outside = [s for s in self.speeds if s < lo - 1e-9 or s > hi + 1e-9]
+            if outside:
+                raise CollectionError(f"speeds {outside} lie outside the env's gait range [{lo}, {hi}] "
+                                      f"of {env_params.cfg.gaits}")
+        return self
+
+    @property
+    def mode(self) -> str:
+        return "behaviour_cloning" if self.action_std == 0 else "dass"
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """DASS tuples (numpy, host) with per-tuple metadata and the metadata of each source collection."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    speed: np.ndarray
+    phase: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    episode_fell: np.ndarray
+    source: np.ndarray
+    sources: tuple[dict, ...]
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in TUPLE_FIELDS}
+
+    def validate(self, where: str = "dataset") -> "Dataset":
+        n = len(self)
+        for name, (dtype, tail) in TUPLE_FIELDS.items():
+            a = getattr(self, name)
+            if a.shape[1:] != tail:
+                what = {"obs": "observation size", "action": "action size"}.get(name, "shape")
+                raise DatasetError(f"{where}: {name} has {what} {a.shape[1:]}, expected {tail} "
+                                   f"(observation layout {OBS_LAYOUT})")
+            if a.shape[0] != n:
+                raise DatasetError(f"{where}: mismatched array lengths: {name} has {a.shape[0]} tuples, obs has {n}")
+            if a.dtype != dtype:
+                raise DatasetError(f"{where}: {name} has dtype {a.dtype}, expected {np.dtype(dtype)}")
+        if n and (self.source.min() < 0 or self.source.max() >= len(self.sources)):
+            raise DatasetError(f"{where}: source index out of range [0, {len(self.sources)})")
+        if not (np.isfinite(self.obs).all() and np.isfinite(self.action).all()):
+            raise DatasetError(f"{where}: non-finite observations or actions")
+        return self
+
+    def take(self, index) -> "Dataset":
+        index = np.asarray(index)
+        return dataclasses.replace(self, **{k: v[index] for k, v in self.arrays().items()})
+
+    def checksum(self) -> str:
+        return networks.checksum(self.arrays())
+
+
+def make_dataset(sources: Sequence[dict], **arrays) -> Dataset:
+    """A Dataset from array-likes, cast to the schema's dtypes."""
+    cast = {name: np.asarray(arrays[name], dtype) for name, (dtype, _) in TUPLE_FIELDS.items()}
+    return Dataset(**cast, sources=tuple(sources)).validate()
+
+
+# ---------------------------------------------------------------------------------------------
+# Collection
+
+
+def expert_source(path: str | Path, header: dict) -> dict:
+    """The expert's identity for a dataset's provenance: its file and the checksum in its header."""
+    return {"expert": str(path), "expert_checksum": header.get("checksum"), "expert_hidden": header.get("hidden")}
+
+
+def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
+    std = np.exp(np.asarray(policy.log_std, np.float32)) if cfg.action_std is None else cfg.action_std
+    return np.broadcast_to(np.asarray(std, np.float32), (ACTION_SIZE,)).copy()
+
+
+def collect(env_params: env_lib.EnvParams, policy: networks.Policy, cfg: CollectConfig,
+            source: dict | None = None) -> Dataset:
+    """Exactly cfg.tuples_per_speed tuples for each speed of cfg.speeds (in the order of the grid).
+
+    Raises CollectionError when a speed's rollouts kept fewer tuples than asked (too many falls).
+    """
+    cfg.validate(env_params)
+    std = action_std_of(policy, cfg)
+    out = jax.device_get(_collect(env_params, policy, jp.asarray(cfg.speeds, jp.float32), jp.asarray(std),
+                                  jp.bool_(cfg.survived_only), jax.random.PRNGKey(cfg.seed), cfg.envs_per_speed,
+                                  cfg.steps, cfg.tuples_per_speed))
+    kept = np.asarray(out.pop("kept_per_speed"))
+    short = {float(s): int(k) for s, k in zip(cfg.speeds, kept) if k < cfg.tuples_per_speed}
+    if short:
+        raise CollectionError(f"too few kept tuples at speeds {short} (kept count each) for tuples_per_speed "
+                              f"{cfg.tuples_per_speed}: raise envs_per_speed or steps, or set survived_only=False")
+    meta = {**(source or {}), "obs_layout": OBS_LAYOUT, "obs_size": env_lib.OBS_SIZE, "mode": cfg.mode,
+            "action_std": std.tolist(), "speeds": list(cfg.speeds), "tuples_per_speed": cfg.tuples_per_speed,
+            "envs_per_speed": cfg.envs_per_speed, "steps": cfg.steps, "survived_only": cfg.survived_only,
+            "seed": cfg.seed, "kept_per_speed": kept.tolist(), "env": dataclasses.asdict(env_params.cfg)}
+    meta = json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
+    flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in out.items()}
+    return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
+
+
+def _speed_set_axes(env_params: env_lib.EnvParams):
+    # vmap axes for EnvParams with only speed_set batched: each robot gets a one-speed set, so every
+    # reset (including step_autoreset's) draws that robot's own speed again.
+    return jax.tree.map(lambda _: None, env_params).replace(speed_set=0)
+
+
+@functools.partial(jax.jit, static_argnums=(6, 7, 8))
+def _collect(env_params, policy, speeds, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed):
+    rollout = _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps)
+    fell = _episode_fell(rollout.pop("done"), rollout.pop("fell"))
+    keep = ~fell | ~survived_only  # traced, so both settings share one compile
+    rollout["episode_fell"] = fell
+    return _select_per_speed(rollout, keep, jax.random.fold_in(key, 1), len(speeds), envs_per_speed,
+                             tuples_per_speed)
+
+
+def _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps):
+    """(steps, robots) records of the noisy expert in auto-resetting envs, robots grouped by speed."""
+    robot_speed = jp.repeat(speeds, envs_per_speed)
+    robots = robot_speed.shape[0]
+    per_robot = env_params.replace(speed_set=robot_speed[:, None])
+    axes = _speed_set_axes(env_params)
+    k_reset, k_noise = jax.random.split(key)
+    state = jax.vmap(env_lib.reset, in_axes=(axes, 0))(per_robot, jax.random.split(k_reset, robots))
+    env_step = jax.vmap(env_lib.step_autoreset, in_axes=(axes, 0, 0))
+
+    def one(state, k):
+        mean = policy.mean_action(state.obs)
+        nxt = env_step(per_robot, state, mean + action_std * jax.random.normal(k, mean.shape))
+        # episodes_done counts this robot's finished episodes: (robot, count) names the episode.
+        record = dict(obs=state.obs, action=mean, speed=state.task.speed, phase=state.phase,
+                      episode=state.episodes_done * robots + jp.arange(robots), step=state.step_count,
+                      done=nxt.done, fell=nxt.done & ~nxt.truncated)
+        return nxt, record
+
+    _, records = jax.lax.scan(one, state, jax.random.split(k_noise, steps))
+    return records
+
+
+def _episode_fell(done, fell):
+    """Per (step, robot): whether the episode this step belongs to ends by a fall. A reverse scan
+    carries each episode's outcome back over its steps; episodes cut by the horizon did not fall."""
+
+    def back(outcome, x):
+        done_t, fell_t = x
+        outcome = jp.where(done_t, fell_t, outcome)
+        return outcome, outcome
+
+    _, out = jax.lax.scan(back, jp.zeros(done.shape[1], bool), (done, fell), reverse=True)
+    return out
+
+
+def _select_per_speed(records, keep, key, num_speeds, envs_per_speed, n):
+    """n kept tuples per speed, drawn uniformly without replacement, in (robot, step) order."""
+    steps = keep.shape[0]
+
+    def by_speed(x):  # (steps, robots, ...) -> (speeds, envs_per_speed * steps, ...), robot-major
+        x = jp.swapaxes(x, 0, 1)
+        return x.reshape((num_speeds, envs_per_speed * steps) + x.shape[2:])
+
+    keep = by_speed(keep)
+    score = jp.where(keep, jax.random.uniform(key, keep.shape), 2.0)  # dropped tuples sort last
+    index = jp.sort(jp.argsort(score, axis=-1)[:, :n], axis=-1)
+    take = lambda x: jp.take_along_axis(by_speed(x), index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)  # noqa: E731
+    out = {k: take(v) for k, v in records.items()}
+    out["kept_per_speed"] = keep.sum(-1)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Combining, splitting, and handing to PPO
+
+
+def union(datasets: Sequence[Dataset]) -> Dataset:
+    """Concatenation; each tuple's source index is shifted to point at its own source metadata."""
+    if not datasets:
+        raise DatasetError("union of no datasets")
+    offsets = np.cumsum([0] + [len(d.sources) for d in datasets[:-1]])
+    arrays = {name: np.concatenate([getattr(d, name) for d in datasets]) for name in TUPLE_FIELDS if name != "source"}
+    source = np.concatenate([d.source + off for d, off in zip(datasets, offsets)])
+    # Episode ids stay unique within a source, so (source, episode) still names one episode.
+    return make_dataset([s for d in datasets for s in d.sources], **arrays, source=source)
+
+
+def split(dataset: Dataset, num_validation: int = 300, seed: int = 0) -> tuple[Dataset, Dataset]:
+    """(train, validation): a random num_validation tuples held out, deterministic by seed."""
+    if not 0 < num_validation < len(dataset):
+        raise DatasetError(f"num_validation must be in (0, {len(dataset)}), got {num_validation}")
+    perm = np.random.default_rng(seed).permutation(len(dataset))
+    return dataset.take(np.sort(perm[num_validation:])), dataset.take(np.sort(perm[:num_validation]))
+
+
+def subset(dataset: Dataset, n: int, seed: int = 0) -> Dataset:
+    """n tuples drawn without replacement (e.g. the 300-sample row of Table I from a 600-tuple set)."""
+    if not 0 < n <= len(dataset):
+        raise DatasetError(f"subset size must be in (0, {len(dataset)}], got {n}")
+    return dataset.take(np.sort(np.random.default_rng(seed).permutation(len(dataset))[:n]))
+
+
+def to_dass_data(dataset: Dataset):
+    from dass_mjx import ppo
+
+    return ppo.DassData(obs=jp.asarray(dataset.obs), action=jp.asarray(dataset.action))
+
+
+# ---------------------------------------------------------------------------------------------
+# Files: .npz of the per-tuple arrays plus a JSON header (schema, layout, sources, checksum).
+
+
+def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = None) -> Path:
+    """Write atomically: validate first, write a temporary file, then rename it over `path`."""
+    path = Path(path)
+    dataset.validate(str(path))
+    arrays = dataset.arrays()
+    header = {"schema": DATASET_SCHEMA, "obs_layout": OBS_LAYOUT, "obs_size": env_lib.OBS_SIZE,
+              "action_size": ACTION_SIZE, "num_tuples": len(dataset), "sources": list(dataset.sources),
+              "checksum": networks.checksum(arrays), "metadata": metadata or {}}
+    encoded = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, header=encoded, **arrays)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"dataset file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            flat = {k: f[k] for k in f.files}
+    except Exception as err:  # zip and CRC errors of truncated or corrupted files
+        raise DatasetError(f"{path} is not a readable dataset file (truncated or corrupted?): {err}") from err
+    if "header" not in flat:
+        raise DatasetError(f"{path}: no header; not a {DATASET_SCHEMA} file")
+    try:
+        header = json.loads(bytes(flat.pop("header")).decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path}: unreadable header: {err}") from err
+    if header.get("schema") != DATASET_SCHEMA:
+        raise DatasetError(f"{path}: schema {header.get('schema')!r}, expected {DATASET_SCHEMA!r}")
+    if header.get("obs_layout") != OBS_LAYOUT or header.get("obs_size") != env_lib.OBS_SIZE:
+        raise DatasetError(f"{path}: observation layout {header.get('obs_layout')!r} of size "
+                           f"{header.get('obs_size')}, expected {OBS_LAYOUT!r} of size {env_lib.OBS_SIZE}")
+    missing = sorted(set(TUPLE_FIELDS) - set(flat))
+    if missing:
+        raise DatasetError(f"{path}: missing arrays {missing}")
+    if networks.checksum(flat) != header.get("checksum"):
+        raise DatasetError(f"{path}: checksum mismatch, the file was modified or corrupted")
+    return Dataset(**{k: flat[k] for k in TUPLE_FIELDS}, sources=tuple(header["sources"])).validate(str(path))
+
+
+def dataset_header(path: str | Path) -> dict:
+    """The JSON header alone (for provenance of students trained on the file)."""
+    with np.load(Path(path), allow_pickle=False) as f:
+        return json.loads(bytes(f["header"]).decode())
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -1,0 +1,250 @@
+"""The paper's Table I: compress the stepping-in-place expert with DASS into small networks.
+
+    python -m experiments.compress --preset full [--expert FILE] [--out results/compress] [--figure4]
+
+Per seed: collect DASS tuples (expert noise) and behaviour-cloning tuples (no noise) at speed 0,
+hold out a validation split, train the students of the table's rows, and run the four robustness
+conditions (cumulative reward over the evaluation horizon) on every row. Rows: expert; 300 and 600
+samples into (16, 16); (512, 512) and (8, 8) with 600; no noise (behaviour cloning, 600 into
+(16, 16)). All rows' validation loss is measured on the DASS validation split, so the no-noise
+row shows how its students do off the limit cycle. Mean +- std across seeds.
+
+Writes to --out: table.md (also printed), results.json (every seed's numbers), table.png,
+config.json (preset, command, device, expert checksum), the seed-0 datasets and all students.
+--figure4 also writes figure4.png (left knee over the BC and DASS datasets, the paper's Fig. 4).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import tyro
+
+from dass_mjx import dass
+from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
+from dass_mjx import networks, provenance, supervised
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    seeds: int
+    small_samples: int  # the "300 samples" row
+    samples: int  # the "600 samples" rows
+    validation: int
+    envs_per_speed: int
+    rollout_steps: int  # collection horizon and env episode limit (the authors: 300)
+    eval_episodes: int  # per condition and seed
+    eval_steps: int  # the paper: 400 control steps
+    max_iterations: int
+    window: int = 1000
+
+
+PRESETS = {
+    # A few minutes on a 2-core CPU: tiny sets, short rollouts, few iterations.
+    "cpu-smoke": Preset(seeds=3, small_samples=30, samples=60, validation=30, envs_per_speed=8, rollout_steps=30,
+                        eval_episodes=2, eval_steps=40, max_iterations=2000, window=500),
+    "full": Preset(seeds=5, small_samples=300, samples=600, validation=300, envs_per_speed=16, rollout_steps=300,
+                   eval_episodes=32, eval_steps=400, max_iterations=200_000),
+}
+
+# (row name, hidden sizes, training tuples: "small" or "samples", dataset: "dass" or "bc")
+ROWS = (
+    ("300 samples", (16, 16), "small", "dass"),
+    ("600 samples", (16, 16), "samples", "dass"),
+    ("(512, 512)", (512, 512), "samples", "dass"),
+    ("(8, 8)", (8, 8), "samples", "dass"),
+    ("no noise", (16, 16), "samples", "bc"),
+)
+DEFAULT_EXPERT = Path("dass_mjx/data/experts/in_place.npz")
+
+
+@dataclasses.dataclass
+class Args:
+    preset: str = "cpu-smoke"
+    expert: Path = DEFAULT_EXPERT
+    out: Path = Path("results/compress")
+    speed: float = 0.0  # the stepping-in-place command
+    seeds: int | None = None  # override the preset's
+    max_iterations: int | None = None
+    figure4: bool = False
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared with experiments.distill
+
+
+def load_expert(path: Path) -> tuple[networks.Policy, dict, dict]:
+    """(policy, header, provenance source) of an expert file."""
+    policy, header = networks.load_policy(path)
+    return policy, header, dass.expert_source(path, header)
+
+
+def expert_gaits(header: dict) -> tuple[str, ...]:
+    saved = header.get("metadata", {}).get("config", {}).get("env", {})
+    return tuple(saved.get("gaits") or ("in_place",))
+
+
+def preset_of(name: str, presets: dict):
+    if name not in presets:
+        raise SystemExit(f"--preset {name!r}: expected one of {sorted(presets)}")
+    return presets[name]
+
+
+def write_json(path: Path, payload) -> Path:
+    path.write_text(json.dumps(payload, indent=1, default=str) + "\n")
+    return path
+
+
+def run_record(module: str, args, preset, extra: dict) -> dict:
+    return {"command": " ".join(["python -m", module, *sys.argv[1:]]),
+            "args": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
+            "preset": dataclasses.asdict(preset), "device": provenance.device_description(), **extra}
+
+
+def mean_std(values) -> tuple[float, float]:
+    v = np.asarray(values, float)
+    return float(v.mean()), float(v.std())
+
+
+def fmt(values, digits: int = 2, sci: bool = False) -> str:
+    m, s = mean_std(values)
+    return f"{m:.2e} +- {s:.1e}" if sci else f"{m:.{digits}f} +- {s:.{digits}f}"
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def collect_pair(env_params, expert, source, preset: Preset, speed: float, seed: int):
+    """(DASS, behaviour-cloning) datasets of samples + validation tuples at one speed."""
+    cfg = dass.CollectConfig(speeds=(speed,), tuples_per_speed=preset.samples + preset.validation,
+                             envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
+    return dass.collect(env_params, expert, cfg, source), dass.collect(env_params, expert,
+                                                                       dataclasses.replace(cfg, action_std=0.0), source)
+
+
+def row_students(dass_set, bc_set, preset: Preset, seed: int):
+    """Per row: (training set, validation set). Validation is the DASS split for every row."""
+    train, val = dass.split(dass_set, preset.validation, seed)
+    bc_train, _ = dass.split(bc_set, preset.validation, seed)
+    train = dass.subset(train, preset.samples, seed)
+    pools = {("small", "dass"): dass.subset(train, preset.small_samples, seed), ("samples", "dass"): train,
+             ("samples", "bc"): dass.subset(bc_train, preset.samples, seed)}
+    return {name: (pools[(size, data)], val) for name, _, size, data in ROWS}
+
+
+def robustness_row(env_params, policy, seed, preset, speed):
+    result = eval_lib.robustness(env_params, policy, jax.random.PRNGKey(1000 + seed), preset.eval_episodes,
+                                 speeds=(speed,), steps=preset.eval_steps)
+    return {name: r["mean"] for name, r in result.items()} | {
+        f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()}
+
+
+def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out: Path) -> dict:
+    dass_set, bc_set = collect_pair(env_params, expert, source, preset, args.speed, seed)
+    if seed == 0:
+        dass.save_dataset(out / "dass-seed0.npz", dass_set), dass.save_dataset(out / "bc-seed0.npz", bc_set)
+    rows = {"expert": {"train_loss": 0.0, "validation_loss": 0.0,
+                       **robustness_row(env_params, expert, seed, preset, args.speed)}}
+    splits = row_students(dass_set, bc_set, preset, seed)
+    for name, hidden, _, _ in ROWS:
+        train, val = splits[name]
+        cfg = supervised.SupervisedConfig(hidden=hidden, max_iterations=max_iterations, window=preset.window, seed=seed)
+        student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
+        slug = name.replace(" ", "_").replace("(", "").replace(")", "").replace(",", "")
+        supervised.save_student(out / "students" / f"{slug}-seed{seed}.npz", student, fit, cfg, train.checksum(),
+                                command=" ".join(["python -m experiments.compress", *sys.argv[1:]]), extra={"row": name, "expert": source})
+        rows[name] = {"train_loss": fit.train_loss, "validation_loss": fit.validation_loss,
+                      "iterations": fit.iterations, "stopped_by": fit.stopped_by,
+                      **robustness_row(env_params, student, seed, preset, args.speed)}
+        print(f"seed {seed} {name}: " + json.dumps({k: round(v, 5) if isinstance(v, float) else v
+                                                     for k, v in rows[name].items()}), flush=True)
+    return rows
+
+
+def row_label(row: str, preset: Preset) -> str:
+    """The paper's row names, with the preset's actual sample counts where they differ."""
+    return row.replace("300", str(preset.small_samples)).replace("600", str(preset.samples)) if row.endswith(
+        "samples") else row
+
+
+def table_markdown(per_seed: list[dict], preset: Preset) -> str:
+    conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
+    lines = ["| policy | training loss | validation loss | " + " | ".join(conditions) + " | falls (any condition) |",
+             "|---" * (len(conditions) + 4) + "|"]
+    for row in per_seed[0]:
+        get = lambda key: [seed[row][key] for seed in per_seed]  # noqa: E731
+        falls = np.mean([[seed[row][f"{c}/fall_rate"] for c in conditions] for seed in per_seed])
+        cells = [fmt(get("train_loss"), sci=True), fmt(get("validation_loss"), sci=True),
+                 *[fmt(get(c)) for c in conditions], f"{falls:.2f}"]
+        lines.append(f"| {row_label(row, preset)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(per_seed: list[dict], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, conditions = list(per_seed[0]), list(eval_lib.ROBUSTNESS_CONDITIONS)
+    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2, 1]})
+    width = 0.8 / len(conditions)
+    for j, c in enumerate(conditions):
+        stats = [mean_std([s[r][c] for s in per_seed]) for r in rows]
+        ax_r.bar(np.arange(len(rows)) + j * width, [m for m, _ in stats], width, yerr=[s for _, s in stats], label=c)
+    ax_r.set_xticks(np.arange(len(rows)) + width * (len(conditions) - 1) / 2, rows, rotation=20)
+    ax_r.set_ylabel("cumulative reward"), ax_r.legend(fontsize=8), ax_r.set_title("robustness (mean +- std over seeds)")
+    students = rows[1:]
+    for k, key in enumerate(("train_loss", "validation_loss")):
+        stats = [mean_std([s[r][key] for s in per_seed]) for r in students]
+        ax_l.bar(np.arange(len(students)) + k * 0.4, [m for m, _ in stats], 0.4, yerr=[s for _, s in stats], label=key)
+    ax_l.set_yscale("log"), ax_l.set_xticks(np.arange(len(students)) + 0.2, students, rotation=20)
+    ax_l.legend(fontsize=8), ax_l.set_title("supervised loss")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(args: Args) -> dict:
+    from benchmarks.common import configure_xla
+
+    configure_xla()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
+    preset = preset_of(args.preset, PRESETS)
+    seeds = args.seeds or preset.seeds
+    max_iterations = args.max_iterations or preset.max_iterations
+    expert, header, source = load_expert(args.expert)
+    env_cfg = env_lib.EnvConfig(gaits=expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps))
+    env_params = env_lib.make_params(env_cfg)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    record = run_record("experiments.compress", args, preset, {"expert": source, "env": dataclasses.asdict(env_cfg), "seeds": seeds,
+                                       "max_iterations": max_iterations, "rows": [list(r) for r in ROWS]})
+    write_json(out / "config.json", record)
+    start = time.perf_counter()
+    per_seed = [run_seed(env_params, expert, source, preset, args, seed, max_iterations, out) for seed in range(seeds)]
+    table = table_markdown(per_seed, preset)
+    header_line = (f"Table I on {args.expert} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "
+                   f"condition and seed, {preset.eval_steps} steps); mean +- std across seeds.\n\n")
+    (out / "table.md").write_text(header_line + table)
+    write_json(out / "results.json", {"per_seed": per_seed, "wall_s": time.perf_counter() - start, **record})
+    plot_table(per_seed, out / "table.png")
+    if args.figure4:
+        from experiments import dass_figure
+
+        dass_figure.plot_knee(dass.load_dataset(out / "dass-seed0.npz"), dass.load_dataset(out / "bc-seed0.npz"),
+                              out / "figure4.png")
+    print(header_line + table, flush=True)
+    print(f"wrote {out}/table.md, results.json, table.png, config.json ({time.perf_counter() - start:.0f} s)")
+    return {"per_seed": per_seed, "table": table}
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

@@ -1,0 +1,263 @@
+"""DASS collection, datasets (files, union, split), supervised training, robustness over seeds.
+
+MJX compiles dominate: one small env, one random policy and one collection shape are shared at
+module scope (DASS and behaviour cloning share that compile). Dataset-file and trainer tests use
+synthetic arrays and need no MJX.
+"""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from dass_mjx import dass, networks, supervised
+from dass_mjx import env as E
+from dass_mjx import evaluate as ev
+
+SPEEDS = (0.2, 0.6)
+COLLECT = dass.CollectConfig(speeds=SPEEDS, tuples_per_speed=16, envs_per_speed=2, steps=12, action_std=0.1,
+                             survived_only=False, seed=3)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return E.make_params(E.EnvConfig(gaits=("forward",), max_steps=8))
+
+
+@pytest.fixture(scope="module")
+def policy():
+    obs = np.random.default_rng(0).normal(size=(64, E.OBS_SIZE)).astype(np.float32)
+    actor = networks.actor_net((16, 16)).init(jax.random.PRNGKey(0), jp.zeros((1, E.OBS_SIZE)))
+    actor = jax.tree.map(lambda w: 0.3 * w, actor)  # small actions: the robot stays up for a few steps
+    return networks.Policy(actor, networks.fitted_normalizer(obs), jp.full((10,), -2.0), (16, 16))
+
+
+@pytest.fixture(scope="module")
+def collected(params, policy):
+    source = {"expert": "random-test-policy", "expert_checksum": "abc"}
+    noisy = dass.collect(params, policy, COLLECT, source)
+    clean = dass.collect(params, policy, dataclasses.replace(COLLECT, action_std=0.0), source)
+    return noisy, clean
+
+
+def synthetic(n=12, source_name="a", seed=0, obs_size=E.OBS_SIZE):
+    rng = np.random.default_rng(seed)
+    return dass.make_dataset(
+        [{"expert": source_name}], obs=rng.normal(size=(n, obs_size)), action=rng.normal(size=(n, 10)),
+        speed=np.full(n, 0.4), phase=np.arange(n) % 28, episode=np.arange(n) // 4, step=np.arange(n) % 4,
+        episode_fell=np.zeros(n, bool), source=np.zeros(n))
+
+
+# ---------------------------------------------------------------------------------------------
+# Collection
+
+
+def test_actions_are_the_deterministic_mean_at_the_stored_states(collected, policy):
+    for data in collected:
+        np.testing.assert_allclose(supervised.predict(policy, data.obs), data.action, atol=1e-5)
+
+
+def test_states_come_from_the_noisy_rollout(collected):
+    noisy, clean = collected
+    # Same seed: same resets and the same selected (robot, step) slots; only the action noise differs.
+    np.testing.assert_array_equal(noisy.speed, clean.speed)
+    first = (noisy.step == 0) & (clean.step == 0) & (noisy.episode < 4) & (clean.episode < 4)
+    later = (noisy.step > 0) & (clean.step > 0)
+    assert first.any() and later.any()
+    np.testing.assert_allclose(noisy.obs[first], clean.obs[first], atol=1e-6)
+    assert np.all(np.abs(noisy.obs[later] - clean.obs[later]).max(axis=1) > 1e-5)
+
+
+def test_exactly_n_tuples_per_speed_with_metadata(collected):
+    noisy, clean = collected
+    for data, mode, std in ((noisy, "dass", 0.1), (clean, "behaviour_cloning", 0.0)):
+        assert len(data) == len(SPEEDS) * COLLECT.tuples_per_speed
+        np.testing.assert_allclose(data.speed, np.repeat(SPEEDS, COLLECT.tuples_per_speed))
+        src = data.sources[0]
+        assert src["mode"] == mode and src["expert_checksum"] == "abc" and src["seed"] == 3
+        assert src["obs_layout"] == dass.OBS_LAYOUT and src["speeds"] == list(SPEEDS)
+        np.testing.assert_allclose(src["action_std"], std)
+        assert data.step.max() < 8 and data.phase.max() < E.PHASES  # env max_steps 8: episodes restart
+
+
+def test_survived_only_drops_fallen_episodes_or_says_too_few(params, policy, collected):
+    noisy, _ = collected
+    kept_cfg = dataclasses.replace(COLLECT, survived_only=True)
+    try:
+        kept = dass.collect(params, policy, kept_cfg)
+    except dass.CollectionError as err:
+        assert "too few kept tuples" in str(err)
+        return
+    assert not kept.episode_fell.any()
+
+
+def test_episode_outcome_is_carried_back_over_its_steps():
+    # One robot: an episode ending by a fall at t=2, then one cut by the time limit at t=4, then
+    # one still running at the horizon.
+    done = jp.array([[0], [0], [1], [0], [1], [0]], bool)
+    fell = jp.array([[0], [0], [1], [0], [0], [0]], bool)
+    np.testing.assert_array_equal(np.asarray(dass._episode_fell(done, fell))[:, 0], [1, 1, 1, 0, 0, 0])
+
+
+def test_collect_config_errors_name_the_field(params):
+    with pytest.raises(dass.CollectionError, match="outside"):
+        dass.CollectConfig(speeds=(1.5,)).validate(params)
+    with pytest.raises(dass.CollectionError, match="tuples_per_speed"):
+        dass.CollectConfig(speeds=(0.2,), tuples_per_speed=100, envs_per_speed=2, steps=10).validate()
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset files
+
+
+def test_save_load_round_trip(tmp_path, collected):
+    noisy, _ = collected
+    path = dass.save_dataset(tmp_path / "d.npz", noisy, metadata={"note": "x"})
+    back = dass.load_dataset(path)
+    for name in dass.TUPLE_FIELDS:
+        np.testing.assert_array_equal(getattr(back, name), getattr(noisy, name))
+    assert back.sources == noisy.sources and back.sources[0]["env"]["gaits"] == ["forward"]
+    assert back.checksum() == noisy.checksum() == dass.dataset_header(path)["checksum"]
+    assert dass.to_dass_data(back).obs.shape == (len(noisy), E.OBS_SIZE)
+
+
+def _rewrite(path, mutate):
+    """Re-write a dataset file with its header or arrays changed (bypassing save's validation)."""
+    with np.load(path) as f:
+        flat = {k: f[k] for k in f.files}
+    header = json.loads(bytes(flat.pop("header")).decode())
+    header, flat = mutate(header, flat)
+    np.savez(path, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **flat)
+
+
+def _with_checksum(header, flat):
+    return {**header, "checksum": networks.checksum(flat)}, flat
+
+
+BAD_FILES = {
+    "truncated": (lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]), "truncated or corrupted"),
+    "garbage": (lambda p: p.write_bytes(b"not a zip file at all"), "not a readable"),
+    "checksum": (lambda p: _rewrite(p, lambda h, f: (h, {**f, "action": f["action"] + 1.0})), "checksum mismatch"),
+    "schema": (lambda p: _rewrite(p, lambda h, f: ({**h, "schema": "other/9"}, f)), "schema"),
+    "obs_size": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "obs": f["obs"][:, :84]})), "observation size"),
+    "layout": (lambda p: _rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
+    "lengths": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})), "mismatched array lengths"),
+    "missing_array": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {k: v for k, v in f.items() if k != "phase"})),
+                      "missing arrays"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FILES))
+def test_bad_files_give_clear_errors_and_loading_changes_nothing(tmp_path, case):
+    path = dass.save_dataset(tmp_path / "d.npz", synthetic())
+    damage, message = BAD_FILES[case]
+    damage(path)
+    before = path.read_bytes()
+    with pytest.raises(dass.DatasetError, match=message):
+        dass.load_dataset(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(dass.DatasetError, match="not found"):
+        dass.load_dataset(tmp_path / "nope.npz")
+
+
+def test_failed_save_leaves_the_old_file_untouched(tmp_path):
+    path = dass.save_dataset(tmp_path / "d.npz", synthetic())
+    before = path.read_bytes()
+    good = synthetic()
+    bad_shape = dataclasses.replace(good, obs=good.obs[:, :84])
+    with pytest.raises(dass.DatasetError, match="observation size"):
+        dass.save_dataset(path, bad_shape)
+    bad_length = dataclasses.replace(good, phase=good.phase[:-1])
+    with pytest.raises(dass.DatasetError, match="mismatched array lengths"):
+        dass.save_dataset(path, bad_length)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+def test_union_keeps_each_tuples_provenance(tmp_path):
+    a, b, c = synthetic(6, "forward", 1), synthetic(4, "backward", 2), synthetic(5, "in_place", 3)
+    ab = dass.union([a, b])
+    both = dass.load_dataset(dass.save_dataset(tmp_path / "u.npz", dass.union([ab, c])))
+    assert len(both) == 15 and [s["expert"] for s in both.sources] == ["forward", "backward", "in_place"]
+    for part, name in ((a, "forward"), (b, "backward"), (c, "in_place")):
+        rows = [i for i in range(len(both)) if both.sources[both.source[i]]["expert"] == name]
+        np.testing.assert_array_equal(both.obs[rows], part.obs)
+        np.testing.assert_array_equal(both.episode[rows], part.episode)
+
+
+def test_split_is_deterministic_and_disjoint():
+    data = synthetic(40)
+    train, val = dass.split(data, 10, seed=5)
+    train2, val2 = dass.split(data, 10, seed=5)
+    assert len(train) == 30 and len(val) == 10
+    np.testing.assert_array_equal(val.obs, val2.obs)
+    rows = lambda d: {r.tobytes() for r in d.obs}  # noqa: E731
+    assert rows(train).isdisjoint(rows(val)) and rows(train) | rows(val) == rows(data)
+    assert not np.array_equal(dass.split(data, 10, seed=6)[1].obs, val.obs)
+    with pytest.raises(dass.DatasetError, match="num_validation"):
+        dass.split(data, 40)
+
+
+# ---------------------------------------------------------------------------------------------
+# Supervised compression
+
+
+def teacher_data(n):
+    rng = np.random.default_rng(0)
+    obs = (2.0 * rng.normal(size=(n, E.OBS_SIZE)) + 1.0).astype(np.float32)
+    actor = networks.actor_net((8, 8)).init(jax.random.PRNGKey(1), jp.zeros((1, E.OBS_SIZE)))
+    teacher = networks.Policy(actor, networks.fitted_normalizer(obs), jp.full((10,), -2.0), (8, 8))
+    return obs, supervised.predict(teacher, obs)
+
+
+def test_trainer_recovers_a_small_teacher(tmp_path):
+    obs, act = teacher_data(5000)
+    cfg = supervised.SupervisedConfig(hidden=(64, 64), learning_rate=3e-3, max_iterations=20_000)
+    log_std = jp.full((10,), -1.5)
+    student, fit = supervised.train_policy(obs[:4000], act[:4000], cfg, validation=(obs[4000:], act[4000:]),
+                                           log_std=log_std)
+    scale = float(np.mean(np.sum((act - act.mean(0)) ** 2, axis=1)))  # the loss of predicting the mean
+    assert fit.train_loss < 0.01 * scale and fit.validation_loss < 0.02 * scale
+    held_out = supervised.predict(student, obs[4000:])
+    assert np.abs(held_out - act[4000:]).mean() < 0.03
+    path = supervised.save_student(tmp_path / "s.npz", student, fit, cfg, "deadbeef", command="test")
+    loaded, header = networks.load_policy(path)
+    np.testing.assert_allclose(supervised.predict(loaded, obs[4000:]), held_out, atol=1e-6)
+    np.testing.assert_allclose(loaded.log_std, log_std)
+    assert header["hidden"] == [64, 64] and header["metadata"]["dataset_checksum"] == "deadbeef"
+    assert header["metadata"]["iterations"] == fit.iterations
+
+
+def test_trainer_stops_by_tolerance_or_max_iterations():
+    obs, act = teacher_data(300)
+    loose = supervised.SupervisedConfig(hidden=(8, 8), tolerance=1e9, window=100, max_iterations=10_000)
+    _, fit = supervised.train_policy(obs, act, loose)
+    assert fit.stopped_by == "tolerance" and fit.iterations == 200
+    capped = dataclasses.replace(loose, tolerance=0.0, max_iterations=250)
+    _, fit = supervised.train_policy(obs, act, capped)
+    assert fit.stopped_by == "max_iterations" and fit.iterations == 250 and fit.validation_loss is None
+    with pytest.raises(supervised.ConfigError, match="batch_size"):
+        supervised.SupervisedConfig(batch_size=0).validate()
+
+
+# ---------------------------------------------------------------------------------------------
+# Robustness over seeds
+
+
+def test_condition_summary_over_episodes_and_seeds():
+    cum = np.array([[1.0, 3.0], [5.0, 7.0]])
+    s = ev.condition_summary(cum, np.array([[True, False], [False, False]]))
+    assert s["mean"] == 4.0 and s["mean_of_seed_means"] == 4.0 and s["seed_means"] == [2.0, 6.0]
+    assert s["std_across_seeds"] == 2.0 and s["std"] == pytest.approx(np.std(cum)) and s["fall_rate"] == 0.25
+
+
+def test_robustness_runs_all_conditions_and_seeds(params, policy):
+    out = ev.robustness(params, policy, jax.random.PRNGKey(0), episodes=1, seeds=2, speeds=(0.4,), steps=4)
+    assert set(out) == set(ev.ROBUSTNESS_CONDITIONS)
+    for r in out.values():
+        assert r["episodes"] == 2 and r["seeds"] == 2 and len(r["seed_means"]) == 2 and np.isfinite(r["mean"])
