@@ -34,8 +34,13 @@ def time_collection(env_params, policy, speeds, batch: int, steps: int, repeats:
     from dass_mjx import dass
 
     per_speed = max(1, batch // len(speeds))
-    cfg = dass.CollectConfig(speeds=tuple(speeds), tuples_per_speed=per_speed * steps, envs_per_speed=per_speed,
-                             steps=steps, survived_only=False)
+    cfg = dass.CollectConfig(
+        speeds=tuple(speeds),
+        tuples_per_speed=per_speed * steps,
+        envs_per_speed=per_speed,
+        steps=steps,
+        survived_only=False,
+    )
     start = time.perf_counter()
     data = dass.collect(env_params, policy, cfg)  # compile + first run
     first = time.perf_counter() - start
@@ -47,8 +52,15 @@ def time_collection(env_params, policy, speeds, batch: int, steps: int, repeats:
     envs = per_speed * len(speeds)
     wall = min(walls)
     print(f"batch {envs:6d}: {envs * steps / wall:10.0f} tuples/s (compile+first {first:.1f} s)", flush=True)
-    return {"envs": envs, "steps": steps, "tuples": envs * steps, "wall_s": wall, "walls_s": walls,
-            "tuples_per_s": envs * steps / wall, "compile_and_first_s": first}, data
+    return {
+        "envs": envs,
+        "steps": steps,
+        "tuples": envs * steps,
+        "wall_s": wall,
+        "walls_s": walls,
+        "tuples_per_s": envs * steps / wall,
+        "compile_and_first_s": first,
+    }, data
 
 
 def time_compression(data, n: int, max_iterations: int) -> dict:
@@ -59,11 +71,20 @@ def time_compression(data, n: int, max_iterations: int) -> dict:
     start = time.perf_counter()
     _, fit = supervised.train_on_dataset(train, cfg)
     wall = time.perf_counter() - start
-    print(f"compress {len(train)} tuples into (16, 16): {wall:.1f} s, {fit.iterations} iterations "
-          f"({fit.stopped_by}), train loss {fit.train_loss:.2e}", flush=True)
-    return {"tuples": len(train), "hidden": [16, 16], "wall_s_incl_compile": wall, "iterations": fit.iterations,
-            "stopped_by": fit.stopped_by, "train_loss": fit.train_loss,
-            "iterations_per_s": fit.iterations / wall}
+    print(
+        f"compress {len(train)} tuples into (16, 16): {wall:.1f} s, {fit.iterations} iterations "
+        f"({fit.stopped_by}), train loss {fit.train_loss:.2e}",
+        flush=True,
+    )
+    return {
+        "tuples": len(train),
+        "hidden": [16, 16],
+        "wall_s_incl_compile": wall,
+        "iterations": fit.iterations,
+        "stopped_by": fit.stopped_by,
+        "train_loss": fit.train_loss,
+        "iterations_per_s": fit.iterations / wall,
+    }
 
 
 def main(args: Args) -> Path:
@@ -79,8 +100,12 @@ def main(args: Args) -> Path:
         result, data = time_collection(env_params, policy, args.speeds, batch, args.steps, args.repeats)
         collection.append(result)
     compression = time_compression(data, args.compress_tuples, args.max_iterations)
-    payload = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
-               "policy_checksum": header.get("checksum"), "collection": collection, "compression": compression}
+    payload = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
+        "policy_checksum": header.get("checksum"),
+        "collection": collection,
+        "compression": compression,
+    }
     return common.write_result("dass", payload)
 
 

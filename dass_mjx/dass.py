@@ -79,19 +79,25 @@ class CollectConfig:
             if int(getattr(self, name)) < 1:
                 raise CollectionError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if self.tuples_per_speed > self.envs_per_speed * self.steps:
-            raise CollectionError(f"tuples_per_speed {self.tuples_per_speed} exceeds the envs_per_speed * steps = "
-                                  f"{self.envs_per_speed * self.steps} states visited per speed")
+            raise CollectionError(
+                f"tuples_per_speed {self.tuples_per_speed} exceeds the envs_per_speed * steps = "
+                f"{self.envs_per_speed * self.steps} states visited per speed"
+            )
         if self.action_std is not None and self.action_std < 0:
             raise CollectionError(f"action_std must be >= 0 or None, got {self.action_std}")
         if env_params is not None:
             if env_params.cfg.action_noise != 0:
-                raise CollectionError(f"the env config's action_noise is {env_params.cfg.action_noise}; the "
-                                      "collector adds the noise (action_std), so the env's must be 0")
+                raise CollectionError(
+                    f"the env config's action_noise is {env_params.cfg.action_noise}; the "
+                    "collector adds the noise (action_std), so the env's must be 0"
+                )
             lo, hi = env_params.cfg.gait_speed_span()
             outside = [s for s in self.speeds if s < lo - 1e-9 or s > hi + 1e-9]
             if outside:
-                raise CollectionError(f"speeds {outside} lie outside the env's gait range [{lo}, {hi}] "
-                                      f"of {env_params.cfg.gaits}")
+                raise CollectionError(
+                    f"speeds {outside} lie outside the env's gait range [{lo}, {hi}] "
+                    f"of {env_params.cfg.gaits}"
+                )
         return self
 
     @property
@@ -125,10 +131,14 @@ class Dataset:
             a = getattr(self, name)
             if a.shape[1:] != tail:
                 what = {"obs": "observation size", "action": "action size"}.get(name, "shape")
-                raise DatasetError(f"{where}: {name} has {what} {a.shape[1:]}, expected {tail} "
-                                   f"(observation layout {OBS_LAYOUT})")
+                raise DatasetError(
+                    f"{where}: {name} has {what} {a.shape[1:]}, expected {tail} "
+                    f"(observation layout {OBS_LAYOUT})"
+                )
             if a.shape[0] != n:
-                raise DatasetError(f"{where}: mismatched array lengths: {name} has {a.shape[0]} tuples, obs has {n}")
+                raise DatasetError(
+                    f"{where}: mismatched array lengths: {name} has {a.shape[0]} tuples, obs has {n}"
+                )
             if a.dtype != dtype:
                 raise DatasetError(f"{where}: {name} has dtype {a.dtype}, expected {np.dtype(dtype)}")
         if n and (self.source.min() < 0 or self.source.max() >= len(self.sources)):
@@ -157,7 +167,11 @@ def make_dataset(sources: Sequence[dict], **arrays) -> Dataset:
 
 def expert_source(path: str | Path, header: dict) -> dict:
     """The expert's identity for a dataset's provenance: its file and the checksum in its header."""
-    return {"expert": str(path), "expert_checksum": header.get("checksum"), "expert_hidden": header.get("hidden")}
+    return {
+        "expert": str(path),
+        "expert_checksum": header.get("checksum"),
+        "expert_hidden": header.get("hidden"),
+    }
 
 
 def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
@@ -165,26 +179,50 @@ def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
     return np.broadcast_to(np.asarray(std, np.float32), (ACTION_SIZE,)).copy()
 
 
-def collect(env_params: env_lib.EnvParams, policy: networks.Policy, cfg: CollectConfig,
-            source: dict | None = None) -> Dataset:
+def collect(
+    env_params: env_lib.EnvParams, policy: networks.Policy, cfg: CollectConfig, source: dict | None = None
+) -> Dataset:
     """Exactly cfg.tuples_per_speed tuples for each speed of cfg.speeds (in the order of the grid).
 
     Raises CollectionError when a speed's rollouts kept fewer tuples than asked (too many falls).
     """
     cfg.validate(env_params)
     std = action_std_of(policy, cfg)
-    out = jax.device_get(_collect(env_params, policy, jp.asarray(cfg.speeds, jp.float32), jp.asarray(std),
-                                  jp.bool_(cfg.survived_only), jax.random.PRNGKey(cfg.seed), cfg.envs_per_speed,
-                                  cfg.steps, cfg.tuples_per_speed))
+    out = jax.device_get(
+        _collect(
+            env_params,
+            policy,
+            jp.asarray(cfg.speeds, jp.float32),
+            jp.asarray(std),
+            jp.bool_(cfg.survived_only),
+            jax.random.PRNGKey(cfg.seed),
+            cfg.envs_per_speed,
+            cfg.steps,
+            cfg.tuples_per_speed,
+        )
+    )
     kept = np.asarray(out.pop("kept_per_speed"))
     short = {float(s): int(k) for s, k in zip(cfg.speeds, kept) if k < cfg.tuples_per_speed}
     if short:
-        raise CollectionError(f"too few kept tuples at speeds {short} (kept count each) for tuples_per_speed "
-                              f"{cfg.tuples_per_speed}: raise envs_per_speed or steps, or set survived_only=False")
-    meta = {**(source or {}), "obs_layout": OBS_LAYOUT, "obs_size": env_lib.OBS_SIZE, "mode": cfg.mode,
-            "action_std": std.tolist(), "speeds": list(cfg.speeds), "tuples_per_speed": cfg.tuples_per_speed,
-            "envs_per_speed": cfg.envs_per_speed, "steps": cfg.steps, "survived_only": cfg.survived_only,
-            "seed": cfg.seed, "kept_per_speed": kept.tolist(), "env": dataclasses.asdict(env_params.cfg)}
+        raise CollectionError(
+            f"too few kept tuples at speeds {short} (kept count each) for tuples_per_speed "
+            f"{cfg.tuples_per_speed}: raise envs_per_speed or steps, or set survived_only=False"
+        )
+    meta = {
+        **(source or {}),
+        "obs_layout": OBS_LAYOUT,
+        "obs_size": env_lib.OBS_SIZE,
+        "mode": cfg.mode,
+        "action_std": std.tolist(),
+        "speeds": list(cfg.speeds),
+        "tuples_per_speed": cfg.tuples_per_speed,
+        "envs_per_speed": cfg.envs_per_speed,
+        "steps": cfg.steps,
+        "survived_only": cfg.survived_only,
+        "seed": cfg.seed,
+        "kept_per_speed": kept.tolist(),
+        "env": dataclasses.asdict(env_params.cfg),
+    }
     meta = json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
     flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in out.items()}
     return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
@@ -197,13 +235,16 @@ def _speed_set_axes(env_params: env_lib.EnvParams):
 
 
 @functools.partial(jax.jit, static_argnums=(6, 7, 8))
-def _collect(env_params, policy, speeds, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed):
+def _collect(
+    env_params, policy, speeds, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed
+):
     rollout = _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps)
     fell = _episode_fell(rollout.pop("done"), rollout.pop("fell"))
     keep = ~fell | ~survived_only  # traced, so both settings share one compile
     rollout["episode_fell"] = fell
-    return _select_per_speed(rollout, keep, jax.random.fold_in(key, 1), len(speeds), envs_per_speed,
-                             tuples_per_speed)
+    return _select_per_speed(
+        rollout, keep, jax.random.fold_in(key, 1), len(speeds), envs_per_speed, tuples_per_speed
+    )
 
 
 def _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps):
@@ -220,9 +261,16 @@ def _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps)
         mean = policy.mean_action(state.obs)
         nxt = env_step(per_robot, state, mean + action_std * jax.random.normal(k, mean.shape))
         # episodes_done counts this robot's finished episodes: (robot, count) names the episode.
-        record = dict(obs=state.obs, action=mean, speed=state.task.speed, phase=state.phase,
-                      episode=state.episodes_done * robots + jp.arange(robots), step=state.step_count,
-                      done=nxt.done, fell=nxt.done & ~nxt.truncated)
+        record = dict(
+            obs=state.obs,
+            action=mean,
+            speed=state.task.speed,
+            phase=state.phase,
+            episode=state.episodes_done * robots + jp.arange(robots),
+            step=state.step_count,
+            done=nxt.done,
+            fell=nxt.done & ~nxt.truncated,
+        )
         return nxt, record
 
     _, records = jax.lax.scan(one, state, jax.random.split(k_noise, steps))
@@ -268,7 +316,11 @@ def union(datasets: Sequence[Dataset]) -> Dataset:
     if not datasets:
         raise DatasetError("union of no datasets")
     offsets = np.cumsum([0] + [len(d.sources) for d in datasets[:-1]])
-    arrays = {name: np.concatenate([getattr(d, name) for d in datasets]) for name in TUPLE_FIELDS if name != "source"}
+    arrays = {
+        name: np.concatenate([getattr(d, name) for d in datasets])
+        for name in TUPLE_FIELDS
+        if name != "source"
+    }
     source = np.concatenate([d.source + off for d, off in zip(datasets, offsets)])
     # Episode ids stay unique within a source, so (source, episode) still names one episode.
     return make_dataset([s for d in datasets for s in d.sources], **arrays, source=source)
@@ -304,9 +356,16 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
     path = Path(path)
     dataset.validate(str(path))
     arrays = dataset.arrays()
-    header = {"schema": DATASET_SCHEMA, "obs_layout": OBS_LAYOUT, "obs_size": env_lib.OBS_SIZE,
-              "action_size": ACTION_SIZE, "num_tuples": len(dataset), "sources": list(dataset.sources),
-              "checksum": networks.checksum(arrays), "metadata": metadata or {}}
+    header = {
+        "schema": DATASET_SCHEMA,
+        "obs_layout": OBS_LAYOUT,
+        "obs_size": env_lib.OBS_SIZE,
+        "action_size": ACTION_SIZE,
+        "num_tuples": len(dataset),
+        "sources": list(dataset.sources),
+        "checksum": networks.checksum(arrays),
+        "metadata": metadata or {},
+    }
     encoded = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -337,8 +396,10 @@ def load_dataset(path: str | Path) -> Dataset:
     if header.get("schema") != DATASET_SCHEMA:
         raise DatasetError(f"{path}: schema {header.get('schema')!r}, expected {DATASET_SCHEMA!r}")
     if header.get("obs_layout") != OBS_LAYOUT or header.get("obs_size") != env_lib.OBS_SIZE:
-        raise DatasetError(f"{path}: observation layout {header.get('obs_layout')!r} of size "
-                           f"{header.get('obs_size')}, expected {OBS_LAYOUT!r} of size {env_lib.OBS_SIZE}")
+        raise DatasetError(
+            f"{path}: observation layout {header.get('obs_layout')!r} of size "
+            f"{header.get('obs_size')}, expected {OBS_LAYOUT!r} of size {env_lib.OBS_SIZE}"
+        )
     missing = sorted(set(TUPLE_FIELDS) - set(flat))
     if missing:
         raise DatasetError(f"{path}: missing arrays {missing}")

@@ -127,7 +127,8 @@ def condition_tasks(env_params: env_lib.EnvParams, condition: str, speeds) -> en
     """Per-robot tasks of one robustness condition at the given commanded speeds."""
     base = env_lib.default_task(env_params, 0.0)
     base = base.replace(**{k: jp.float32(v) for k, v in ROBUSTNESS_CONDITIONS[condition].items()})
-    return jax.tree.map(lambda x: jp.broadcast_to(x, speeds.shape), base).replace(speed=jp.asarray(speeds, jp.float32))
+    speeds = jp.asarray(speeds, jp.float32)
+    return jax.tree.map(lambda x: jp.broadcast_to(x, speeds.shape), base).replace(speed=speeds)
 
 
 def condition_summary(cumulative: np.ndarray, fell: np.ndarray) -> dict:

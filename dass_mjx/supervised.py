@@ -65,7 +65,8 @@ class SupervisedResult:
 
     def metadata(self) -> dict:
         return {k: v for k, v in dataclasses.asdict(self).items() if k != "history"} | {
-            "history": [list(h) for h in self.history]}
+            "history": [list(h) for h in self.history]
+        }
 
 
 def regression_loss(hidden, actor, normalizer, obs, action):
@@ -94,13 +95,16 @@ def _chunk(hidden, learning_rate, batch_size, steps, actor, opt_state, normalize
 _full_loss = jax.jit(regression_loss, static_argnums=0)
 
 
-def train_policy(obs, action, cfg: SupervisedConfig, validation: tuple | None = None,
-                 log_std=None) -> tuple[networks.Policy, SupervisedResult]:
+def train_policy(
+    obs, action, cfg: SupervisedConfig, validation: tuple | None = None, log_std=None
+) -> tuple[networks.Policy, SupervisedResult]:
     """Fit actor_net(cfg.hidden) to (obs, action); log_std is carried into the Policy (default -2)."""
     cfg.validate()
     obs, action = jp.asarray(obs, jp.float32), jp.asarray(action, jp.float32)
     if obs.ndim != 2 or action.ndim != 2 or obs.shape[0] != action.shape[0] or obs.shape[0] == 0:
-        raise ConfigError(f"obs (N, D) and action (N, A) must have the same N > 0, got {obs.shape}, {action.shape}")
+        raise ConfigError(
+            f"obs (N, D) and action (N, A) must have the same N > 0, got {obs.shape}, {action.shape}"
+        )
     start = time.perf_counter()
     k_init, k_train = jax.random.split(jax.random.PRNGKey(cfg.seed))
     normalizer = networks.fitted_normalizer(obs)
@@ -110,9 +114,18 @@ def train_policy(obs, action, cfg: SupervisedConfig, validation: tuple | None = 
     history, previous, iterations, stopped_by = [], None, 0, "max_iterations"
     while iterations < cfg.max_iterations:
         steps = min(cfg.window, cfg.max_iterations - iterations)
-        actor, opt_state, loss = _chunk(tuple(cfg.hidden), cfg.learning_rate, cfg.batch_size, steps, actor, opt_state,
-                                        normalizer, obs, action,
-                                        jax.random.fold_in(k_train, iterations))
+        actor, opt_state, loss = _chunk(
+            tuple(cfg.hidden),
+            cfg.learning_rate,
+            cfg.batch_size,
+            steps,
+            actor,
+            opt_state,
+            normalizer,
+            obs,
+            action,
+            jax.random.fold_in(k_train, iterations),
+        )
         iterations += steps
         loss = float(loss)
         history.append((iterations, loss))
@@ -127,8 +140,14 @@ def train_policy(obs, action, cfg: SupervisedConfig, validation: tuple | None = 
     if validation is not None:
         val_obs, val_action = (jp.asarray(x, jp.float32) for x in validation)
         val_loss = float(_full_loss(cfg.hidden, actor, normalizer, val_obs, val_action))
-    result = SupervisedResult(train_loss=history[-1][1], validation_loss=val_loss, iterations=iterations,
-                              stopped_by=stopped_by, wall_s=time.perf_counter() - start, history=tuple(history))
+    result = SupervisedResult(
+        train_loss=history[-1][1],
+        validation_loss=val_loss,
+        iterations=iterations,
+        stopped_by=stopped_by,
+        wall_s=time.perf_counter() - start,
+        history=tuple(history),
+    )
     return policy, result
 
 
@@ -138,14 +157,28 @@ def train_on_dataset(train, cfg: SupervisedConfig, validation=None, log_std=None
     return train_policy(train.obs, train.action, cfg, validation=val, log_std=log_std)
 
 
-def save_student(path, policy: networks.Policy, result: SupervisedResult, cfg: SupervisedConfig,
-                 dataset_checksum: str | None, command: str, extra: dict | None = None):
+def save_student(
+    path,
+    policy: networks.Policy,
+    result: SupervisedResult,
+    cfg: SupervisedConfig,
+    dataset_checksum: str | None,
+    command: str,
+    extra: dict | None = None,
+):
     """The student as a policy file with its provenance: dataset checksum, config, losses, command."""
     from dass_mjx import provenance
 
-    metadata = {"kind": "supervised", "command": command, "config": dataclasses.asdict(cfg),
-                "dataset_checksum": dataset_checksum, "hidden": list(cfg.hidden),
-                "device": provenance.device_description(), **result.metadata(), **(extra or {})}
+    metadata = {
+        "kind": "supervised",
+        "command": command,
+        "config": dataclasses.asdict(cfg),
+        "dataset_checksum": dataset_checksum,
+        "hidden": list(cfg.hidden),
+        "device": provenance.device_description(),
+        **result.metadata(),
+        **(extra or {}),
+    }
     return networks.save_policy(path, policy, metadata)
 
 

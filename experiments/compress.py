@@ -48,10 +48,29 @@ class Preset:
 
 PRESETS = {
     # A few minutes on a 2-core CPU: tiny sets, short rollouts, few iterations.
-    "cpu-smoke": Preset(seeds=3, small_samples=30, samples=60, validation=30, envs_per_speed=8, rollout_steps=30,
-                        eval_episodes=2, eval_steps=40, max_iterations=2000, window=500),
-    "full": Preset(seeds=5, small_samples=300, samples=600, validation=300, envs_per_speed=16, rollout_steps=300,
-                   eval_episodes=32, eval_steps=400, max_iterations=200_000),
+    "cpu-smoke": Preset(
+        seeds=3,
+        small_samples=30,
+        samples=60,
+        validation=30,
+        envs_per_speed=8,
+        rollout_steps=30,
+        eval_episodes=2,
+        eval_steps=40,
+        max_iterations=2000,
+        window=500,
+    ),
+    "full": Preset(
+        seeds=5,
+        small_samples=300,
+        samples=600,
+        validation=300,
+        envs_per_speed=16,
+        rollout_steps=300,
+        eval_episodes=32,
+        eval_steps=400,
+        max_iterations=200_000,
+    ),
 }
 
 # (row name, hidden sizes, training tuples: "small" or "samples", dataset: "dass" or "bc")
@@ -103,9 +122,13 @@ def write_json(path: Path, payload) -> Path:
 
 
 def run_record(module: str, args, preset, extra: dict) -> dict:
-    return {"command": " ".join(["python -m", module, *sys.argv[1:]]),
-            "args": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
-            "preset": dataclasses.asdict(preset), "device": provenance.device_description(), **extra}
+    return {
+        "command": " ".join(["python -m", module, *sys.argv[1:]]),
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
+        "preset": dataclasses.asdict(preset),
+        "device": provenance.device_description(),
+        **extra,
+    }
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -123,10 +146,16 @@ def fmt(values, digits: int = 2, sci: bool = False) -> str:
 
 def collect_pair(env_params, expert, source, preset: Preset, speed: float, seed: int):
     """(DASS, behaviour-cloning) datasets of samples + validation tuples at one speed."""
-    cfg = dass.CollectConfig(speeds=(speed,), tuples_per_speed=preset.samples + preset.validation,
-                             envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
-    return dass.collect(env_params, expert, cfg, source), dass.collect(env_params, expert,
-                                                                       dataclasses.replace(cfg, action_std=0.0), source)
+    cfg = dass.CollectConfig(
+        speeds=(speed,),
+        tuples_per_speed=preset.samples + preset.validation,
+        envs_per_speed=preset.envs_per_speed,
+        steps=preset.rollout_steps,
+        seed=seed,
+    )
+    return dass.collect(env_params, expert, cfg, source), dass.collect(
+        env_params, expert, dataclasses.replace(cfg, action_std=0.0), source
+    )
 
 
 def row_students(dass_set, bc_set, preset: Preset, seed: int):
@@ -134,60 +163,102 @@ def row_students(dass_set, bc_set, preset: Preset, seed: int):
     train, val = dass.split(dass_set, preset.validation, seed)
     bc_train, _ = dass.split(bc_set, preset.validation, seed)
     train = dass.subset(train, preset.samples, seed)
-    pools = {("small", "dass"): dass.subset(train, preset.small_samples, seed), ("samples", "dass"): train,
-             ("samples", "bc"): dass.subset(bc_train, preset.samples, seed)}
+    pools = {
+        ("small", "dass"): dass.subset(train, preset.small_samples, seed),
+        ("samples", "dass"): train,
+        ("samples", "bc"): dass.subset(bc_train, preset.samples, seed),
+    }
     return {name: (pools[(size, data)], val) for name, _, size, data in ROWS}
 
 
 def robustness_row(env_params, policy, seed, preset, speed):
-    result = eval_lib.robustness(env_params, policy, jax.random.PRNGKey(1000 + seed), preset.eval_episodes,
-                                 speeds=(speed,), steps=preset.eval_steps)
+    result = eval_lib.robustness(
+        env_params,
+        policy,
+        jax.random.PRNGKey(1000 + seed),
+        preset.eval_episodes,
+        speeds=(speed,),
+        steps=preset.eval_steps,
+    )
     return {name: r["mean"] for name, r in result.items()} | {
-        f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()}
+        f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()
+    }
 
 
 def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out: Path) -> dict:
     dass_set, bc_set = collect_pair(env_params, expert, source, preset, args.speed, seed)
     if seed == 0:
         dass.save_dataset(out / "dass-seed0.npz", dass_set), dass.save_dataset(out / "bc-seed0.npz", bc_set)
-    rows = {"expert": {"train_loss": 0.0, "validation_loss": 0.0,
-                       **robustness_row(env_params, expert, seed, preset, args.speed)}}
+    rows = {
+        "expert": {
+            "train_loss": 0.0,
+            "validation_loss": 0.0,
+            **robustness_row(env_params, expert, seed, preset, args.speed),
+        }
+    }
     splits = row_students(dass_set, bc_set, preset, seed)
     for name, hidden, _, _ in ROWS:
         train, val = splits[name]
-        cfg = supervised.SupervisedConfig(hidden=hidden, max_iterations=max_iterations, window=preset.window, seed=seed)
+        cfg = supervised.SupervisedConfig(
+            hidden=hidden, max_iterations=max_iterations, window=preset.window, seed=seed
+        )
         student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
         slug = name.replace(" ", "_").replace("(", "").replace(")", "").replace(",", "")
-        supervised.save_student(out / "students" / f"{slug}-seed{seed}.npz", student, fit, cfg, train.checksum(),
-                                command=" ".join(["python -m experiments.compress", *sys.argv[1:]]), extra={"row": name, "expert": source})
-        rows[name] = {"train_loss": fit.train_loss, "validation_loss": fit.validation_loss,
-                      "iterations": fit.iterations, "stopped_by": fit.stopped_by,
-                      **robustness_row(env_params, student, seed, preset, args.speed)}
-        print(f"seed {seed} {name}: " + json.dumps({k: round(v, 5) if isinstance(v, float) else v
-                                                     for k, v in rows[name].items()}), flush=True)
+        supervised.save_student(
+            out / "students" / f"{slug}-seed{seed}.npz",
+            student,
+            fit,
+            cfg,
+            train.checksum(),
+            command=" ".join(["python -m experiments.compress", *sys.argv[1:]]),
+            extra={"row": name, "expert": source},
+        )
+        rows[name] = {
+            "train_loss": fit.train_loss,
+            "validation_loss": fit.validation_loss,
+            "iterations": fit.iterations,
+            "stopped_by": fit.stopped_by,
+            **robustness_row(env_params, student, seed, preset, args.speed),
+        }
+        print(
+            f"seed {seed} {name}: "
+            + json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in rows[name].items()}),
+            flush=True,
+        )
     return rows
 
 
 def row_label(row: str, preset: Preset) -> str:
     """The paper's row names, with the preset's actual sample counts where they differ."""
-    return row.replace("300", str(preset.small_samples)).replace("600", str(preset.samples)) if row.endswith(
-        "samples") else row
+    return (
+        row.replace("300", str(preset.small_samples)).replace("600", str(preset.samples))
+        if row.endswith("samples")
+        else row
+    )
 
 
 def table_markdown(per_seed: list[dict], preset: Preset) -> str:
     conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
-    lines = ["| policy | training loss | validation loss | " + " | ".join(conditions) + " | falls (any condition) |",
-             "|---" * (len(conditions) + 4) + "|"]
+    lines = [
+        "| policy | training loss | validation loss | "
+        + " | ".join(conditions)
+        + " | falls (any condition) |",
+        "|---" * (len(conditions) + 4) + "|",
+    ]
     for row in per_seed[0]:
         get = lambda key: [seed[row][key] for seed in per_seed]  # noqa: E731
         falls = np.mean([[seed[row][f"{c}/fall_rate"] for c in conditions] for seed in per_seed])
-        cells = [fmt(get("train_loss"), sci=True), fmt(get("validation_loss"), sci=True),
-                 *[fmt(get(c)) for c in conditions], f"{falls:.2f}"]
+        cells = [
+            fmt(get("train_loss"), sci=True),
+            fmt(get("validation_loss"), sci=True),
+            *[fmt(get(c)) for c in conditions],
+            f"{falls:.2f}",
+        ]
         lines.append(f"| {row_label(row, preset)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
-def plot_table(per_seed: list[dict], path: Path) -> Path:
+def plot_table(per_seed: list[dict], preset: Preset, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -198,14 +269,31 @@ def plot_table(per_seed: list[dict], path: Path) -> Path:
     width = 0.8 / len(conditions)
     for j, c in enumerate(conditions):
         stats = [mean_std([s[r][c] for s in per_seed]) for r in rows]
-        ax_r.bar(np.arange(len(rows)) + j * width, [m for m, _ in stats], width, yerr=[s for _, s in stats], label=c)
-    ax_r.set_xticks(np.arange(len(rows)) + width * (len(conditions) - 1) / 2, rows, rotation=20)
-    ax_r.set_ylabel("cumulative reward"), ax_r.legend(fontsize=8), ax_r.set_title("robustness (mean +- std over seeds)")
+        ax_r.bar(
+            np.arange(len(rows)) + j * width,
+            [m for m, _ in stats],
+            width,
+            yerr=[s for _, s in stats],
+            label=c,
+        )
+    labels = [row_label(r, preset) for r in rows]
+    ax_r.set_xticks(np.arange(len(rows)) + width * (len(conditions) - 1) / 2, labels, rotation=20)
+    (
+        ax_r.set_ylabel("cumulative reward"),
+        ax_r.legend(fontsize=8),
+        ax_r.set_title("robustness (mean +- std over seeds)"),
+    )
     students = rows[1:]
     for k, key in enumerate(("train_loss", "validation_loss")):
         stats = [mean_std([s[r][key] for s in per_seed]) for r in students]
-        ax_l.bar(np.arange(len(students)) + k * 0.4, [m for m, _ in stats], 0.4, yerr=[s for _, s in stats], label=key)
-    ax_l.set_yscale("log"), ax_l.set_xticks(np.arange(len(students)) + 0.2, students, rotation=20)
+        ax_l.bar(
+            np.arange(len(students)) + k * 0.4,
+            [m for m, _ in stats],
+            0.4,
+            yerr=[s for _, s in stats],
+            label=key,
+        )
+    ax_l.set_yscale("log"), ax_l.set_xticks(np.arange(len(students)) + 0.2, labels[1:], rotation=20)
     ax_l.legend(fontsize=8), ax_l.set_title("supervised loss")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -221,26 +309,45 @@ def main(args: Args) -> dict:
     seeds = args.seeds or preset.seeds
     max_iterations = args.max_iterations or preset.max_iterations
     expert, header, source = load_expert(args.expert)
-    env_cfg = env_lib.EnvConfig(gaits=expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps))
+    env_cfg = env_lib.EnvConfig(
+        gaits=expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps)
+    )
     env_params = env_lib.make_params(env_cfg)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    record = run_record("experiments.compress", args, preset, {"expert": source, "env": dataclasses.asdict(env_cfg), "seeds": seeds,
-                                       "max_iterations": max_iterations, "rows": [list(r) for r in ROWS]})
+    record = run_record(
+        "experiments.compress",
+        args,
+        preset,
+        {
+            "expert": source,
+            "env": dataclasses.asdict(env_cfg),
+            "seeds": seeds,
+            "max_iterations": max_iterations,
+            "rows": [list(r) for r in ROWS],
+        },
+    )
     write_json(out / "config.json", record)
     start = time.perf_counter()
-    per_seed = [run_seed(env_params, expert, source, preset, args, seed, max_iterations, out) for seed in range(seeds)]
+    per_seed = [
+        run_seed(env_params, expert, source, preset, args, seed, max_iterations, out) for seed in range(seeds)
+    ]
     table = table_markdown(per_seed, preset)
-    header_line = (f"Table I on {args.expert} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "
-                   f"condition and seed, {preset.eval_steps} steps); mean +- std across seeds.\n\n")
+    header_line = (
+        f"Table I on {args.expert} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "
+        f"condition and seed, {preset.eval_steps} steps); mean +- std across seeds.\n\n"
+    )
     (out / "table.md").write_text(header_line + table)
     write_json(out / "results.json", {"per_seed": per_seed, "wall_s": time.perf_counter() - start, **record})
-    plot_table(per_seed, out / "table.png")
+    plot_table(per_seed, preset, out / "table.png")
     if args.figure4:
         from experiments import dass_figure
 
-        dass_figure.plot_knee(dass.load_dataset(out / "dass-seed0.npz"), dass.load_dataset(out / "bc-seed0.npz"),
-                              out / "figure4.png")
+        dass_figure.plot_knee(
+            dass.load_dataset(out / "dass-seed0.npz"),
+            dass.load_dataset(out / "bc-seed0.npz"),
+            out / "figure4.png",
+        )
     print(header_line + table, flush=True)
     print(f"wrote {out}/table.md, results.json, table.png, config.json ({time.perf_counter() - start:.0f} s)")
     return {"per_seed": per_seed, "table": table}

@@ -44,7 +44,10 @@ def plot_knee(dass_set: dass.Dataset, bc_set: dass.Dataset, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (ax_phase, ax_portrait) = plt.subplots(1, 2, figsize=(11, 4))
-    for data, label, color in ((dass_set, "DASS (expert noise)", "tab:green"), (bc_set, "behaviour cloning", "tab:blue")):
+    for data, label, color in (
+        (dass_set, "DASS (expert noise)", "tab:green"),
+        (bc_set, "behaviour cloning", "tab:blue"),
+    ):
         angle, vel = left_knee(data)
         ax_phase.scatter(data.phase, angle, s=6, alpha=0.5, label=label, color=color)
         ax_portrait.scatter(angle, vel, s=6, alpha=0.5, label=label, color=color)

@@ -58,12 +58,29 @@ def _grid(lo: float, hi: float, step: float = 0.1) -> tuple[float, ...]:
 
 
 PRESETS = {
-    "cpu-smoke": Preset(seeds=3, grids={"backward": (-0.2,), "in_place": (0.0,), "forward": (0.4,)},
-                        tuples_per_speed=40, validation=30, envs_per_speed=4, rollout_steps=40, eval_episodes=2,
-                        eval_steps=40, max_iterations=2000, window=500),
-    "full": Preset(seeds=3, grids={"backward": _grid(-0.4, -0.1), "in_place": (0.0,), "forward": _grid(0.1, 0.8)},
-                   tuples_per_speed=600, validation=300, envs_per_speed=16, rollout_steps=300, eval_episodes=16,
-                   eval_steps=400, max_iterations=200_000),
+    "cpu-smoke": Preset(
+        seeds=3,
+        grids={"backward": (-0.2,), "in_place": (0.0,), "forward": (0.4,)},
+        tuples_per_speed=40,
+        validation=30,
+        envs_per_speed=4,
+        rollout_steps=40,
+        eval_episodes=2,
+        eval_steps=40,
+        max_iterations=2000,
+        window=500,
+    ),
+    "full": Preset(
+        seeds=3,
+        grids={"backward": _grid(-0.4, -0.1), "in_place": (0.0,), "forward": _grid(0.1, 0.8)},
+        tuples_per_speed=600,
+        validation=300,
+        envs_per_speed=16,
+        rollout_steps=300,
+        eval_episodes=16,
+        eval_steps=400,
+        max_iterations=200_000,
+    ),
 }
 
 
@@ -93,24 +110,37 @@ def collect_union(env_params, experts: dict, preset: Preset, seed: int) -> dass.
     sets = []
     for gait, speeds in preset.grids.items():
         policy, _, source = experts[gait]
-        cfg = dass.CollectConfig(speeds=speeds, tuples_per_speed=preset.tuples_per_speed + extra,
-                                 envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
+        cfg = dass.CollectConfig(
+            speeds=speeds,
+            tuples_per_speed=preset.tuples_per_speed + extra,
+            envs_per_speed=preset.envs_per_speed,
+            steps=preset.rollout_steps,
+            seed=seed,
+        )
         sets.append(dass.collect(env_params, policy, cfg, {**source, "gait": gait}))
     return dass.union(sets)
 
 
 def per_speed_tracking(env_params, policy, speeds, preset: Preset, seed: int) -> dict:
-    """speed -> mean step tracking reward, mean speed, fall rate (deterministic policy)."""
-    speeds = np.asarray(speeds, np.float32)
-    robot_speeds = np.repeat(speeds, preset.eval_episodes)
+    """speed (the grid's float) -> mean step tracking reward, mean speed, fall rate (deterministic policy)."""
+    robot_speeds = np.repeat(np.asarray(speeds, np.float32), preset.eval_episodes)
     tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(robot_speeds))
-    ep = eval_lib.run_episodes(env_params, policy, jax.random.PRNGKey(2000 + seed), len(robot_speeds),
-                               steps=preset.eval_steps, tasks=tasks)
+    ep = eval_lib.run_episodes(
+        env_params,
+        policy,
+        jax.random.PRNGKey(2000 + seed),
+        len(robot_speeds),
+        steps=preset.eval_steps,
+        tasks=tasks,
+    )
     out = {}
     for s in speeds:
-        rows = robot_speeds == s
-        out[float(s)] = {"tracking": float(ep["mean_tracking"][rows].mean()),
-                         "speed": float(ep["mean_speed"][rows].mean()), "fall_rate": float(ep["fell"][rows].mean())}
+        rows = robot_speeds == np.float32(s)
+        out[float(s)] = {
+            "tracking": float(ep["mean_tracking"][rows].mean()),
+            "speed": float(ep["mean_speed"][rows].mean()),
+            "fall_rate": float(ep["fell"][rows].mean()),
+        }
     return out
 
 
@@ -119,33 +149,59 @@ def run_seed(env_params, experts, preset, seed, max_iterations, out: Path) -> di
     if seed == 0:
         dass.save_dataset(out / "union-seed0.npz", data)
     train, val = dass.split(data, preset.validation, seed)
-    cfg = supervised.SupervisedConfig(hidden=preset.hidden, max_iterations=max_iterations, window=preset.window,
-                                      seed=seed)
-    student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=experts["forward"][0].log_std)
-    supervised.save_student(out / "students" / f"distilled-seed{seed}.npz", student, fit, cfg, train.checksum(),
-                            command=" ".join(["python -m experiments.distill", *sys.argv[1:]]),
-                            extra={"sources": list(data.sources), "union_gaits": list(UNION_GAITS)})
+    cfg = supervised.SupervisedConfig(
+        hidden=preset.hidden, max_iterations=max_iterations, window=preset.window, seed=seed
+    )
+    student, fit = supervised.train_on_dataset(
+        train, cfg, validation=val, log_std=experts["forward"][0].log_std
+    )
+    supervised.save_student(
+        out / "students" / f"distilled-seed{seed}.npz",
+        student,
+        fit,
+        cfg,
+        train.checksum(),
+        command=" ".join(["python -m experiments.distill", *sys.argv[1:]]),
+        extra={"sources": list(data.sources), "union_gaits": list(UNION_GAITS)},
+    )
     all_speeds = [s for speeds in preset.grids.values() for s in speeds]
-    result = {"train_loss": fit.train_loss, "validation_loss": fit.validation_loss, "iterations": fit.iterations,
-              "distilled": per_speed_tracking(env_params, student, all_speeds, preset, seed), "experts": {}}
+    result = {
+        "train_loss": fit.train_loss,
+        "validation_loss": fit.validation_loss,
+        "iterations": fit.iterations,
+        "distilled": per_speed_tracking(env_params, student, all_speeds, preset, seed),
+        "experts": {},
+    }
     for gait, speeds in preset.grids.items():
         result["experts"].update(per_speed_tracking(env_params, experts[gait][0], speeds, preset, seed))
-    print(f"seed {seed}: train {fit.train_loss:.2e} val {fit.validation_loss:.2e} iterations {fit.iterations}",
-          flush=True)
+    print(
+        f"seed {seed}: train {fit.train_loss:.2e} val {fit.validation_loss:.2e} iterations {fit.iterations}",
+        flush=True,
+    )
     return result
 
 
 def table_markdown(per_seed: list[dict], grids: dict) -> str:
-    lines = ["| speed (m/s) | expert | expert tracking | distilled tracking | expert speed | distilled speed "
-             "| expert falls | distilled falls |", "|---" * 8 + "|"]
+    lines = [
+        "| speed (m/s) | expert | expert tracking | distilled tracking | expert speed | distilled speed "
+        "| expert falls | distilled falls |",
+        "|---" * 8 + "|",
+    ]
     for gait, speeds in grids.items():
         for s in speeds:
             cell = lambda who, key: mean_std([r[who][float(s)][key] for r in per_seed])  # noqa: E731
-            values = [cell(w, k) for k in ("tracking", "speed", "fall_rate") for w in ("experts", "distilled")]
-            lines.append(f"| {s:+.2f} | {gait} | " + " | ".join(f"{m:.3f} +- {d:.3f}" for m, d in values) + " |")
+            values = [
+                cell(w, k) for k in ("tracking", "speed", "fall_rate") for w in ("experts", "distilled")
+            ]
+            lines.append(
+                f"| {s:+.2f} | {gait} | " + " | ".join(f"{m:.3f} +- {d:.3f}" for m, d in values) + " |"
+            )
     losses = [(r["train_loss"], r["validation_loss"]) for r in per_seed]
     (tm, ts), (vm, vs) = mean_std([t for t, _ in losses]), mean_std([v for _, v in losses])
-    return "\n".join(lines) + f"\n\nstudent loss: training {tm:.2e} +- {ts:.1e}, validation {vm:.2e} +- {vs:.1e}\n"
+    return (
+        "\n".join(lines)
+        + f"\n\nstudent loss: training {tm:.2e} +- {ts:.1e}, validation {vm:.2e} +- {vs:.1e}\n"
+    )
 
 
 def plot_tracking(per_seed: list[dict], grids: dict, path: Path) -> Path:
@@ -156,11 +212,16 @@ def plot_tracking(per_seed: list[dict], grids: dict, path: Path) -> Path:
 
     speeds = [s for g in grids.values() for s in g]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for ax, key, label in zip(axes, ("tracking", "speed", "fall_rate"),
-                              ("mean step tracking reward", "mean speed (m/s)", "fall rate")):
+    for ax, key, label in zip(
+        axes,
+        ("tracking", "speed", "fall_rate"),
+        ("mean step tracking reward", "mean speed (m/s)", "fall rate"),
+    ):
         for who, name in (("experts", "expert"), ("distilled", "distilled (64, 64)")):
             stats = [mean_std([r[who][float(s)][key] for r in per_seed]) for s in speeds]
-            ax.errorbar(speeds, [m for m, _ in stats], yerr=[d for _, d in stats], marker="o", capsize=3, label=name)
+            ax.errorbar(
+                speeds, [m for m, _ in stats], yerr=[d for _, d in stats], marker="o", capsize=3, label=name
+            )
         if key == "speed":
             ax.plot(speeds, speeds, "k:", label="command")
         ax.set_xlabel("commanded speed (m/s)"), ax.set_ylabel(label), ax.legend(fontsize=8)
@@ -177,31 +238,51 @@ def main(args: Args) -> dict:
     preset = preset_of(args.preset, PRESETS)
     seeds = args.seeds or preset.seeds
     max_iterations = args.max_iterations or preset.max_iterations
-    experts = {"in_place": load_expert(args.in_place), "forward": load_expert(args.forward),
-               "backward": load_expert(args.backward)}
+    experts = {
+        "in_place": load_expert(args.in_place),
+        "forward": load_expert(args.forward),
+        "backward": load_expert(args.backward),
+    }
     for gait, (_, header, source) in experts.items():
         if gait not in expert_gaits(header):
-            print(f"warning: the {gait} expert {source['expert']} was trained on gaits {expert_gaits(header)}")
+            print(
+                f"warning: the {gait} expert {source['expert']} was trained on gaits {expert_gaits(header)}"
+            )
     env_cfg = env_lib.EnvConfig(gaits=UNION_GAITS, max_steps=max(preset.rollout_steps, preset.eval_steps))
     env_params = env_lib.make_params(env_cfg)
     check_gaits(env_params, preset.grids)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    record = run_record("experiments.distill", args, preset, {
-        "experts": {g: e[2] for g, e in experts.items()}, "env": dataclasses.asdict(env_cfg), "seeds": seeds,
-        "max_iterations": max_iterations})
+    record = run_record(
+        "experiments.distill",
+        args,
+        preset,
+        {
+            "experts": {g: e[2] for g, e in experts.items()},
+            "env": dataclasses.asdict(env_cfg),
+            "seeds": seeds,
+            "max_iterations": max_iterations,
+        },
+    )
     write_json(out / "config.json", record)
     start = time.perf_counter()
     per_seed = [run_seed(env_params, experts, preset, seed, max_iterations, out) for seed in range(seeds)]
     table = table_markdown(per_seed, preset.grids)
-    title = (f"Distillation into {preset.hidden} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "
-             f"speed and seed, {preset.eval_steps} steps); mean +- std across seeds.\n\n")
+    title = (
+        f"Distillation into {preset.hidden} ({args.preset}, {seeds} seeds, "
+        f"{preset.eval_episodes} episodes per speed and seed, {preset.eval_steps} steps); "
+        "mean +- std across seeds.\n\n"
+    )
     (out / "table.md").write_text(title + table)
-    write_json(out / "results.json", {"per_seed": json.loads(json.dumps(per_seed)), "wall_s": time.perf_counter() - start,
-                                      **record})
+    write_json(
+        out / "results.json",
+        {"per_seed": json.loads(json.dumps(per_seed)), "wall_s": time.perf_counter() - start, **record},
+    )
     plot_tracking(per_seed, preset.grids, out / "tracking.png")
     print(title + table, flush=True)
-    print(f"wrote {out}/table.md, results.json, tracking.png, config.json ({time.perf_counter() - start:.0f} s)")
+    print(
+        f"wrote {out}/table.md, results.json, tracking.png, config.json ({time.perf_counter() - start:.0f} s)"
+    )
     return {"per_seed": per_seed, "table": table}
 
 

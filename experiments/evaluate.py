@@ -48,8 +48,9 @@ def main(args: Args) -> dict:
     result = {"policy": str(args.policy), "gaits": params.cfg.gaits, **eval_lib.summarize(ep)}
     result["goal_passed"] = eval_lib.GoalCheck().passed(result)
     if args.robustness:
-        result["robustness"] = eval_lib.robustness(params, policy, jax.random.PRNGKey(args.seed + 1), args.episodes,
-                                                  seeds=args.seeds, steps=args.steps)
+        key = jax.random.PRNGKey(args.seed + 1)
+        result["robustness"] = eval_lib.robustness(params, policy, key, args.episodes, seeds=args.seeds,
+                                                   steps=args.steps)
     print(json.dumps(result, indent=None if args.json else 1))
     return result
 

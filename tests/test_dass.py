@@ -18,8 +18,15 @@ from dass_mjx import env as E
 from dass_mjx import evaluate as ev
 
 SPEEDS = (0.2, 0.6)
-COLLECT = dass.CollectConfig(speeds=SPEEDS, tuples_per_speed=16, envs_per_speed=2, steps=12, action_std=0.1,
-                             survived_only=False, seed=3)
+COLLECT = dass.CollectConfig(
+    speeds=SPEEDS,
+    tuples_per_speed=16,
+    envs_per_speed=2,
+    steps=12,
+    action_std=0.1,
+    survived_only=False,
+    seed=3,
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,9 +53,16 @@ def collected(params, policy):
 def synthetic(n=12, source_name="a", seed=0, obs_size=E.OBS_SIZE):
     rng = np.random.default_rng(seed)
     return dass.make_dataset(
-        [{"expert": source_name}], obs=rng.normal(size=(n, obs_size)), action=rng.normal(size=(n, 10)),
-        speed=np.full(n, 0.4), phase=np.arange(n) % 28, episode=np.arange(n) // 4, step=np.arange(n) % 4,
-        episode_fell=np.zeros(n, bool), source=np.zeros(n))
+        [{"expert": source_name}],
+        obs=rng.normal(size=(n, obs_size)),
+        action=rng.normal(size=(n, 10)),
+        speed=np.full(n, 0.4),
+        phase=np.arange(n) % 28,
+        episode=np.arange(n) // 4,
+        step=np.arange(n) % 4,
+        episode_fell=np.zeros(n, bool),
+        source=np.zeros(n),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -138,15 +152,29 @@ def _with_checksum(header, flat):
 
 
 BAD_FILES = {
-    "truncated": (lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]), "truncated or corrupted"),
+    "truncated": (
+        lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]),
+        "truncated or corrupted",
+    ),
     "garbage": (lambda p: p.write_bytes(b"not a zip file at all"), "not a readable"),
-    "checksum": (lambda p: _rewrite(p, lambda h, f: (h, {**f, "action": f["action"] + 1.0})), "checksum mismatch"),
+    "checksum": (
+        lambda p: _rewrite(p, lambda h, f: (h, {**f, "action": f["action"] + 1.0})),
+        "checksum mismatch",
+    ),
     "schema": (lambda p: _rewrite(p, lambda h, f: ({**h, "schema": "other/9"}, f)), "schema"),
-    "obs_size": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "obs": f["obs"][:, :84]})), "observation size"),
+    "obs_size": (
+        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "obs": f["obs"][:, :84]})),
+        "observation size",
+    ),
     "layout": (lambda p: _rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
-    "lengths": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})), "mismatched array lengths"),
-    "missing_array": (lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {k: v for k, v in f.items() if k != "phase"})),
-                      "missing arrays"),
+    "lengths": (
+        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})),
+        "mismatched array lengths",
+    ),
+    "missing_array": (
+        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {k: v for k, v in f.items() if k != "phase"})),
+        "missing arrays",
+    ),
 }
 
 
@@ -219,8 +247,9 @@ def test_trainer_recovers_a_small_teacher(tmp_path):
     obs, act = teacher_data(5000)
     cfg = supervised.SupervisedConfig(hidden=(64, 64), learning_rate=3e-3, max_iterations=20_000)
     log_std = jp.full((10,), -1.5)
-    student, fit = supervised.train_policy(obs[:4000], act[:4000], cfg, validation=(obs[4000:], act[4000:]),
-                                           log_std=log_std)
+    student, fit = supervised.train_policy(
+        obs[:4000], act[:4000], cfg, validation=(obs[4000:], act[4000:]), log_std=log_std
+    )
     scale = float(np.mean(np.sum((act - act.mean(0)) ** 2, axis=1)))  # the loss of predicting the mean
     assert fit.train_loss < 0.01 * scale and fit.validation_loss < 0.02 * scale
     held_out = supervised.predict(student, obs[4000:])
