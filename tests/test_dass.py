@@ -97,15 +97,30 @@ def test_exactly_n_tuples_per_speed_with_metadata(collected):
         assert data.step.max() < 8 and data.phase.max() < E.PHASES  # env max_steps 8: episodes restart
 
 
-def test_survived_only_drops_fallen_episodes_or_says_too_few(params, policy, collected):
-    noisy, _ = collected
-    kept_cfg = dataclasses.replace(COLLECT, survived_only=True)
-    try:
-        kept = dass.collect(params, policy, kept_cfg)
-    except dass.CollectionError as err:
-        assert "too few kept tuples" in str(err)
-        return
-    assert not kept.episode_fell.any()
+def test_survived_only_drops_fallen_episodes_or_says_too_few(params, policy):
+    # Strong action noise makes the robots fall within the 12 steps (same shapes: no new compile).
+    shaky = dataclasses.replace(COLLECT, action_std=0.5)
+    everything = dass.collect(params, policy, shaky)
+    kept = dass.collect(params, policy, dataclasses.replace(shaky, survived_only=True))
+    assert everything.episode_fell.any() and not kept.episode_fell.any()
+    assert len(kept) == len(everything) and all(k < 24 for k in kept.sources[0]["kept_per_speed"])
+    with pytest.raises(dass.CollectionError, match="too few kept tuples"):
+        dass.collect(params, policy, dataclasses.replace(shaky, action_std=1.0, survived_only=True))
+
+
+def test_selection_takes_n_kept_tuples_per_speed_in_robot_step_order():
+    steps, speeds, envs = 5, 2, 3
+    ids = jp.arange(steps * speeds * envs).reshape(steps, speeds * envs)  # (step, robot)
+    keep = (ids % 3) != 0
+    out = dass._select_per_speed({"id": ids}, keep, jax.random.PRNGKey(0), speeds, envs, 4)
+    chosen, kept = np.asarray(out["id"]), np.asarray(ids)[np.asarray(keep)]
+    assert chosen.shape == (speeds, 4) and np.isin(chosen, kept).all()
+    robots = chosen % (speeds * envs)
+    assert (robots[0] < envs).all() and (robots[1] >= envs).all()  # robots grouped by speed
+    order = robots * steps + chosen // (speeds * envs)  # (robot, step) position
+    assert (np.diff(order, axis=1) > 0).all()
+    per_speed = np.asarray(keep).reshape(steps, speeds, envs).sum((0, 2))
+    np.testing.assert_array_equal(out["kept_per_speed"], per_speed)
 
 
 def test_episode_outcome_is_carried_back_over_its_steps():
