@@ -146,3 +146,12 @@ def load_policy(path: str | Path) -> tuple[Policy, dict]:
     normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std)
     policy = Policy(actor=actor, normalizer=normalizer, log_std=jp.asarray(flat["log_std"]), hidden=tuple(header["hidden"]))
     return policy, header
+
+
+def record_metadata(path: str | Path, **entries) -> Path:
+    """Add entries to a policy file's metadata (e.g. its evaluation); the weights are untouched.
+
+    The file is validated first and rewritten atomically, so a failure leaves it as it was.
+    """
+    policy, header = load_policy(path)
+    return save_policy(path, policy, {**header.get("metadata", {}), **entries})

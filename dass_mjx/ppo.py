@@ -132,12 +132,17 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     critic = networks.critic_net(cfg.critic_hidden).init(k_critic, dummy)
     log_std = jp.full((10,), cfg.log_std, jp.float32)
     actor_tx, critic_tx = _optimizers(cfg)
-    env_state = jax.vmap(functools.partial(env_lib.reset, env_params))(jax.random.split(k_env, cfg.num_envs))
+    env_state = _reset_batch(env_params, jax.random.split(k_env, cfg.num_envs))
     return TrainState(
         actor=actor, critic=critic, log_std=log_std, actor_opt=actor_tx.init((actor, log_std)),
         critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(env_lib.OBS_SIZE),
         env_state=env_state, rng=k_next, iteration=jp.int32(0), env_steps=jp.int32(0),
     )
+
+
+@jax.jit
+def _reset_batch(env_params, keys):
+    return jax.vmap(env_lib.reset, in_axes=(None, 0))(env_params, keys)
 
 
 def gaussian_log_prob(x, mean, log_std):
@@ -212,8 +217,13 @@ def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
                    "approx_kl": jp.mean((ratio - 1) - jp.log(ratio)), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
 
 
-def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
-    """The whole training iteration as one pure function (ts, dass) -> (ts, metrics); jit it."""
+def make_train_iteration(cfg: PPOConfig):
+    """The whole training iteration as one pure function (env_params, ts, dass) -> (ts, metrics); jit it.
+
+    The env params are an argument, not a closure, so the model and reference tables are not baked
+    into the program as constants: experts of different gaits share one compiled program (and the
+    persistent compilation cache), and XLA does not spend its compile time folding them.
+    """
     actor_tx, critic_tx = _optimizers(cfg)
     grad_fn = jax.grad(functools.partial(loss_fn, cfg), argnums=(0, 1), has_aux=True)
 
@@ -231,7 +241,7 @@ def make_train_iteration(cfg: PPOConfig, env_params: env_lib.EnvParams):
         critic = optax.apply_updates(critic, upd)
         return (actor, log_std, critic, actor_opt, critic_opt), metrics
 
-    def iteration(ts: TrainState, dass: DassData):
+    def iteration(env_params: env_lib.EnvParams, ts: TrainState, dass: DassData):
         key, k_roll, k_epochs = jax.random.split(ts.rng, 3)
         env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
         advantage, target = gae(cfg, traj, last_value)

@@ -36,6 +36,9 @@ class TrainConfig:
     eval_envs: int = 128
     num_devices: int | None = None  # None: all local devices
     time_budget_s: float | None = None  # stop (with a checkpoint) once this much wall-clock has passed
+    # False: checkpoints leave out the env state (MBs instead of ~30 KB per env), so they can be
+    # carried between machines; a resume from one restarts the episodes (RSI), so it is not exact.
+    checkpoint_env_state: bool = True
 
     def validate(self) -> "TrainConfig":
         self.env.validate()
@@ -79,7 +82,8 @@ def shard_train_state(ts: ppo.TrainState, mesh: Mesh) -> ppo.TrainState:
 def _comparable(cfg_json: dict) -> dict:
     # What must match for a resume: everything but the length and scheduling of the run.
     return {k: v for k, v in cfg_json.items() if k not in ("iterations", "checkpoint_every", "eval_every",
-                                                           "time_budget_s", "num_devices")}
+                                                           "time_budget_s", "num_devices",
+                                                           "checkpoint_env_state")}
 
 
 class Run:
@@ -115,16 +119,23 @@ class Run:
     # Orbax cannot store zero-size arrays (MJX data has a few); the train state is saved as a flat
     # dict of its non-empty leaves and rebuilt on restore from a freshly initialized template.
     def save(self, ts: ppo.TrainState):
-        self.manager.save(int(ts.iteration), args=ocp.args.StandardSave(_leaf_dict(ts)))
+        leaves = _leaf_dict(ts if self.cfg.checkpoint_env_state else ts.replace(env_state=None))
+        self.manager.save(int(ts.iteration), args=ocp.args.StandardSave(leaves))
         self.manager.wait_until_finished()
 
     def restore(self, template: ppo.TrainState) -> ppo.TrainState | None:
         step = self.manager.latest_step()
         if step is None:
             return None
-        saved = self.manager.restore(step, args=ocp.args.StandardRestore(_leaf_dict(template)))
-        leaves, treedef = jax.tree.flatten(template)
-        return jax.tree.unflatten(treedef, [saved.get(str(i), leaf) for i, leaf in enumerate(leaves)])
+        saved = self.manager.restore(step, args=ocp.args.StandardRestore())  # flat dict keyed by leaf path
+        expected = _leaf_dict(template)
+        unknown = sorted(set(saved) - set(expected))
+        if unknown:
+            raise CheckpointMismatch(f"checkpoint {self.dir / 'checkpoints' / str(step)} does not fit this train state; "
+                                     f"unexpected entries: {unknown[:5]}")
+        paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+        # Leaves absent from the checkpoint (the env state of a portable checkpoint) keep the template's.
+        return jax.tree.unflatten(treedef, [_as_like(saved.get(_leaf_name(k)), leaf) for k, leaf in paths])
 
     def truncate_metrics(self, iteration: int):
         # Metrics logged after the checkpoint we resume from are dropped, so the log reads as one run.
@@ -135,7 +146,20 @@ class Run:
 
 
 def _leaf_dict(tree) -> dict:
-    return {str(i): leaf for i, leaf in enumerate(jax.tree.leaves(tree)) if leaf.size > 0}
+    return {_leaf_name(k): leaf for k, leaf in jax.tree_util.tree_flatten_with_path(tree)[0] if np.size(leaf) > 0}
+
+
+def _leaf_name(path) -> str:
+    # "actor.params.Dense_0.kernel": plain names, safe as orbax keys.
+    return ".".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
+
+
+def _as_like(saved, template):
+    if saved is None:
+        return template
+    if np.shape(saved) != np.shape(template):
+        raise CheckpointMismatch(f"checkpoint leaf of shape {np.shape(saved)} where the run expects {np.shape(template)}")
+    return jp.asarray(saved, dtype=jp.asarray(template).dtype)
 
 
 def _jsonable(x):
@@ -154,7 +178,7 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo.DassData | None = None,
-          progress: bool = True, on_eval=None) -> tuple[ppo.TrainState, list[dict]]:
+          progress: bool = True, on_eval=None, on_checkpoint=None) -> tuple[ppo.TrainState, list[dict]]:
     """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl)."""
     cfg.validate()
     if dass is None and cfg.ppo.dass_weight > 0:
@@ -171,7 +195,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             run.truncate_metrics(int(ts.iteration))
     dass = dass if dass is not None else ppo.DassData.empty()
     dass = jax.device_put(dass, NamedSharding(mesh, P()))
-    iteration = jax.jit(ppo.make_train_iteration(cfg.ppo, env_params), donate_argnums=(0,))
+    # Outputs keep the inputs' shardings, so the second iteration reuses the first one's program.
+    ts_shardings = jax.tree.map(lambda x: x.sharding, ts)
+    iteration = jax.jit(ppo.make_train_iteration(cfg.ppo), donate_argnums=(1,),
+                        out_shardings=(ts_shardings, NamedSharding(mesh, P())))
     eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
@@ -179,7 +206,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     compile_s = None
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
-        ts, metrics = iteration(ts, dass)
+        ts, metrics = iteration(env_params, ts, dass)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         compile_s = dt if compile_s is None else compile_s
@@ -202,6 +229,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or out_of_time:
             run.save(ts)
             last_good = it
+            if on_checkpoint is not None:
+                on_checkpoint(ts, history)
         if out_of_time:
             break
     bar(None, None)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -32,6 +33,7 @@ class Args:
     robustness: bool = False
     seeds: int = 1  # robustness batches, each with its own speeds and phases
     json: bool = False
+    record: bool = False  # also store the result in the policy file's metadata under "evaluation"
 
 
 def env_config_of(header: dict, args: Args) -> env_lib.EnvConfig:
@@ -51,6 +53,9 @@ def main(args: Args) -> dict:
         key = jax.random.PRNGKey(args.seed + 1)
         result["robustness"] = eval_lib.robustness(params, policy, key, args.episodes, seeds=args.seeds,
                                                    steps=args.steps)
+    if args.record:
+        command = " ".join(["python -m experiments.evaluate", *sys.argv[1:]])
+        networks.record_metadata(args.policy, evaluation={**result, "command": command})
     print(json.dumps(result, indent=None if args.json else 1))
     return result
 

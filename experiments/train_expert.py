@@ -27,8 +27,11 @@ PRESETS = {
     "cpu-smoke": dict(ppo=ppo.PPOConfig(num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2,
                                         actor_hidden=(64, 64), critic_hidden=(64, 64)),
                       iterations=6, checkpoint_every=3, eval_every=3, eval_envs=8),
-    "gpu": dict(ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
-                iterations=1000, checkpoint_every=50, eval_every=100, eval_envs=256),
+    "gpu": dict(ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+                iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
+    # Half the envs, the same minibatch size: about as much progress per iteration at half its cost.
+    "gpu-small": dict(ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
+                      iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
 }
 
 
@@ -49,21 +52,27 @@ class Args:
     iterations: int | None = None
     seed: int = 0
     time_budget_s: float | None = None
-    policy_out: Path | None = None  # also write the final policy here (.npz), with its provenance
+    eval_every: int | None = None
+    portable_checkpoints: bool = False  # leave the env state out of checkpoints (small, carriable; inexact resume)
+    policy_out: Path | None = None  # also write the policy here (.npz, with its provenance) at each checkpoint
 
 
 def main(args: Args) -> dict:
-    overrides = {k: v for k, v in (("iterations", args.iterations), ("time_budget_s", args.time_budget_s)) if v is not None}
-    cfg = preset_config(args.expert, args.preset, seed=args.seed, **overrides)
+    overrides = {k: v for k, v in (("iterations", args.iterations), ("time_budget_s", args.time_budget_s),
+                                   ("eval_every", args.eval_every)) if v is not None}
+    cfg = preset_config(args.expert, args.preset, seed=args.seed, checkpoint_env_state=not args.portable_checkpoints,
+                        **overrides)
     out = args.out or Path("runs") / f"{args.expert}-{args.preset}"
-    ts, history = train.train(cfg, out, resume=args.resume)
-    summary = {"expert": args.expert, "preset": args.preset, "iterations": int(ts.iteration),
-               "env_steps": int(ts.iteration) * cfg.ppo.batch_size, "final": history[-1] if history else None}
-    if args.policy_out:
+    command = " ".join(["python -m experiments.train_expert", *sys.argv[1:]])
+
+    def write_policy(ts, history):
         from dass_mjx import provenance
 
-        provenance.save_trained_policy(args.policy_out, ts.policy(cfg.ppo.actor_hidden), cfg, history,
-                                       command=" ".join(["python -m experiments.train_expert", *sys.argv[1:]]))
+        provenance.save_trained_policy(args.policy_out, ts.policy(cfg.ppo.actor_hidden), cfg, history, command=command)
+
+    ts, history = train.train(cfg, out, resume=args.resume, on_checkpoint=write_policy if args.policy_out else None)
+    summary = {"expert": args.expert, "preset": args.preset, "iterations": int(ts.iteration),
+               "env_steps": int(ts.iteration) * cfg.ppo.batch_size, "final": history[-1] if history else None}
     print(json.dumps(summary, indent=1, default=str))
     return summary
 
