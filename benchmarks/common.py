@@ -19,6 +19,7 @@ import numpy as np
 from cassie_model import robot
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
+RESULTS_DIR_ENV = "DASS_MJX_RESULTS_DIR"  # smoke runs (CI) point this elsewhere, keeping committed results
 REPO_DIR = Path(__file__).resolve().parent.parent
 
 
@@ -82,6 +83,8 @@ def device_info() -> dict:
         "project": _version("dass-mjx"),
         "git_commit": _git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # Set: compile times may be persistent-cache hits rather than compiles.
+        "compilation_cache": jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR"),
     }
 
 
@@ -100,9 +103,34 @@ def print_device() -> dict:
     return info
 
 
+def results_dir() -> Path:
+    """Where results go: $DASS_MJX_RESULTS_DIR if set (subprocess benchmarks inherit it), else
+    benchmarks/results."""
+    override = os.environ.get(RESULTS_DIR_ENV)
+    return Path(override) if override else RESULTS_DIR
+
+
+def result_path(name: str, suffix: str = ".json", info: dict | None = None) -> Path:
+    return results_dir() / f"{name}-{device_slug(info)}{suffix}"
+
+
+def peak_memory() -> dict:
+    """Peak memory of this process so far: the accelerator's peak_bytes_in_use where the backend
+    reports it, and the host's max resident set size (Linux reports KiB)."""
+    import resource
+
+    import jax
+
+    out = {"host_maxrss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    stats = jax.devices()[0].memory_stats() if jax.default_backend() != "cpu" else None
+    if stats and "peak_bytes_in_use" in stats:
+        out["device_peak_bytes"] = int(stats["peak_bytes_in_use"])
+    return out
+
+
 def write_result(name: str, payload: dict) -> Path:
-    """Write benchmarks/results/<name>-<device-slug>.json: the payload (with its 'config') plus
-    device info and a timestamp."""
+    """Write <results dir>/<name>-<device-slug>.json: the payload (with its 'config') plus device
+    info and a timestamp."""
     info = device_info()
     record = {
         "name": name,
@@ -110,8 +138,8 @@ def write_result(name: str, payload: dict) -> Path:
         "device": info,
         **payload,
     }
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    path = RESULTS_DIR / f"{name}-{device_slug(info)}.json"
+    path = result_path(name, info=info)
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=2, default=_to_json) + "\n")
     print(f"wrote {path}", flush=True)
     return path

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from benchmarks.common import RESULTS_DIR, configure_xla, device_slug, home_data, print_device, write_result
+from benchmarks.common import configure_xla, home_data, print_device, write_result
 from cassie_model import robot
 
 GPU_BATCH_SIZES = (1, 64, 256, 1024, 4096, 8192, 16384)
@@ -163,7 +163,7 @@ def plot(results: dict, path) -> None:
     print(f"wrote {path}")
 
 
-def main(argv=None) -> None:
+def main(argv=None):
     configure_xla()
     info = print_device()
     args = parse_args(argv)
@@ -187,8 +187,9 @@ def main(argv=None) -> None:
                "device_kind": info["device_kind"], "native_threads": args.native_threads,
                "native_ctrl": "zero (rollout is open loop)", "mjx": mjx_rows, "native": native_rows}
     name = "physics-quick" if args.quick else "physics"  # a smoke run never overwrites the real one
-    write_result(name, {"config": config, "results": results})
-    plot(results, RESULTS_DIR / f"{name}-{device_slug(info)}.png")
+    path = write_result(name, {"config": config, "results": results})
+    plot(results, path.with_suffix(".png"))
+    return path
 
 
 if __name__ == "__main__":

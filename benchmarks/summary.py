@@ -1,0 +1,168 @@
+"""SUMMARY.md from every result JSON in a results directory (CPU and GPU alike).
+
+    python -m benchmarks.summary [--results-dir DIR]
+
+One short table per benchmark; each row names the device and where its numbers came from. A
+file this module has no table for is still listed, with its top-level keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from benchmarks import common
+
+
+def _num(x, digits: int = 0) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return f"{x:,.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return out + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+
+
+def _device(rec: dict) -> str:
+    d = rec.get("device", {})
+    kind = d.get("device_kind", "?")
+    kind = f"CPU {d.get('cpu', '')} ({d.get('cpu_cores', '?')} cores)" if kind == "cpu" else kind
+    return f"{kind}; jax {d.get('jax', '?')}, mujoco {d.get('mujoco', '?')}"
+
+
+def _origin(rec: dict) -> str:
+    return rec.get("source") or f"measured {rec.get('timestamp', '?')} (commit {rec.get('device', {}).get('git_commit')})"
+
+
+def physics(rec: dict) -> list[str]:
+    res = rec["results"]
+    native = {r["batch"]: r["steps_per_s"] for r in res.get("native", [])}
+    rows = [[r["batch"], _num(r["steps_per_s"]), _num(native.get(r["batch"])), _num(r.get("compile_s"), 1)]
+            for r in res["mjx"]]
+    head = f"dt {res['timestep']} s, {res['solver']} x{res['iterations']}, native on {res['native_threads']} threads"
+    return [head, ""] + _table(["batch", "MJX steps/s", "native MuJoCo steps/s", "MJX compile s"], rows)
+
+
+def env_overhead(rec: dict) -> list[str]:
+    rows = [[r["batch"], _num(r["control_steps_per_s"]), _num(r["env_physics_steps_per_s"]),
+             _num(r["raw_physics_steps_per_s"]), _num(r["ratio"], 3), f"{_num(r['env_compile_s'], 1)} / "
+             f"{_num(r['raw_compile_s'], 1)}"] for r in rec["results"]]
+    cfg = rec["config"]
+    head = f"{cfg['actions']} actions, {rec['results'][0]['substeps']} substeps per control step, {cfg['control_steps']} control steps per scan"
+    return [head, ""] + _table(["envs", "control steps/s", "= physics steps/s", "raw mjx.step steps/s",
+                                "ratio", "compile s env / raw"], rows)
+
+
+def _peak(r: dict) -> str:
+    b = r.get("device_peak_bytes", r.get("host_maxrss_bytes"))
+    where = "GPU" if "device_peak_bytes" in r else "host RSS"
+    return "-" if b is None else f"{b / 2**30:.2f} GiB {where}"
+
+
+def training(rec: dict) -> list[str]:
+    rows = [[r.get("impl", "ours"), r.get("expert", "-"), r["num_envs"], "x".join(map(str, r["hidden"])),
+             f"{r['unroll']}/{r['minibatches']}/{r['epochs']}", _num(r["steps_per_s"]),
+             _num(r.get("compile_s", r.get("first_iteration_s")), 1), _peak(r)] for r in rec["results"]]
+    out = _table(["impl", "expert", "envs", "hidden", "unroll/minibatches/epochs", "env steps/s incl. learning",
+                  "compile s (or first iteration)", "peak memory"], rows)
+    if rec.get("not_measured"):
+        out += ["", f"Not measured: {rec['not_measured']}"]
+    return out
+
+
+def time_to_walk(rec: dict) -> list[str]:
+    r, c = rec["results"], rec["config"]
+    rows = [[c["expert"], c["num_envs"], _num(r["goal_met"]), r["iterations"], f"{r['env_steps'] / 1e6:.1f} M",
+             _num(r["wall_s_incl_compile"]), f"it {r['first_episode_length_over_390']['iteration']} "
+             f"({_num(r['first_episode_length_over_390']['wall_s'])} s)", rec["seeds"]]]
+    return _table(["expert", "envs", "goal met", "iterations", "env steps", "wall s incl. compile",
+                   "episode length > 390 first", "seeds"], rows) + ["", rec.get("seeds_note", "")]
+
+
+def dass(rec: dict) -> list[str]:
+    rows = [[r["envs"], r["steps"], _num(r["tuples_per_s"]), _num(r["compile_and_first_s"], 1)] for r in rec["collection"]]
+    c = rec["compression"]
+    return _table(["envs", "steps", "tuples/s", "compile + first s"], rows) + [
+        "", f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s incl. "
+        f"compile ({c['iterations']} iterations, {c['stopped_by']})."]
+
+
+def policy_latency(rec: dict) -> list[str]:
+    rows = [[size, _num(r["pd_targets_mirrored_half"]["median_us"], 1), _num(r["mlp_mean_action"]["median_us"], 1),
+             _num(r.get("meets_goal"))] for size, r in rec["results"].items()]
+    return _table(["policy", "full call us (median)", "MLP alone us", f"<= {rec['config']['goal_us']} us"], rows)
+
+
+def timestep(rec: dict) -> list[str]:
+    c = rec.get("chosen", {})
+    return [f"Chosen: dt {c.get('timestep')} s, {c.get('solver')} solver, {c.get('iterations')} iterations "
+            f"(largest passing dt {c.get('largest_passing_dt')})."]
+
+
+FORMATTERS = {"physics": physics, "env-overhead": env_overhead, "training": training, "time-to-walk": time_to_walk,
+              "dass": dass, "policy-latency": policy_latency, "timestep": timestep}
+TITLES = {"physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
+          "env-overhead": "Env overhead: env control steps vs raw physics steps",
+          "training": "Training throughput (PPO iteration incl. rollout and learning)",
+          "time-to-walk": "Time to walk (forward expert meets the issue-4 goal)",
+          "dass": "DASS collection and supervised compression",
+          "policy-latency": "Numpy policy latency (one core)",
+          "timestep": "Timestep study"}
+
+
+def load(results_dir: Path) -> list[tuple[Path, dict]]:
+    out = []
+    for path in sorted(results_dir.glob("*.json")):
+        try:
+            out.append((path, json.loads(path.read_text())))
+        except (OSError, json.JSONDecodeError) as err:
+            print(f"skipping {path}: {err}")
+    return out
+
+
+def _base_name(rec: dict, path: Path) -> str:
+    return rec.get("name", path.stem).removesuffix("-quick")
+
+
+def render(records: list[tuple[Path, dict]]) -> str:
+    lines = ["# Benchmark summary", "",
+             "Generated by `python -m benchmarks.summary` from every JSON in this directory; "
+             "benchmarks/README.md says what each number means.", ""]
+    order = list(FORMATTERS) + sorted({_base_name(r, p) for p, r in records} - set(FORMATTERS))
+    for name in order:
+        group = [(p, r) for p, r in records if _base_name(r, p) == name]
+        if not group:
+            continue
+        lines += [f"## {TITLES.get(name, name)}", ""]
+        for path, rec in group:
+            lines += [f"**{path.name}**: {_device(rec)}. {_origin(rec)}.", ""]
+            fmt = FORMATTERS.get(name)
+            try:
+                lines += fmt(rec) if fmt else [f"Keys: {', '.join(rec)}"]
+            except (KeyError, TypeError, IndexError) as err:  # an older layout: still listed
+                lines += [f"(no table: unexpected layout, {type(err).__name__} {err})"]
+            lines.append("")
+    return "\n".join(lines)
+
+
+def write_summary(results_dir: Path | None = None) -> Path:
+    results_dir = Path(results_dir or common.results_dir())
+    path = results_dir / "SUMMARY.md"
+    path.write_text(render(load(results_dir)))
+    print(f"wrote {path}", flush=True)
+    return path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results-dir", type=Path, default=None)
+    return write_summary(parser.parse_args(argv).results_dir)
+
+
+if __name__ == "__main__":
+    main()
