@@ -178,8 +178,12 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo.DassData | None = None,
-          progress: bool = True, on_eval=None, on_checkpoint=None) -> tuple[ppo.TrainState, list[dict]]:
-    """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl)."""
+          progress: bool = True, on_eval=None, on_checkpoint=None,
+          init_policy: networks.Policy | None = None) -> tuple[ppo.TrainState, list[dict]]:
+    """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl).
+
+    init_policy: start the actor, log-std and normalizer from this policy (fine-tuning); a resume's
+    checkpoint wins over it."""
     cfg.validate()
     if dass is None and cfg.ppo.dass_weight > 0:
         raise ppo.ConfigError("dass_weight > 0 needs a DASS dataset")
@@ -187,7 +191,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     run = Run(cfg, out_dir, resume)
     env_params = env_lib.make_params(cfg.env)
     mesh = make_mesh(cfg.num_devices)
-    ts = shard_train_state(ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed)), mesh)
+    ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
+    ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     if resume:
         restored = run.restore(ts)
         if restored is not None:
@@ -195,6 +200,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             run.truncate_metrics(int(ts.iteration))
     dass = dass if dass is not None else ppo.DassData.empty()
     dass = jax.device_put(dass, NamedSharding(mesh, P()))
+    env_params = jax.device_put(env_params, NamedSharding(mesh, P()))  # replicated, like the parameters
     # Outputs keep the inputs' shardings, so the second iteration reuses the first one's program.
     ts_shardings = jax.tree.map(lambda x: x.sharding, ts)
     iteration = jax.jit(ppo.make_train_iteration(cfg.ppo), donate_argnums=(1,),
@@ -235,6 +241,26 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             break
     bar(None, None)
     return ts, history
+
+
+def start_from_policy(ts: ppo.TrainState, policy: networks.Policy, count: int = 2**30) -> ppo.TrainState:
+    """ts with the actor, log-std and normalizer of `policy`; its mean action is the policy's.
+
+    The normalizer gets a large sample count so the rollouts' statistics barely move it: the
+    fine-tuned actor keeps seeing the inputs it was trained on."""
+    shapes = lambda t: jax.tree.map(jp.shape, t)  # noqa: E731
+    if shapes(policy.actor) != shapes(ts.actor):
+        raise ppo.ConfigError(f"init policy of hidden sizes {policy.hidden} does not fit the actor of this config")
+    n = policy.normalizer
+    normalizer = ts.normalizer.replace(mean=jp.asarray(n.mean), std=jp.asarray(n.std),
+                                       summed_variance=jp.asarray(n.std) ** 2 * float(count),
+                                       count=_count_like(ts.normalizer.count, count))
+    return ts.replace(actor=policy.actor, log_std=jp.asarray(policy.log_std, jp.float32), normalizer=normalizer)
+
+
+def _count_like(template, count: int):
+    # brax counts samples as a UInt64 of two uint32 halves.
+    return template.replace(hi=jp.zeros_like(jp.asarray(template.hi)), lo=jp.full_like(jp.asarray(template.lo), count))
 
 
 def _progress(enabled: bool, total: int, start: int):

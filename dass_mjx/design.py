@@ -1,0 +1,348 @@
+"""Iterative design with changing rewards (the paper's Fig. 3): the pieces the pipeline chains.
+
+- Stages: a stage is a function of a folder; `run_stage` skips it when its recorded config and
+  all its outputs are there, and reruns it otherwise. A stage's config holds the checksums of
+  the files it reads, so a rerun upstream that changes a file reruns everything downstream.
+- One design iteration (`design_iteration`): PPO on a new reward from scratch, with the fused
+  DASS term on tuples of the previous policy (dass_mjx.train.train, one code path); or, for the
+  fine-tuning baseline, the previous policy continued on the new reward without DASS.
+- Shared shapes: every policy is evaluated and collected from in one env (`probe_env`) and
+  zero-padded to one hidden size (`pad_policy`, exact for ReLU MLPs), so one compiled rollout
+  program serves every policy of every size. MJX programs take minutes to compile on a CPU.
+- Measures and figures: stepping (foot lift per gait cycle), pelvis angular velocity, phase
+  portraits, foot apex, speed tracking.
+
+Balancing DASS and on-policy samples: the paper trains on 3000 DASS tuples and 3000 on-policy
+samples per iteration. Our fused update sees, in every minibatch, `minibatch_size` on-policy
+samples and `dass_batch` DASS tuples (drawn with replacement from the fixed DASS set); with
+dass_batch = minibatch_size each epoch sees as many DASS tuples as on-policy samples, the
+paper's 1:1 balance, and the two mean losses are weighted 1 : w (w = 10).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jp
+import numpy as np
+
+import cassie_model as cm
+from dass_mjx import dass
+from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
+from dass_mjx import networks, ppo, provenance, train
+
+ALL_GAITS = ("in_place", "backward", "forward", "fast")  # env.gait_index: first gait whose range holds the speed
+STAGE_FILE = "stage.json"
+PENDING_FILE = "pending.json"
+CYCLE = env_lib.PHASES  # control steps per gait cycle
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages: skip when the config matches and the outputs exist.
+
+
+def file_checksum(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def stage_is_current(stage_dir: Path, config: dict) -> bool:
+    record = stage_dir / STAGE_FILE
+    if not record.is_file():
+        return False
+    saved = json.loads(record.read_text())
+    return _jsonable(saved.get("config")) == _jsonable(config) and all(
+        (stage_dir / name).exists() for name in saved.get("outputs", ())
+    )
+
+
+def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print) -> dict:
+    """Run fn(stage_dir) -> {"outputs": [file names], ...summary} unless the stage is current.
+
+    Returns the stage record (config, outputs, summary, wall_s, skipped)."""
+    stage_dir = Path(root) / name
+    if stage_is_current(stage_dir, config):
+        record = json.loads((stage_dir / STAGE_FILE).read_text())
+        log(f"[{name}] up to date, skipped")
+        return {**record, "skipped": True}
+    pending = stage_dir / PENDING_FILE
+    # A stage left by a crash with this same config resumes (its training run continues); anything
+    # else in the folder is from another config and is removed.
+    if stage_dir.exists() and not (pending.is_file() and _jsonable(json.loads(pending.read_text())) == _jsonable(config)):
+        shutil.rmtree(stage_dir)
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    pending.write_text(json.dumps(_jsonable(config), indent=1))
+    log(f"[{name}] running")
+    start = time.perf_counter()
+    result = fn(stage_dir)
+    record = {"config": _jsonable(config), "outputs": list(result.pop("outputs")), "summary": _jsonable(result),
+              "wall_s": time.perf_counter() - start}
+    missing = [o for o in record["outputs"] if not (stage_dir / o).exists()]
+    if missing:
+        raise RuntimeError(f"stage {name} did not write its outputs {missing}")
+    (stage_dir / STAGE_FILE).write_text(json.dumps(record, indent=1))
+    pending.unlink()
+    log(f"[{name}] done in {record['wall_s']:.0f} s")
+    return {**record, "skipped": False}
+
+
+def _jsonable(x):
+    return json.loads(json.dumps(x, default=str))
+
+
+# ---------------------------------------------------------------------------------------------
+# One env and one network size for collection and evaluation.
+
+
+def probe_env(max_steps: int) -> env_lib.EnvParams:
+    """All gaits, tracking reward (Table I's cumulative reward); episodes end only by falls or the
+    horizon, so policies trained on other rewards are not cut short by low tracking."""
+    return env_lib.make_params(env_lib.EnvConfig(gaits=ALL_GAITS, min_reward=None, max_steps=max_steps))
+
+
+def pad_policy(policy: networks.Policy, hidden: tuple[int, ...]) -> networks.Policy:
+    """The same function as a wider MLP: extra units get zero weights in and out (ReLU(0) = 0)."""
+    if len(hidden) != len(policy.hidden) or any(h < p for h, p in zip(hidden, policy.hidden)):
+        raise ValueError(f"cannot pad hidden sizes {policy.hidden} to {hidden}")
+    params = dict(policy.actor["params"])
+    padded, prev_in = {}, None
+    for i, h in enumerate(hidden):
+        layer = params[f"hidden_{i}"]
+        k, b = np.asarray(layer["kernel"]), np.asarray(layer["bias"])
+        rows = k.shape[0] if prev_in is None else prev_in
+        kp = np.zeros((rows, h), k.dtype)
+        kp[: k.shape[0], : k.shape[1]] = k
+        bp = np.zeros((h,), b.dtype)
+        bp[: b.shape[0]] = b
+        padded[f"hidden_{i}"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(bp)}
+        prev_in = h
+    k, b = np.asarray(params["out"]["kernel"]), np.asarray(params["out"]["bias"])
+    kp = np.zeros((prev_in, k.shape[1]), k.dtype)
+    kp[: k.shape[0]] = k
+    padded["out"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(b)}
+    return policy.replace(actor={"params": padded}, hidden=tuple(hidden))
+
+
+@dataclasses.dataclass(frozen=True)
+class Collection:
+    """One collection shape for every call (tuples per call, envs, horizon are compile-time
+    constants of dass.collect); each speed's set is then subsampled to what a stage needs."""
+
+    per_call: int
+    envs_per_speed: int
+    steps: int
+    survived_only: bool
+
+
+def collect_grid(env_params, policies: Callable[[float], networks.Policy], speeds, keep: int, c: Collection,
+                 seed: int, action_std: float | None = None, source: dict | None = None) -> dass.Dataset:
+    """`keep` DASS tuples per speed, one dass.collect call per speed (one compiled program).
+
+    policies: speed -> padded policy (several experts may cover one grid, e.g. in place at 0 m/s)."""
+    if keep > c.per_call:
+        raise ValueError(f"{keep} tuples per speed asked, the collection gives {c.per_call}")
+    sets = []
+    for i, s in enumerate(speeds):
+        cfg = dass.CollectConfig(speeds=(float(s),), tuples_per_speed=c.per_call, envs_per_speed=c.envs_per_speed,
+                                 steps=c.steps, action_std=action_std, survived_only=c.survived_only, seed=seed + i)
+        sets.append(dass.subset(dass.collect(env_params, policies(float(s)), cfg, source), keep, seed + i))
+    return dass.union(sets)
+
+
+def episodes_at(env_params, policy, speeds, batch: int, steps: int, seed: int = 0) -> dict:
+    """evaluate.run_episodes at the given speeds in fixed batches of `batch` robots (one program)."""
+    speeds = np.asarray(speeds, np.float32)
+    padded = np.resize(speeds, -(-len(speeds) // batch) * batch)
+    parts = []
+    for i in range(0, len(padded), batch):
+        tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(padded[i : i + batch]))
+        parts.append(eval_lib.run_episodes(env_params, policy, jax.random.PRNGKey(seed + i), batch, steps, tasks))
+    joined = {k: np.concatenate([p[k] for p in parts], axis=1 if k == "foot_height" else 0) for k in parts[0]}
+    n = len(speeds)
+    return {k: (v[:, :n] if k == "foot_height" else v[:n]) for k, v in joined.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Measures
+
+
+def foot_lift_per_cycle(foot_height: np.ndarray, steps_alive: np.ndarray) -> np.ndarray:
+    """Per episode: mean over complete gait cycles and both feet of the cycle's highest foot
+    height (m). Stepping gives about the swing apex; standing still gives about 0."""
+    t, envs, _ = foot_height.shape
+    out = np.full(envs, np.nan)
+    for e in range(envs):
+        cycles = int(steps_alive[e]) // CYCLE
+        if cycles:
+            h = foot_height[: cycles * CYCLE, e].reshape(cycles, CYCLE, 2)
+            out[e] = float(h.max(axis=1).mean())
+    return out
+
+
+def gait_measures(ep: dict) -> dict:
+    lift = foot_lift_per_cycle(ep["foot_height"], ep["steps"])
+    return {"foot_lift_per_cycle_m": float(np.nanmean(lift)) if np.isfinite(lift).any() else 0.0,
+            "pelvis_angvel": float(np.mean(ep["pelvis_angvel"])), "fall_rate": float(np.mean(ep["fell"])),
+            "mean_speed": float(np.mean(ep["mean_speed"])), "mean_tracking": float(np.mean(ep["mean_tracking"]))}
+
+
+def per_speed(ep: dict) -> dict:
+    """speed -> mean speed, tracking, fall rate."""
+    out = {}
+    for s in np.unique(ep["speed_command"]):
+        rows = ep["speed_command"] == s
+        out[round(float(s), 3)] = {"speed": float(ep["mean_speed"][rows].mean()),
+                                   "tracking": float(ep["mean_tracking"][rows].mean()),
+                                   "fall_rate": float(ep["fell"][rows].mean())}
+    return out
+
+
+def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: int = 0) -> dict:
+    r = eval_lib.robustness(env_params, policy, jax.random.PRNGKey(7000 + seed), episodes, speeds=speeds, steps=steps)
+    return {name: {"mean": v["mean"], "std": v["std"], "fall_rate": v["fall_rate"]} for name, v in r.items()}
+
+
+def unmirrored_motors(ds: dass.Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """Motor positions and velocities (N, 10) in the robot's own frame: the observation is
+    mirrored in the second half cycle, so those rows are mirrored back."""
+    q, v = ds.obs[:, 5:15], ds.obs[:, 21:31]
+    second = (ds.phase >= env_lib.HALF)[:, None]
+    mq = np.asarray(jax.vmap(cm.mirror_motor)(jp.asarray(q)))
+    mv = np.asarray(jax.vmap(cm.mirror_motor)(jp.asarray(v)))
+    return np.where(second, mq, q), np.where(second, mv, v)
+
+
+# ---------------------------------------------------------------------------------------------
+# One design iteration
+
+
+@dataclasses.dataclass(frozen=True)
+class Iteration:
+    """A design iteration: the new reward, the speeds it trains on, and how DASS guides it."""
+
+    reward: tuple[tuple[str, float], ...]
+    speed_range: tuple[float, float]
+    min_reward: float | None = 0.3
+    dass_weight: float = 10.0  # the paper's w; 0 with fine_tune: the baseline without DASS
+    fine_tune: bool = False  # start from the previous policy instead of from scratch
+
+    def env_config(self) -> env_lib.EnvConfig:
+        return env_lib.EnvConfig(gaits=ALL_GAITS, speed_range=tuple(self.speed_range), reward=tuple(self.reward),
+                                 min_reward=self.min_reward)
+
+
+def iteration_train_config(it: Iteration, base: train.TrainConfig, init_hidden: tuple[int, ...] | None) -> train.TrainConfig:
+    """The run's TrainConfig: the preset's PPO with the iteration's weights; dass_batch matches the
+    minibatch (the paper's 1:1 DASS to on-policy balance). Fine-tuning keeps the previous actor's size."""
+    p = base.ppo
+    p = dataclasses.replace(p, dass_weight=0.0 if it.fine_tune else it.dass_weight,
+                            dass_batch=p.minibatch_size,
+                            actor_hidden=tuple(init_hidden) if it.fine_tune else p.actor_hidden)
+    return dataclasses.replace(base, env=it.env_config(), ppo=p)
+
+
+def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, previous: networks.Policy | None,
+                     dass_set: dass.Dataset | None, policy_out: Path, command: str, resume: bool = True,
+                     progress: bool = False) -> tuple[networks.Policy, list[dict]]:
+    """Train the iteration's policy (train.train: resumable) and save it with its provenance."""
+    if it.fine_tune and previous is None:
+        raise ValueError("fine-tuning needs the previous policy")
+    if not it.fine_tune and it.dass_weight > 0 and dass_set is None:
+        raise ValueError("a DASS-guided iteration needs DASS tuples of the previous policy")
+    cfg = iteration_train_config(it, base, previous.hidden if previous is not None else None)
+    data = dass.to_dass_data(dass_set) if (dass_set is not None and not it.fine_tune) else None
+    ts, history = train.train(cfg, out_dir, resume=resume, dass=data, progress=progress,
+                              init_policy=previous if it.fine_tune else None)
+    if not history:  # the run had already finished (a resumed stage): its log holds the history
+        history = [json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line]
+    policy = ts.policy(cfg.ppo.actor_hidden)
+    extra = {"iteration": dataclasses.asdict(it),
+             "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None}
+    provenance.save_trained_policy(policy_out, policy, cfg, history, command=command, extra=extra)
+    return policy, history
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures (matplotlib, Agg)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_pelvis_angvel(series: dict, path: Path, dt: float) -> Path:
+    """Fig. 5: |w_pelvis| over time, one deterministic episode per policy."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, w in series.items():
+        ax.plot(np.arange(len(w)) * dt, w, label=name)
+    ax.set_xlabel("time (s)"), ax.set_ylabel("|pelvis angular velocity| (rad/s)"), ax.legend()
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+    return path
+
+
+def plot_phase_portraits(motors: dict, path: Path) -> Path:
+    """Fig. 6: left-leg motor position vs velocity, one panel per joint, one colour per policy."""
+    plt = _plt()
+    names = ("hip roll", "hip yaw", "hip pitch", "knee", "foot")
+    fig, axes = plt.subplots(1, 5, figsize=(17, 3.4))
+    for label, (q, v) in motors.items():
+        for j, ax in enumerate(axes):
+            ax.plot(q[:, j], v[:, j], ".", ms=2, alpha=0.6, label=label)
+    for j, ax in enumerate(axes):
+        ax.set_title(f"left {names[j]}"), ax.set_xlabel("position (rad)")
+    axes[0].set_ylabel("velocity (rad/s)"), axes[0].legend(markerscale=5)
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+    return path
+
+
+def plot_bars(values: dict, ylabel: str, path: Path, line: float | None = None) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.bar(list(values), list(values.values()), color="tab:blue")
+    if line is not None:
+        ax.axhline(line, color="k", ls=":")
+    ax.set_ylabel(ylabel)
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+    return path
+
+
+def plot_speed_tracking(curves: dict, path: Path) -> Path:
+    """Commanded vs achieved speed per policy (C and D)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    lo, hi = 0.0, 0.0
+    for name, table in curves.items():
+        s = sorted(float(k) for k in table)
+        ax.plot(s, [table[_key(table, x)]["speed"] for x in s], "o-", label=name)
+        lo, hi = min(lo, s[0]), max(hi, s[-1])
+    ax.plot([lo, hi], [lo, hi], "k:", label="command")
+    ax.set_xlabel("commanded speed (m/s)"), ax.set_ylabel("mean speed (m/s)"), ax.legend()
+    fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
+    return path
+
+
+def _key(table: dict, x: float):
+    return next(k for k in table if abs(float(k) - x) < 1e-6)
+
+
+def robustness_markdown(rows: dict) -> str:
+    """rows: policy name -> robustness_row(...). Mean +- std of the cumulative reward, fall rate."""
+    conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
+    lines = ["| policy | " + " | ".join(conditions) + " |", "|---" * (len(conditions) + 1) + "|"]
+    for name, row in rows.items():
+        cells = [f"{row[c]['mean']:.1f} +- {row[c]['std']:.1f} (falls {row[c]['fall_rate']:.2f})" for c in conditions]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,103 @@
+"""One design iteration: a new reward, trained from scratch, guided by DASS tuples of the previous policy.
+
+    python -m experiments.iterate --previous dass_mjx/data/experts/in_place.npz \\
+        --reward stable_pelvis:1.0 --speed-range 0 0 --out runs/B --preset gpu
+    python -m experiments.iterate ... --dataset guide.npz        # tuples from a file instead
+    python -m experiments.iterate ... --no-dass                  # the fine-tuning baseline
+
+The loss of every minibatch is rl_weight * PPO + w * mean ||mu(s_D) - a_D||^2 (w = --dass-weight,
+default 10, the paper's). The paper balances 3000 DASS tuples against 3000 on-policy samples per
+iteration; here each minibatch holds minibatch_size = num_envs * unroll_length / num_minibatches
+on-policy samples and as many DASS tuples (dass_batch = minibatch_size, drawn with replacement
+from the fixed DASS set), so both counts are equal per update, as in the paper; --tuples-per-speed
+(default 3000) sets the size of the DASS set per speed of the grid.
+
+--no-dass continues training the previous policy (its actor, action std and observation
+normalizer; the critic starts fresh) on the new reward without DASS: the paper's fine-tuning
+baseline, which tends to forget the previous motion.
+
+Reward terms (dass_mjx.rewards.TERMS): tracking, stable_pelvis, velocity, joint_accel,
+foot_clearance, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the step reward
+falls below it (the paper's 0.3 for rewards in [0, 1]; pass --min-reward None for penalties).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import tyro
+
+from dass_mjx import dass, design, networks, train
+from dass_mjx.design import Iteration
+from experiments.pipeline import PRESETS, grid
+
+
+@dataclasses.dataclass
+class Args:
+    previous: Path  # the previous policy (.npz)
+    out: Path  # run directory (resumable); the policy goes to OUT/policy.npz
+    reward: tuple[str, ...] = ("stable_pelvis:1.0",)
+    speed_range: tuple[float, float] = (0.0, 0.0)  # speeds the new policy trains on (m/s)
+    min_reward: float | None = 0.3
+    dass_weight: float = 10.0  # the paper's w
+    no_dass: bool = False  # fine-tune the previous policy without DASS (the baseline)
+    dataset: Path | None = None  # DASS tuples from a file; default: collect from --previous
+    grid_step: float = 0.08  # collection speeds: the speed range at this spacing
+    tuples_per_speed: int = 3000
+    preset: str = "cpu-smoke"  # scale of PPO and collection (experiments.pipeline.PRESETS)
+    iterations: int | None = None
+    seed: int = 0
+
+
+def parse_reward(spec: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
+    terms = []
+    for item in spec:
+        name, _, weight = item.partition(":")
+        try:
+            terms.append((name, float(weight or 1.0)))
+        except ValueError:
+            raise SystemExit(f"--reward {item!r}: expected NAME:WEIGHT, e.g. stable_pelvis:1.0") from None
+    return tuple(terms)
+
+
+def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -> dass.Dataset:
+    if args.dataset is not None:
+        return dass.load_dataset(args.dataset)
+    lo, hi = args.speed_range
+    speeds = grid(lo, hi, args.grid_step) if hi > lo else (lo,)
+    c = dataclasses.replace(preset.collection, per_call=args.tuples_per_speed)
+    probe = design.probe_env(c.steps)
+    return design.collect_grid(probe, lambda s: previous, speeds, args.tuples_per_speed, c, args.seed,
+                               source=dass.expert_source(args.previous, header))
+
+
+def main(args: Args) -> dict:
+    from benchmarks.common import configure_xla
+
+    configure_xla()
+    if args.preset not in PRESETS:
+        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
+    preset = PRESETS[args.preset]
+    it = Iteration(reward=parse_reward(args.reward), speed_range=tuple(args.speed_range), min_reward=args.min_reward,
+                   dass_weight=0.0 if args.no_dass else args.dass_weight, fine_tune=args.no_dass)
+    it.env_config().validate()  # bad reward names or speeds fail before anything compiles
+    previous, header = networks.load_policy(args.previous)
+    guide = None if args.no_dass else guide_dataset(args, previous, header, preset)
+    if guide is not None:
+        dass.save_dataset(args.out / "guide.npz", guide)
+    base = train.TrainConfig(ppo=preset.ppo, iterations=args.iterations or preset.iterations, eval_every=0,
+                             checkpoint_every=max(1, (args.iterations or preset.iterations) // 5), seed=args.seed)
+    command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
+    _, history = design.design_iteration(it, base, args.out / "run", previous, guide, args.out / "policy.npz",
+                                         command, progress=True)
+    summary = {"iteration": dataclasses.asdict(it), "dass_tuples": len(guide) if guide is not None else 0,
+               "final": history[-1], "policy": str(args.out / "policy.npz")}
+    print(json.dumps(summary, indent=1, default=str))
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

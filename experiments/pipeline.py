@@ -1,0 +1,338 @@
+"""The paper's design process (Fig. 3), policies A to F, end to end and resumable:
+
+    python -m experiments.pipeline --preset cpu-smoke --out results/pipeline
+    python -m experiments.pipeline --preset gpu --out results/pipeline-gpu
+
+Stages (each a folder of --out with stage.json = its config and outputs; a stage whose recorded
+config matches and whose outputs exist is skipped, a changed one reruns, and since a stage's
+config holds the checksums of the files it reads, everything downstream of a changed file reruns):
+
+  A           stepping-in-place expert compressed to (16, 16) with 600 DASS tuples at 0 m/s
+  B_rl        stable-pelvis reward at 0 m/s, from scratch, guided by DASS tuples of the in-place expert
+  B           B_rl compressed to (16, 16) with 600 tuples
+  B_finetune  baseline: the in-place expert fine-tuned on the stable-pelvis reward, no DASS
+  C_mid       stable pelvis over 0..0.8 m/s, guided by the in-place (0 m/s) and forward experts
+  C_back      stable pelvis over -0.4..0 m/s, guided by the backward expert
+  C_fast      stable pelvis over 0.8..1.2 m/s, guided by the fast expert
+  C           C_mid, C_back, C_fast distilled into one policy for -0.4..1.2 m/s (DASS union)
+  D           C compressed to (64, 64), 600 tuples per speed of the grid (0.08 m/s apart)
+  D_sparse    the same from speeds 0.4 m/s apart
+  E_rl        low joint accelerations only (joint_accel), guided by DASS tuples of D
+  E           E_rl compressed to (64, 64)
+  F           foot clearance: stable pelvis + 5 x foot_clearance (the penalty alone is 0 between
+              touchdowns and would reward standing; the stable-pelvis term keeps it walking at the
+              command), guided by DASS tuples of E
+  report      robustness rows (Table I's four conditions) of every policy, stepping measure,
+              figures, summary.md
+
+Scale (see PRESETS): gpu is the paper's (3000 guide tuples per speed, 600 per compression speed,
+0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke keeps every stage but
+shrinks them: a 0.4 m/s grid, 60 tuples, 40-step rollouts, 10 PPO iterations of 16 robots, and one
+DASS set size for every guided run, so that one compiled program serves them (MJX programs take
+minutes to compile on a CPU; the persistent compilation cache makes a rerun fast).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from dass_mjx import dass, design, networks, ppo, supervised, train
+from dass_mjx.design import Collection, Iteration
+
+EXPERT_DIR = Path("dass_mjx/data/experts")
+STABLE = (("stable_pelvis", 1.0),)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    ppo: ppo.PPOConfig
+    iterations: int  # PPO iterations per design iteration
+    guide_per_speed: int  # DASS tuples per speed guiding a design iteration (the paper: 3000)
+    guide_total: int | None  # every guide set subsampled to this many (None: keep all)
+    compress_per_speed: int  # tuples per speed of a compression (the paper: 600)
+    validation: int  # held out of each compression's set
+    collection: Collection
+    sup_max_iterations: int
+    sup_window: int
+    eval_episodes: int  # per robustness condition
+    eval_steps: int
+    grid_step: float = 0.08
+    sparse_step: float = 0.4
+    pad_hidden: tuple[int, ...] = (256, 256)  # every policy is evaluated at this size (zero-padded)
+
+
+PRESETS = {
+    "cpu-smoke": Preset(
+        ppo=ppo.PPOConfig(num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2, actor_hidden=(64, 64),
+                          critic_hidden=(64, 64)),
+        iterations=10, guide_per_speed=90, guide_total=90, compress_per_speed=60, validation=30,
+        collection=Collection(per_call=100, envs_per_speed=4, steps=40, survived_only=False),
+        sup_max_iterations=1000, sup_window=500, eval_episodes=2, eval_steps=40, grid_step=0.4, sparse_step=0.8,
+    ),
+    "gpu": Preset(
+        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+        iterations=500, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
+        sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400,
+    ),
+}
+
+
+def grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
+    return tuple(round(lo + i * step, 3) for i in range(int(round((hi - lo) / step)) + 1))
+
+
+class Pipeline:
+    """The stages over one output folder; every policy file is read back from its stage folder."""
+
+    def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print):
+        self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
+        self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
+        self.full = grid(-0.4, 1.2, self.p.grid_step)
+        self.sparse = grid(-0.4, 1.2, self.p.sparse_step)
+        self.command = " ".join(["python -m experiments.pipeline", *sys.argv[1:]])
+        self.records: dict[str, dict] = {}
+
+    # -- files and policies
+    def path(self, stage: str, name: str = "policy.npz") -> Path:
+        return self.out / stage / name
+
+    def policy(self, ref: str) -> networks.Policy:
+        """'expert:forward' or a stage name."""
+        path = self.experts[ref.split(":")[1]] if ref.startswith("expert:") else self.path(ref)
+        return networks.load_policy(path)[0]
+
+    def padded(self, ref: str) -> networks.Policy:
+        return design.pad_policy(self.policy(ref), self.p.pad_hidden)
+
+    def checksums(self, refs) -> dict:
+        return {r: design.file_checksum(self.experts[r.split(":")[1]] if r.startswith("expert:") else self.path(r))
+                for r in refs}
+
+    def stage(self, name: str, inputs: list[str], spec: dict, fn):
+        config = {"preset": dataclasses.asdict(self.p), "inputs": self.checksums(inputs), "stage": spec}
+        self.records[name] = design.run_stage(self.out, name, config, fn, self.log)
+        return self.records[name]
+
+    # -- building blocks
+    def tracking_experts(self, s: float) -> str:
+        return "expert:" + ("in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= 0.8 else "fast")
+
+    def collect(self, refs_by_speed, speeds, keep: int, seed: int, action_std=None) -> dass.Dataset:
+        cache = {}
+
+        def policy_at(s):
+            ref = refs_by_speed(s)
+            cache.setdefault(ref, self.padded(ref))
+            return cache[ref]
+
+        return design.collect_grid(self.probe, policy_at, speeds, keep, self.p.collection, seed, action_std)
+
+    def compress(self, stage_dir: Path, source: str, speeds, hidden, seed: int) -> dict:
+        data = self.collect(lambda s: source, speeds, self.p.compress_per_speed + self.p.validation // len(speeds)
+                            + 1, seed)
+        train_set, val = dass.split(data, self.p.validation, seed)
+        return self.fit(stage_dir, train_set, val, hidden, seed, {"source": source, "speeds": list(speeds)})
+
+    def fit(self, stage_dir, train_set, val, hidden, seed, extra) -> dict:
+        cfg = supervised.SupervisedConfig(hidden=tuple(hidden), max_iterations=self.p.sup_max_iterations,
+                                          window=self.p.sup_window, seed=seed)
+        student, fit = supervised.train_on_dataset(train_set, cfg, validation=val, log_std=-2.0 * np.ones(10))
+        dass.save_dataset(stage_dir / "dataset.npz", train_set)
+        supervised.save_student(stage_dir / "policy.npz", student, fit, cfg, train_set.checksum(), self.command, extra)
+        return {"outputs": ["policy.npz", "dataset.npz"], "tuples": len(train_set), "train_loss": fit.train_loss,
+                "validation_loss": fit.validation_loss, "iterations": fit.iterations}
+
+    def guide_set(self, refs_by_speed, speeds, seed: int) -> dass.Dataset:
+        data = self.collect(refs_by_speed, speeds, self.p.guide_per_speed, seed)
+        total = self.p.guide_total
+        return dass.subset(data, total, seed) if total and len(data) > total else data
+
+    def iterate(self, stage_dir: Path, it: Iteration, guide: dass.Dataset | None, previous: str | None,
+                seed: int) -> dict:
+        base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations, checkpoint_every=self.p.iterations,
+                                 eval_every=0, seed=seed)
+        if guide is not None:
+            dass.save_dataset(stage_dir / "guide.npz", guide)
+        prev = self.policy(previous) if it.fine_tune else None
+        _, history = design.design_iteration(it, base, stage_dir / "run", prev, guide, stage_dir / "policy.npz",
+                                             self.command)
+        first, last = history[0], history[-1]
+        keys = ("reward", "episode_length", "dass_loss", "tracking")
+        return {"outputs": ["policy.npz"] + (["guide.npz"] if guide is not None else []),
+                "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
+                "dass_tuples": len(guide) if guide is not None else 0, "iterations": last["iteration"]}
+
+    # -- the stages
+    def run(self) -> dict:
+        start = time.perf_counter()
+        zero, full = (0.0,), self.full
+        mid = tuple(s for s in full if 0 <= s <= 0.8)
+        back = tuple(s for s in full if s < 0)
+        fast = tuple(s for s in full if s > 0.8)
+        guided = lambda reward, lo, hi, min_reward=0.3: Iteration(reward=reward, speed_range=(lo, hi),  # noqa: E731
+                                                                  min_reward=min_reward)
+
+        self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
+                   lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
+        it_b = guided(STABLE, 0.0, 0.0)
+        self.stage("B_rl", ["expert:in_place"], {"iteration": dataclasses.asdict(it_b)},
+                   lambda d: self.iterate(d, it_b, self.guide_set(lambda s: "expert:in_place", zero, 2), None, 2))
+        self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
+                   lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
+        it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
+        self.stage("B_finetune", ["expert:in_place"], {"iteration": dataclasses.asdict(it_ft)},
+                   lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4))
+        for name, speeds, (lo, hi), seed in (("C_mid", mid, (0.0, 0.8), 5), ("C_back", back, (-0.4, 0.0), 6),
+                                             ("C_fast", fast, (0.8, 1.2), 7)):
+            it_c = guided(STABLE, lo, hi)
+            experts = sorted({self.tracking_experts(s) for s in speeds})
+            self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
+                       lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
+                           d, it_c, self.guide_set(self.tracking_experts, speeds, seed), None, seed))
+        by_part = lambda s: "C_back" if s < 0 else "C_fast" if s > 0.8 else "C_mid"  # noqa: E731
+        self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
+                   lambda d: self.distill(d, by_part, full, seed=8))
+        self.stage("D", ["C"], {"hidden": [64, 64], "speeds": full},
+                   lambda d: self.compress(d, "C", full, (64, 64), seed=9))
+        self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
+                   lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
+        it_e = guided((("joint_accel", 1.0),), -0.4, 1.2, min_reward=None)
+        self.stage("E_rl", ["D"], {"iteration": dataclasses.asdict(it_e), "guide_speeds": full},
+                   lambda d: self.iterate(d, it_e, self.guide_set(lambda s: "D", full, 11), None, 11))
+        self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
+                   lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
+        it_f = guided(STABLE + (("foot_clearance", 5.0),), -0.4, 1.2, min_reward=None)
+        self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
+                   lambda d: self.iterate(d, it_f, self.guide_set(lambda s: "E", full, 13), None, 13))
+        policies = ["expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
+                    "D_sparse", "E_rl", "E", "F"]
+        self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))
+        summary = {"wall_s": time.perf_counter() - start,
+                   "stages": {k: {"skipped": v["skipped"], "wall_s": v["wall_s"]} for k, v in self.records.items()}}
+        (self.out / "pipeline.json").write_text(json.dumps(summary, indent=1))
+        return summary
+
+    def distill(self, stage_dir, by_part, speeds, seed: int) -> dict:
+        data = self.collect(by_part, speeds, self.p.guide_per_speed, seed)
+        train_set, val = dass.split(data, self.p.validation, seed)
+        return self.fit(stage_dir, train_set, val, self.p.ppo.actor_hidden, seed,
+                        {"sources": ["C_mid", "C_back", "C_fast"], "speeds": list(speeds)})
+
+    # -- the report
+    def speeds_of(self, ref: str) -> tuple[float, ...]:
+        if ref in ("expert:in_place", "A", "B_rl", "B", "B_finetune"):
+            return (0.0,)
+        parts = {"C_mid": lambda s: 0 <= s <= 0.8, "C_back": lambda s: s < 0, "C_fast": lambda s: s > 0.8}
+        return tuple(s for s in self.full if parts.get(ref, lambda s: True)(s))
+
+    def report(self, d: Path, policies: list[str]) -> dict:
+        p = self.p
+        batch = 4 * p.eval_episodes  # robustness runs 4 conditions x episodes robots: one program for all
+        pol = {r: self.padded(r) for r in policies}
+        rows = {r: design.robustness_row(self.probe, pol[r], p.eval_episodes, p.eval_steps, self.speeds_of(r))
+                for r in policies}
+        at = lambda r, speeds: design.episodes_at(self.probe, pol[r], speeds, batch, p.eval_steps)  # noqa: E731
+        # Stepping at 0 m/s: does B keep stepping where the fine-tuned baseline forgets it?
+        step_refs = ("expert:in_place", "B_rl", "B", "B_finetune")
+        stepping = {r: design.gait_measures(at(r, np.zeros(batch))) for r in step_refs}
+        design.plot_bars({r.replace("expert:", ""): stepping[r]["foot_lift_per_cycle_m"] for r in step_refs},
+                         "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
+        # Speed tracking of C, D, D_sparse over the grid.
+        speeds = np.repeat(np.asarray(self.full, np.float32), p.eval_episodes)
+        tracking = {r: design.per_speed(at(r, speeds)) for r in ("C", "D", "D_sparse")}
+        design.plot_speed_tracking(tracking, d / "speed_tracking.png")
+        # Foot apex before (E) and after (F), over the grid.
+        apex = {r: design.gait_measures(at(r, speeds))["foot_lift_per_cycle_m"] for r in ("E", "F")}
+        design.plot_bars(apex, "swing apex per cycle (m)", d / "foot_apex.png", line=0.20)
+        # States of the deterministic policies at 0 m/s (behaviour-cloning collection): Figs. 5 and 6.
+        states = {r: self.collect(lambda s, r=r: r, (0.0,), p.collection.per_call, 99, action_std=0.0)
+                  for r in ("expert:in_place", "B", "D", "E")}
+        angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
+                  for r in ("expert:in_place", "B")}
+        design.plot_pelvis_angvel(angvel, d / "pelvis_angvel.png", dt=self.probe.cfg.control_dt)
+        design.plot_phase_portraits({f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
+                                     for r in ("D", "E")}, d / "phase_portraits.png")
+        summary = {"robustness": rows, "stepping_0ms": stepping, "speed_tracking": tracking, "foot_apex_m": apex,
+                   "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()}}
+        (d / "summary.md").write_text(self.summary_markdown(summary))
+        (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
+        return {"outputs": ["summary.md", "results.json", "stepping.png", "speed_tracking.png", "foot_apex.png",
+                            "pelvis_angvel.png", "phase_portraits.png"], **summary}
+
+    def summary_markdown(self, s: dict) -> str:
+        p = self.p
+        lines = [f"# Design process A to F ({self.name})\n",
+                 f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
+                 f"{p.eval_episodes} episodes per condition at the policy's speeds; episodes end only by falls.\n",
+                 design.robustness_markdown({k.replace('expert:', 'expert '): v for k, v in s["robustness"].items()}),
+                 "\n## Stepping at 0 m/s (B vs the fine-tuning baseline)\n",
+                 "| policy | foot lift per cycle (m) | pelvis angular velocity (rad/s) | falls |", "|---|---|---|---|"]
+        for r, m in s["stepping_0ms"].items():
+            lines.append(f"| {r} | {m['foot_lift_per_cycle_m']:.3f} | {m['pelvis_angvel']:.3f} | {m['fall_rate']:.2f} |")
+        lines += ["\n## Speed tracking (mean speed per command)\n", "| command | " + " | ".join(s["speed_tracking"]) + " |",
+                  "|---" * (1 + len(s["speed_tracking"])) + "|"]
+        for v in self.full:
+            cells = [f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})" for t in s["speed_tracking"].values()]
+            lines.append(f"| {v:+.2f} | " + " | ".join(cells) + " |")
+        lines += ["\n## Foot apex (E before, F after; F asks for 0.20 m)\n"]
+        lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]
+        lines += ["\n## Stage runs\n"] + [f"- {k}: {json.dumps(v.get('summary', {}).get('last', {}))}"
+                                           for k, v in self.records.items() if "last" in v.get("summary", {})]
+        lines += ["\nFigures: stepping.png, pelvis_angvel.png (Fig. 5), phase_portraits.png (Fig. 6), "
+                  "foot_apex.png, speed_tracking.png.\n"]
+        return "\n".join(lines) + "\n"
+
+
+def _k(table: dict, v: float):
+    return next(k for k in table if abs(float(k) - v) < 1e-6)
+
+
+def _by_phase(values: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """Mean per gait phase over two cycles (a readable periodic curve from unordered states)."""
+    per = np.array([values[phase == i].mean() if (phase == i).any() else np.nan for i in range(design.CYCLE)])
+    return np.concatenate([per, per])
+
+
+@dataclasses.dataclass
+class Args:
+    preset: str = "cpu-smoke"
+    out: Path = Path("results/pipeline")
+    in_place: Path = EXPERT_DIR / "in_place.npz"
+    forward: Path = EXPERT_DIR / "forward.npz"
+    backward: Path = EXPERT_DIR / "backward.npz"
+    fast: Path = EXPERT_DIR / "fast.npz"
+
+
+def main(args: Args) -> dict:
+    from benchmarks.common import configure_xla
+
+    configure_xla()
+    import jax
+
+    # Compiled programs persist across runs (a rerun of a changed stage does not compile again).
+    jax.config.update("jax_compilation_cache_dir",
+                      os.environ.get("JAX_COMPILATION_CACHE_DIR", str(Path.home() / ".cache" / "dass-mjx-jax")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if args.preset not in PRESETS:
+        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
+    experts = {"in_place": args.in_place, "forward": args.forward, "backward": args.backward, "fast": args.fast}
+    missing = [str(p) for p in experts.values() if not Path(p).is_file()]
+    if missing:
+        raise SystemExit(f"expert files not found: {missing}")
+    summary = Pipeline(args.preset, args.out, experts).run()
+    print(json.dumps(summary, indent=1))
+    print(f"wrote {args.out}/report/summary.md")
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

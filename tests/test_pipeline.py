@@ -1,0 +1,132 @@
+"""The design pipeline: stage skip/rerun logic, fine-tuning init, a DASS-guided iteration, padding."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jp
+import numpy as np
+import pytest
+
+from dass_mjx import dass, design, networks, ppo, train
+from dass_mjx import env as env_lib
+
+# ---------------------------------------------------------------------------------------------
+# Stages (cheap fake stage functions)
+
+
+class FakeStage:
+    def __init__(self, content="x", fail=False):
+        self.calls, self.content, self.fail = 0, content, fail
+
+    def __call__(self, d):
+        self.calls += 1
+        (d / "partial.txt").write_text("started")
+        if self.fail:
+            raise RuntimeError("crash mid-stage")
+        (d / "out.txt").write_text(self.content)
+        return {"outputs": ["out.txt"], "value": self.calls}
+
+
+def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
+    fn = FakeStage()
+    first = design.run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda m: None)
+    assert (fn.calls, first["skipped"], first["summary"]["value"]) == (1, False, 1)
+    again = design.run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda m: None)
+    assert (fn.calls, again["skipped"], again["summary"]["value"]) == (1, True, 1)  # summary read back
+    design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)  # changed config
+    assert fn.calls == 2
+    (tmp_path / "s" / "out.txt").unlink()  # missing output
+    design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
+    assert fn.calls == 3
+    design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
+    assert fn.calls == 3
+
+
+def test_crashed_stage_resumes_in_place_and_other_config_starts_clean(tmp_path):
+    with pytest.raises(RuntimeError):
+        design.run_stage(tmp_path, "s", {"a": 1}, FakeStage(fail=True), log=lambda m: None)
+    assert not (tmp_path / "s" / design.STAGE_FILE).exists()
+    (tmp_path / "s" / "checkpoint").write_text("kept for a resume")
+    design.run_stage(tmp_path, "s", {"a": 1}, FakeStage(), log=lambda m: None)
+    assert (tmp_path / "s" / "checkpoint").exists()  # same config: the folder is resumed
+    design.run_stage(tmp_path, "s", {"a": 9}, FakeStage(), log=lambda m: None)
+    assert not (tmp_path / "s" / "checkpoint").exists()  # another config: a clean folder
+
+
+def test_changed_upstream_output_reruns_downstream(tmp_path):
+    def chain(up_config, up, down):
+        design.run_stage(tmp_path, "up", up_config, up, log=lambda m: None)
+        inputs = {"up": design.file_checksum(tmp_path / "up" / "out.txt")}
+        design.run_stage(tmp_path, "down", {"inputs": inputs}, down, log=lambda m: None)
+
+    up, down = FakeStage("v1"), FakeStage()
+    chain({"k": 1}, up, down)
+    chain({"k": 1}, up, down)
+    assert (up.calls, down.calls) == (1, 1)
+    up.content = "v2"
+    chain({"k": 2}, up, down)  # upstream reruns and writes another file: downstream reruns
+    assert (up.calls, down.calls) == (2, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure helpers
+
+
+def _random_policy(hidden, seed=0):
+    actor = networks.actor_net(hidden).init(jax.random.PRNGKey(seed), jp.zeros((1, env_lib.OBS_SIZE)))
+    obs = jax.random.normal(jax.random.PRNGKey(seed + 1), (64, env_lib.OBS_SIZE))
+    return networks.Policy(actor, networks.fitted_normalizer(obs), jp.full((10,), -2.0), tuple(hidden)), obs
+
+
+def test_padding_keeps_the_policy_function():
+    policy, obs = _random_policy((16, 16))
+    padded = design.pad_policy(policy, (64, 64))
+    np.testing.assert_allclose(np.asarray(padded.mean_action(obs)), np.asarray(policy.mean_action(obs)), atol=1e-6)
+    with pytest.raises(ValueError):
+        design.pad_policy(policy, (8, 8))
+
+
+def test_foot_lift_per_cycle_tells_stepping_from_standing():
+    t = np.arange(design.CYCLE * 3)
+    swing = np.stack([np.maximum(np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1,
+                      np.maximum(-np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1], -1)
+    heights = np.stack([swing, np.zeros_like(swing)], axis=1)  # (steps, 2 envs, 2 feet)
+    lift = design.foot_lift_per_cycle(heights, np.array([len(t), len(t)]))
+    assert lift[0] == pytest.approx(0.1, abs=0.005) and lift[1] == 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Training (one tiny env shared by both tests)
+
+TINY_IT = design.Iteration(reward=(("stable_pelvis", 1.0),), speed_range=(0.0, 0.0))
+TINY = train.TrainConfig(
+    ppo=ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, update_epochs=2, actor_hidden=(16,),
+                      critic_hidden=(16,), actor_lr=1e-2),
+    iterations=4, checkpoint_every=4, eval_every=0,
+)
+
+
+def test_fine_tuning_starts_from_the_policy():
+    policy, _ = _random_policy((16,), seed=3)
+    cfg = design.iteration_train_config(dataclasses.replace(TINY_IT, fine_tune=True, dass_weight=0.0), TINY, (16,))
+    env_params = env_lib.make_params(cfg.env)
+    ts = train.start_from_policy(ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(0)), policy)
+    obs = ts.env_state.obs
+    np.testing.assert_allclose(np.asarray(ts.policy((16,)).mean_action(obs)), np.asarray(policy.mean_action(obs)),
+                               atol=1e-6)
+    with pytest.raises(ppo.ConfigError, match="hidden"):
+        train.start_from_policy(ts, _random_policy((8,))[0])
+
+
+def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
+    teacher, obs = _random_policy((16,), seed=5)
+    n = obs.shape[0]
+    guide = dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
+                              phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
+                              source=np.zeros(n))
+    _, history = design.design_iteration(TINY_IT, TINY, tmp_path / "run", None, guide, tmp_path / "policy.npz", "test")
+    losses = [h["dass_loss"] for h in history]
+    assert len(losses) == TINY.iterations and losses[-1] < 0.8 * losses[0], losses
+    header = networks.load_policy(tmp_path / "policy.npz")[1]
+    assert json.loads(json.dumps(header["metadata"]["iteration"]))["dass_weight"] == 10.0
