@@ -65,11 +65,14 @@ def _peak(r: dict) -> str:
 
 
 def training(rec: dict) -> list[str]:
+    ok = [r for r in rec["results"] if "error" not in r]
+    failed = [f"{r['impl']} at {r['num_envs']} envs failed: {r['error'][:160]}" for r in rec["results"] if "error" in r]
     rows = [[r.get("impl", "ours"), r.get("expert", "-"), r["num_envs"], "x".join(map(str, r["hidden"])),
              f"{r['unroll']}/{r['minibatches']}/{r['epochs']}", _num(r["steps_per_s"]),
-             _num(r.get("compile_s", r.get("first_iteration_s")), 1), _peak(r)] for r in rec["results"]]
+             _num(r.get("compile_s", r.get("first_iteration_s")), 1), _peak(r)] for r in ok]
     out = _table(["impl", "expert", "envs", "hidden", "unroll/minibatches/epochs", "env steps/s incl. learning",
                   "compile s (or first iteration)", "peak memory"], rows)
+    out += [""] + failed if failed else []
     if rec.get("not_measured"):
         out += ["", f"Not measured: {rec['not_measured']}"]
     return out
