@@ -9,6 +9,7 @@ phases) and reports the mean of the seeds' means and the std across seeds beside
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import sys
@@ -17,9 +18,11 @@ from pathlib import Path
 import jax
 import tyro
 
-from dass_mjx import env as env_lib
-from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks
+# MJX prints a notice about its optional warp backend on import; keep stdout pure JSON.
+with contextlib.redirect_stdout(sys.stderr):
+    from dass_mjx import env as env_lib
+    from dass_mjx import evaluate as eval_lib
+    from dass_mjx import networks
 
 
 @dataclasses.dataclass

@@ -119,3 +119,17 @@ def test_resume_continues_exactly_and_rejects_other_configs(tmp_path):
     other = dataclasses.replace(TINY, ppo=dataclasses.replace(TINY.ppo, actor_lr=1e-3))
     with pytest.raises(train.CheckpointMismatch, match="actor_lr"):
         train.train(other, tmp_path / "split", resume=True, progress=False)
+
+
+def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
+    """A portable checkpoint restores the learner exactly and starts fresh episodes from the template."""
+    cfg = dataclasses.replace(TINY, iterations=2, checkpoint_env_state=False)
+    ts, _ = train.train(cfg, tmp_path / "portable", progress=False)
+    template = ppo.init(cfg.ppo, env_lib.make_params(cfg.env), jax.random.PRNGKey(123))
+    restored = train.Run(cfg, tmp_path / "portable", resume=True).restore(template)
+    assert int(restored.iteration) == 2
+    for a, b in zip(jax.tree.leaves((ts.actor, ts.critic, ts.actor_opt, ts.normalizer)),
+                    jax.tree.leaves((restored.actor, restored.critic, restored.actor_opt, restored.normalizer))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(restored.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
+    assert not np.array_equal(np.asarray(ts.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
