@@ -135,13 +135,16 @@ def main(argv=None):
     env_cfg = env_lib.EnvConfig(gaits=(args.gait,))
     params = env_lib.make_params(env_cfg)
     mj_model = robot.load_mj_model(env_cfg.model_variant, env_cfg.sim_dt)  # the env's own model, in C
-    rows = [measure(params, mj_model, b, args) for b in args.batch_sizes]
     config = {**vars(args), "env": {"gaits": list(env_cfg.gaits), "control_dt": env_cfg.control_dt,
                                     "sim_dt": params.sim_dt, "model_variant": env_cfg.model_variant},
               "env_step": "jit(scan(vmap(dass_mjx.env.step))), no auto-reset",
               "raw_step": "jit(scan(vmap(mjx.step))) with PD hold of home (benchmarks.physics)"}
     name = "env-overhead-quick" if args.quick else "env-overhead"
-    return common.write_result(name, {"config": config, "results": rows})
+    rows, path = [], None
+    for batch in args.batch_sizes:  # written after each batch, so a run cut short keeps what it measured
+        rows.append(measure(params, mj_model, batch, args))
+        path = common.write_result(name, {"config": config, "results": rows})
+    return path
 
 
 if __name__ == "__main__":

@@ -256,14 +256,15 @@ def main(argv=None):
         print(CASE_TAG + json.dumps(row, default=common._to_json), flush=True)
         return None
     common.print_device()
-    rows = []
-    for case in cases(args):
-        rows.append(run_case(case) if args.in_process else run_case_subprocess(case))
-        print(describe(rows[-1]), flush=True)
     config = {k: v for k, v in vars(args).items() if k != "case"}
     config["env"] = "EnvConfig(gaits=('forward',)) defaults: 400-step episodes, 15 substeps of 2 ms"
     name = "training-quick" if args.quick else "training"
-    return common.write_result(name, {"config": config, "results": rows})
+    rows, path = [], None
+    for case in cases(args):  # written after each case, so a run cut short keeps what it measured
+        rows.append(run_case(case) if args.in_process else run_case_subprocess(case))
+        print(describe(rows[-1]), flush=True)
+        path = common.write_result(name, {"config": config, "results": rows})
+    return path
 
 
 if __name__ == "__main__":
