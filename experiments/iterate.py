@@ -10,7 +10,7 @@ default 10, the paper's). The paper balances 3000 DASS tuples against 3000 on-po
 iteration; here each minibatch holds minibatch_size = num_envs * unroll_length / num_minibatches
 on-policy samples and as many DASS tuples (dass_batch = minibatch_size, drawn with replacement
 from the fixed DASS set), so both counts are equal per update, as in the paper; --tuples-per-speed
-(default 3000) sets the size of the DASS set per speed of the grid.
+(default: the preset's, 3000 at gpu scale) sets the size of the DASS set per speed of the grid.
 
 --no-dass continues training the previous policy (its actor, action std and observation
 normalizer; the critic starts fresh) on the new reward without DASS: the paper's fine-tuning
@@ -32,7 +32,7 @@ import tyro
 
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
-from experiments.pipeline import PRESETS, grid
+from experiments.pipeline import PRESETS, grid, setup_jax
 
 
 @dataclasses.dataclass
@@ -46,7 +46,7 @@ class Args:
     no_dass: bool = False  # fine-tune the previous policy without DASS (the baseline)
     dataset: Path | None = None  # DASS tuples from a file; default: collect from --previous
     grid_step: float = 0.08  # collection speeds: the speed range at this spacing
-    tuples_per_speed: int = 3000
+    tuples_per_speed: int | None = None  # default: the preset's (gpu 3000, the paper's; cpu-smoke 90)
     preset: str = "cpu-smoke"  # scale of PPO and collection (experiments.pipeline.PRESETS)
     iterations: int | None = None
     seed: int = 0
@@ -68,16 +68,16 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
         return dass.load_dataset(args.dataset)
     lo, hi = args.speed_range
     speeds = grid(lo, hi, args.grid_step) if hi > lo else (lo,)
-    c = dataclasses.replace(preset.collection, per_call=args.tuples_per_speed)
-    probe = design.probe_env(c.steps)
-    return design.collect_grid(probe, lambda s: previous, speeds, args.tuples_per_speed, c, args.seed,
-                               source=dass.expert_source(args.previous, header))
+    keep = args.tuples_per_speed or preset.guide_per_speed
+    # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
+    c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))
+    probe = design.probe_env(max(c.steps, preset.eval_steps))
+    return design.collect_grid(probe, lambda s: design.pad_policy(previous, preset.pad_hidden), speeds, keep, c,
+                               args.seed, source=dass.expert_source(args.previous, header))
 
 
 def main(args: Args) -> dict:
-    from benchmarks.common import configure_xla
-
-    configure_xla()
+    setup_jax()
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
     preset = PRESETS[args.preset]

@@ -2,8 +2,9 @@
 
 1. loads Cassie, simulates a PD hold in the air and a drop in MuJoCo C, and the same PD hold in
    MJX, and prints what it measured (loop closure, tracking error, MJX/C agreement);
-2. trains a stepping-in-place expert at the cpu-smoke scale and prints its evaluation.
-Later stages of the pipeline (DASS, compression, design iterations) are not built yet.
+2. runs the design pipeline (experiments.pipeline, policies A to F) at its cpu-smoke scale from the
+   shipped experts into results/pipeline (resumable: stages already done are skipped), and prints
+   where its summary is.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from mujoco import mjx
 
 import cassie_model as cm
-from experiments import train_expert
+from experiments import pipeline
 
 
 def closure_error(model, data) -> float:
@@ -59,8 +60,9 @@ def simulate() -> dict:
 
 
 def main():
+    pipeline.setup_jax()
     print(json.dumps({"simulation": simulate()}, indent=1))
-    train_expert.main(train_expert.Args(expert="in_place", preset="cpu-smoke", out=None))
+    pipeline.main(pipeline.Args(preset="cpu-smoke"))
 
 
 if __name__ == "__main__":

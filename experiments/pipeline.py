@@ -312,16 +312,21 @@ class Args:
     fast: Path = EXPERT_DIR / "fast.npz"
 
 
-def main(args: Args) -> dict:
+def setup_jax() -> None:
+    """Before the first computation: XLA's CPU flags, and a persistent compilation cache, so a
+    rerun (or a changed stage) does not compile the MJX programs again."""
     from benchmarks.common import configure_xla
 
     configure_xla()
     import jax
 
-    # Compiled programs persist across runs (a rerun of a changed stage does not compile again).
     jax.config.update("jax_compilation_cache_dir",
-                      os.environ.get("JAX_COMPILATION_CACHE_DIR", str(Path.home() / ".cache" / "dass-mjx-jax")))
+                      os.environ.get("JAX_COMPILATION_CACHE_DIR", "/tmp/dass-mjx-jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def main(args: Args) -> dict:
+    setup_jax()
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
     experts = {"in_place": args.in_place, "forward": args.forward, "backward": args.backward, "fast": args.fast}

@@ -10,6 +10,7 @@ import pytest
 
 from dass_mjx import dass, design, networks, ppo, train
 from dass_mjx import env as env_lib
+from experiments.pipeline import PRESETS
 
 # ---------------------------------------------------------------------------------------------
 # Stages (cheap fake stage functions)
@@ -99,21 +100,21 @@ def test_foot_lift_per_cycle_tells_stepping_from_standing():
 # ---------------------------------------------------------------------------------------------
 # Training (one tiny env shared by both tests)
 
+# The cpu-smoke pipeline's PPO shapes and B's env, so these runs reuse its compiled programs
+# from the persistent cache (and the pipeline reuses theirs).
+SMOKE = PRESETS["cpu-smoke"]
 TINY_IT = design.Iteration(reward=(("stable_pelvis", 1.0),), speed_range=(0.0, 0.0))
-TINY = train.TrainConfig(
-    ppo=ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, update_epochs=2, actor_hidden=(16,),
-                      critic_hidden=(16,), actor_lr=1e-2),
-    iterations=4, checkpoint_every=4, eval_every=0,
-)
+TINY = train.TrainConfig(ppo=SMOKE.ppo, iterations=6, checkpoint_every=6, eval_every=0)
 
 
 def test_fine_tuning_starts_from_the_policy():
-    policy, _ = _random_policy((16,), seed=3)
-    cfg = design.iteration_train_config(dataclasses.replace(TINY_IT, fine_tune=True, dass_weight=0.0), TINY, (16,))
+    hidden = SMOKE.ppo.actor_hidden
+    policy, _ = _random_policy(hidden, seed=3)
+    cfg = design.iteration_train_config(dataclasses.replace(TINY_IT, fine_tune=True, dass_weight=0.0), TINY, hidden)
     env_params = env_lib.make_params(cfg.env)
     ts = train.start_from_policy(ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(0)), policy)
     obs = ts.env_state.obs
-    np.testing.assert_allclose(np.asarray(ts.policy((16,)).mean_action(obs)), np.asarray(policy.mean_action(obs)),
+    np.testing.assert_allclose(np.asarray(ts.policy(hidden).mean_action(obs)), np.asarray(policy.mean_action(obs)),
                                atol=1e-6)
     with pytest.raises(ppo.ConfigError, match="hidden"):
         train.start_from_policy(ts, _random_policy((8,))[0])
@@ -121,12 +122,16 @@ def test_fine_tuning_starts_from_the_policy():
 
 def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
     teacher, obs = _random_policy((16,), seed=5)
+    obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])  # the pipeline's DASS set size
     n = obs.shape[0]
     guide = dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
                               phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
                               source=np.zeros(n))
     _, history = design.design_iteration(TINY_IT, TINY, tmp_path / "run", None, guide, tmp_path / "policy.npz", "test")
     losses = [h["dass_loss"] for h in history]
-    assert len(losses) == TINY.iterations and losses[-1] < 0.8 * losses[0], losses
+    # Iteration 1 normalizes with the initial statistics; from iteration 2 the normalizer has seen
+    # rollouts (random DASS states then look far off), and from there the regression must pull in.
+    assert len(losses) == TINY.iterations and losses[-1] < 0.85 * losses[1], losses
+    assert all(b < a for a, b in zip(losses[1:], losses[2:])), losses
     header = networks.load_policy(tmp_path / "policy.npz")[1]
     assert json.loads(json.dumps(header["metadata"]["iteration"]))["dass_weight"] == 10.0
