@@ -10,7 +10,7 @@ Each case (implementation, env count, width) runs in its own subprocess, so its 
 peak memory (GPU: peak_bytes_in_use; host: max RSS) are its own. Steps/s counts env (control)
 steps including learning: num_envs * unroll / wall time of one iteration, after the first
 (compiling) one. Brax runs `iterations` training steps per epoch inside one jit; epoch 1 includes
-its compile, epoch 2 is timed, so its compile time is estimated as epoch 1 - epoch 2.
+its compile, epoch 3 is timed, so its compile time is estimated as epoch 1 - epoch 3.
 
 Matched: envs, unroll, minibatch size and count, epochs, gamma, GAE lambda, clip, grad-norm clip,
 observation normalisation, hidden sizes, no entropy bonus, learning rate (Brax has one for both
@@ -36,6 +36,7 @@ import numpy as np
 from benchmarks import common
 
 CASE_TAG = "CASE_RESULT "
+BRAX_EPOCHS = 3  # the last is timed: epoch 1 compiles, and any retrace would show in epoch 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,9 @@ def parse_args(argv=None):
     parser.add_argument("--epochs", type=int, default=None, help="default GPU 4, CPU 2")
     parser.add_argument("--iterations", type=int, default=None, help="timed iterations per case (Brax: per epoch)")
     parser.add_argument("--no-brax", action="store_true")
+    parser.add_argument("--impls", nargs="+", choices=("ours", "brax"), default=["ours", "brax"])
+    parser.add_argument("--append", action="store_true",
+                        help="merge into the existing result file (rows of the same case are replaced)")
     parser.add_argument("--in-process", action="store_true", help="run the cases here, not in subprocesses")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: one case as JSON, run here
     args = parser.parse_args(argv)
@@ -100,13 +104,25 @@ def cases(args) -> list[Case]:
     out = []
     for n in args.num_envs:
         out.append(make("ours", n, args.hidden))
-        if not args.no_brax:
-            out.append(make("brax", n, args.hidden))
+        out.append(make("brax", n, args.hidden))
     for h in args.widths:
         case = make("ours", args.width_envs, h)
         if case not in out:
             out.append(case)
-    return out
+    impls = set(args.impls) - ({"brax"} if args.no_brax else set())
+    return [c for c in out if c.impl in impls]
+
+
+def _key(row: dict) -> tuple:
+    return row["impl"], row["num_envs"], tuple(row["hidden"])
+
+
+def merged(name: str, rows: list[dict]) -> list[dict]:
+    """Rows of the existing result file that this run did not redo, then this run's."""
+    path = common.result_path(name)
+    old = json.loads(path.read_text())["results"] if path.exists() else []
+    redone = {_key(r) for r in rows}
+    return [r for r in old if _key(r) not in redone] + rows
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,9 +172,10 @@ def shim_device_put_replicated() -> None:
         return
 
     def device_put_replicated(x, devices):
-        mesh = jax.sharding.Mesh(np.array(devices), ("d",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
-        return jax.device_put(jax.tree.map(lambda a: jp.stack([a] * len(devices)), x), sharding)
+        # Through an identity pmap, so the arrays carry the sharding pmap outputs have: the first
+        # epoch's inputs then look like every later epoch's, and Brax's pmap does not retrace.
+        stacked = jax.tree.map(lambda a: jp.stack([jp.asarray(a)] * len(devices)), x)
+        return jax.pmap(lambda t: t, devices=devices)(stacked)
 
     jax.device_put_replicated = device_put_replicated
 
@@ -197,8 +214,8 @@ def run_brax(case: Case) -> dict:
     t0 = time.perf_counter()
     brax_ppo.train(
         environment=brax_env(env_cfg),
-        num_timesteps=2 * case.iterations * steps_per_iteration,  # two epochs of `iterations` training steps
-        num_evals=3, run_evals=False, log_training_metrics=False,
+        num_timesteps=BRAX_EPOCHS * case.iterations * steps_per_iteration,  # epochs of `iterations` steps
+        num_evals=BRAX_EPOCHS + 1, run_evals=False, log_training_metrics=False,
         num_envs=case.num_envs, episode_length=env_cfg.max_steps, unroll_length=case.unroll,
         batch_size=case.num_envs // case.minibatches, num_minibatches=case.minibatches,  # one unroll per step
         num_updates_per_batch=case.epochs, learning_rate=ours.actor_lr, entropy_cost=ours.ent_coef,
@@ -209,12 +226,12 @@ def run_brax(case: Case) -> dict:
                                           value_hidden_layer_sizes=case.hidden),
     )
     total_s = time.perf_counter() - t0
-    (_, first), (_, both) = epochs[-2:]
-    iteration_s = (both - first) / case.iterations
+    walls = np.diff([0.0] + [w for _, w in epochs])  # each epoch's own training time
+    iteration_s = float(walls[-1]) / case.iterations
     return {"steps_per_s": steps_per_iteration / iteration_s, "iteration_s": iteration_s,
-            "compile_s": first - (both - first), "first_epoch_s": first, "train_call_s": total_s,
-            "steps_per_iteration": steps_per_iteration, "epochs": epochs,
-            "compile_note": "epoch 1 (compile + run) - epoch 2 (run)"}
+            "compile_s": float(walls[0] - walls[-1]), "first_epoch_s": float(walls[0]), "train_call_s": total_s,
+            "steps_per_iteration": steps_per_iteration, "epoch_walls_s": walls.tolist(),
+            "compile_note": f"epoch 1 (compile + run) - epoch {len(walls)} (run)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -263,7 +280,8 @@ def main(argv=None):
     for case in cases(args):  # written after each case, so a run cut short keeps what it measured
         rows.append(run_case(case) if args.in_process else run_case_subprocess(case))
         print(describe(rows[-1]), flush=True)
-        path = common.write_result(name, {"config": config, "results": rows})
+        out = merged(name, rows) if args.append else rows
+        path = common.write_result(name, {"config": config, "results": out})
     return path
 
 

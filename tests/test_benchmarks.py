@@ -1,0 +1,54 @@
+"""Smoke run of the benchmark suite (`python -m benchmarks --quick`) into a temporary directory:
+every benchmark still runs and writes real numbers; committed results are never touched.
+
+Cold, it compiles four MJX programs (raw physics, env step, training iteration, DASS collection),
+which is minutes on a 2-core CPU (15 min at load 10); the persistent compilation cache of
+conftest.py makes reruns much faster (tracing and lowering remain).
+"""
+
+import json
+
+from benchmarks import __main__ as suite
+from benchmarks import common
+
+
+def _load(results_dir, name):
+    paths = list(results_dir.glob(f"{name}-*.json"))
+    assert len(paths) == 1, f"{name}: {paths}"
+    return json.loads(paths[0].read_text())
+
+
+def test_quick_suite_writes_real_numbers(tmp_path, monkeypatch):
+    # dass and policy-latency write under the names of committed results: those files must stay as
+    # they are (others, e.g. a benchmark run beside this test, may legitimately change).
+    guarded = [p for p in common.RESULTS_DIR.glob("*.json") if p.name.startswith(("dass-", "policy-latency-"))]
+    committed = {p.name: p.stat().st_mtime_ns for p in guarded}
+    monkeypatch.delenv(common.RESULTS_DIR_ENV, raising=False)
+    try:
+        suite.main(["--quick", "--results-dir", str(tmp_path)])
+    finally:
+        monkeypatch.delenv(common.RESULTS_DIR_ENV, raising=False)  # main() sets it for its subprocesses
+
+    physics = _load(tmp_path, "physics-quick")["results"]
+    assert physics["mjx"][0]["steps_per_s"] > 0 and physics["native"][0]["steps_per_s"] > 0
+
+    (env_row,) = _load(tmp_path, "env-overhead-quick")["results"]
+    assert env_row["control_steps_per_s"] > 0 and env_row["raw_physics_steps_per_s"] > 0
+    assert env_row["env_physics_steps_per_s"] == env_row["control_steps_per_s"] * env_row["substeps"]
+    assert 0 < env_row["ratio"] <= 1.5
+
+    (train_row,) = _load(tmp_path, "training-quick")["results"]
+    assert train_row["impl"] == "ours" and train_row["steps_per_s"] > 0 and train_row["loss_finite"]
+    assert train_row["compile_s"] > 0 and train_row["host_maxrss_bytes"] > 0
+
+    dass = _load(tmp_path, "dass")
+    assert dass["collection"][0]["tuples_per_s"] > 0 and dass["compression"]["iterations"] > 0
+
+    latency = _load(tmp_path, "policy-latency")["results"]
+    assert all(r["pd_targets_mirrored_half"]["median_us"] > 0 for r in latency.values())
+
+    summary = (tmp_path / "SUMMARY.md").read_text()
+    for title in ("Physics", "Env overhead", "Training throughput", "DASS", "policy latency"):
+        assert title in summary
+    assert {p.name: p.stat().st_mtime_ns for p in guarded} == committed
+    assert not list(common.RESULTS_DIR.glob("*-quick-*")), "a smoke run wrote into benchmarks/results"
