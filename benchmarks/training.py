@@ -249,7 +249,9 @@ def run_case_subprocess(case: Case) -> dict:
     out = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith(CASE_TAG)]
     if out.returncode != 0 or not lines:  # recorded, so one failing case does not lose the others
-        tail = (out.stdout + out.stderr).strip().splitlines()[-3:]
+        noise = ("Failed to import warp", "Failed to import mujoco_warp")  # harmless MJX import notices
+        lines = [ln for ln in (out.stdout + out.stderr).strip().splitlines() if not ln.startswith(noise)]
+        tail = [f"rc {out.returncode}"] + lines[-3:]
         print(f"case {case} failed (rc {out.returncode}):\n{out.stderr[-3000:]}", flush=True)
         return {**dataclasses.asdict(case), "hidden": list(case.hidden), "error": " | ".join(tail)}
     return json.loads(lines[-1][len(CASE_TAG):])
