@@ -264,7 +264,7 @@ def make_train_iteration(cfg: PPOConfig):
         carry, metrics = jax.lax.scan(epoch, carry, jax.random.split(k_epochs, cfg.update_epochs))
         actor, log_std, critic, actor_opt, critic_opt = carry
         metrics = jax.tree.map(jp.mean, metrics)
-        metrics.update(rollout_metrics(traj, states))
+        metrics.update(rollout_metrics(traj, states, ts.env_state))
         normalizer = running_statistics.update(ts.normalizer, traj.obs.reshape(-1, traj.obs.shape[-1]))
         ts = ts.replace(actor=actor, log_std=log_std, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
                         normalizer=normalizer, env_state=env_state, rng=key, iteration=ts.iteration + 1,
@@ -274,7 +274,7 @@ def make_train_iteration(cfg: PPOConfig):
     return iteration
 
 
-def rollout_metrics(traj: Transition, states: env_lib.EnvState) -> dict:
+def rollout_metrics(traj: Transition, states: env_lib.EnvState, start: env_lib.EnvState) -> dict:
     done = traj.done.astype(jp.float32)
     n_done = jp.maximum(done.sum(), 1.0)
     return {
@@ -282,6 +282,6 @@ def rollout_metrics(traj: Transition, states: env_lib.EnvState) -> dict:
         "episode_return": jp.sum(states.last_return * done) / n_done,
         "episode_length": jp.sum(states.last_length * done) / n_done,
         "episodes": done.sum(),
-        "nan_resets": jp.sum(states.nan_resets[-1] - states.nan_resets[0]),
+        "nan_resets": jp.sum(states.nan_resets[-1] - start.nan_resets),  # counters are kept across resets
         "tracking": states.info["tracking"].mean(),
     }

@@ -60,6 +60,18 @@ PRESETS = {
         max_iterations=2000,
         window=500,
     ),
+    # The paper's sample counts on a 2-core CPU in about half an hour: short robustness episodes.
+    "cpu": Preset(
+        seeds=3,
+        small_samples=300,
+        samples=600,
+        validation=300,
+        envs_per_speed=16,
+        rollout_steps=300,
+        eval_episodes=6,
+        eval_steps=200,
+        max_iterations=50_000,
+    ),
     "full": Preset(
         seeds=5,
         small_samples=300,
