@@ -29,7 +29,7 @@ def parse_args(argv=None):
     import jax
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="batch 2, 2 control steps, 1 repeat")
+    parser.add_argument("--quick", action="store_true", help="batch 2, 2 control steps, 5 repeats")
     parser.add_argument("--batch-sizes", type=int, nargs="+", help="default: GPU 1024 4096 16384, CPU 16 64")
     parser.add_argument("--control-steps", type=int, default=10, help="control steps per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
@@ -40,7 +40,7 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if args.quick:
         args.batch_sizes = args.batch_sizes or [2]
-        args.control_steps, args.repeats = 2, 1
+        args.control_steps, args.repeats = 2, 5  # runs of ~0.1 s: several, so load spikes drop out
     if not args.batch_sizes:
         args.batch_sizes = list(CPU_BATCH_SIZES if jax.default_backend() == "cpu" else GPU_BATCH_SIZES)
     return args
@@ -95,7 +95,7 @@ def time_env(params, batch: int, control_steps: int, repeats: int, kind: str, hi
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(params, out, actor))
         times.append(time.perf_counter() - t0)
-    run_s = float(np.median(times))
+    run_s = float(np.min(times))  # min: the least disturbed run, on a shared machine
     return {"compile_s": compile_s, "run_s": run_s, "control_steps_per_s": batch * control_steps / run_s,
             "fell_fraction": float(np.mean(np.asarray(out.data.qpos[:, 2]) < params.cfg.min_height))}
 
@@ -104,9 +104,21 @@ def time_raw(mj_model, mx, batch: int, nsteps: int, repeats: int, seed: int) -> 
     """Raw jit(vmap(mjx.step)) with a PD hold, the same rollout benchmarks.physics times."""
     from benchmarks import physics
 
+    import jax
+
     qpos, qvel = physics.perturbed_starts(mj_model, batch, seed, qpos_noise=0.02, qvel_noise=0.05)
-    row = physics.time_mjx(mx, physics.batched_data(mj_model, qpos, qvel), nsteps, repeats, ctrl="pd")
-    return {"compile_s": row["compile_s"], "run_s": row["run_s"], "steps_per_s": row["steps_per_s"]}
+    dx = physics.batched_data(mj_model, qpos, qvel)
+    t0 = time.perf_counter()
+    compiled = physics.make_rollout(nsteps, "pd").lower(mx, dx).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(mx, dx))  # warm-up
+    times = []
+    for _ in range(repeats):  # timed like time_env, so the ratio compares like with like
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(mx, out))
+        times.append(time.perf_counter() - t0)
+    run_s = float(np.min(times))
+    return {"compile_s": compile_s, "run_s": run_s, "steps_per_s": batch * nsteps / run_s}
 
 
 def measure(params, mj_model, batch: int, args) -> dict:

@@ -73,6 +73,8 @@ def training(rec: dict) -> list[str]:
     out = _table(["impl", "expert", "envs", "hidden", "unroll/minibatches/epochs", "env steps/s incl. learning",
                   "compile s (or first iteration)", "peak memory"], rows)
     out += [""] + failed if failed else []
+    if rec.get("note"):
+        out += ["", f"Note: {rec['note']}"]
     if rec.get("not_measured"):
         out += ["", f"Not measured: {rec['not_measured']}"]
     return out

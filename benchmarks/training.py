@@ -10,7 +10,8 @@ Each case (implementation, env count, width) runs in its own subprocess, so its 
 peak memory (GPU: peak_bytes_in_use; host: max RSS) are its own. Steps/s counts env (control)
 steps including learning: num_envs * unroll / wall time of one iteration, after the first
 (compiling) one. Brax runs `iterations` training steps per epoch inside one jit; epoch 1 includes
-its compile, epoch 3 is timed, so its compile time is estimated as epoch 1 - epoch 3.
+its compile, epoch 2 may compile again (seen on CPU), epoch 3 is timed; compile time is the excess
+of epochs 1-2 over two timed epochs.
 
 Matched: envs, unroll, minibatch size and count, epochs, gamma, GAE lambda, clip, grad-norm clip,
 observation normalisation, hidden sizes, no entropy bonus, learning rate (Brax has one for both
@@ -229,9 +230,10 @@ def run_brax(case: Case) -> dict:
     walls = np.diff([0.0] + [w for _, w in epochs])  # each epoch's own training time
     iteration_s = float(walls[-1]) / case.iterations
     return {"steps_per_s": steps_per_iteration / iteration_s, "iteration_s": iteration_s,
-            "compile_s": float(walls[0] - walls[-1]), "first_epoch_s": float(walls[0]), "train_call_s": total_s,
-            "steps_per_iteration": steps_per_iteration, "epoch_walls_s": walls.tolist(),
-            "compile_note": f"epoch 1 (compile + run) - epoch {len(walls)} (run)"}
+            "compile_s": float(walls[:-1].sum() - (len(walls) - 1) * walls[-1]), "first_epoch_s": float(walls[0]),
+            "train_call_s": total_s, "steps_per_iteration": steps_per_iteration, "epoch_walls_s": walls.tolist(),
+            # Epoch 2 has been seen to compile again (its inputs differ from epoch 1's), hence the sum.
+            "compile_note": f"epochs 1..{len(walls) - 1} minus {len(walls) - 1} x epoch {len(walls)} (run only)"}
 
 
 # ---------------------------------------------------------------------------------------------
