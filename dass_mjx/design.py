@@ -283,12 +283,14 @@ def _plt():
 
 
 def plot_pelvis_angvel(series: dict, path: Path, dt: float) -> Path:
-    """Fig. 5: |w_pelvis| over time, one deterministic episode per policy."""
+    """Fig. 5: |w_pelvis| over the gait cycle (mean per phase of a deterministic policy's states, shown
+    over two cycles), one curve per policy."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name, w in series.items():
         ax.plot(np.arange(len(w)) * dt, w, label=name)
-    ax.set_xlabel("time (s)"), ax.set_ylabel("|pelvis angular velocity| (rad/s)"), ax.legend()
+    ax.set_xlabel("time in the gait cycle (s), two cycles"), ax.set_ylabel("|pelvis angular velocity| (rad/s)")
+    ax.legend()
     fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
     return path
 
