@@ -3,7 +3,7 @@ every benchmark still runs and writes real numbers; committed results are never 
 
 Cold, it compiles four MJX programs (raw physics, env step, training iteration, DASS collection),
 which is minutes on a 2-core CPU (15 min at load 10); the persistent compilation cache of
-conftest.py makes reruns much faster (tracing and lowering remain).
+conftest.py makes reruns much faster (139 s warm at load 7; tracing and lowering remain).
 """
 
 import json
