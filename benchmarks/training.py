@@ -182,18 +182,9 @@ def shim_device_put_replicated() -> None:
 
 
 def brax_env(env_cfg):
-    """CassieBraxEnv whose step keeps the incoming state.info. The adapter's step returns a fresh
-    info dict ({"truncation"} only), dropping the keys Brax's training wrappers keep there (steps,
-    first_obs, first_pipeline_state, ...), so their scan fails on the changed carry. Fixed here
-    until dass_mjx/brax_adapter.py carries info over itself."""
     from dass_mjx import brax_adapter
 
-    class InfoKeeping(brax_adapter.CassieBraxEnv):
-        def step(self, state, action):
-            nxt = super().step(state, action)
-            return nxt.replace(info={**state.info, **nxt.info})
-
-    return InfoKeeping(env_cfg)
+    return brax_adapter.CassieBraxEnv(env_cfg)
 
 
 def run_brax(case: Case) -> dict:

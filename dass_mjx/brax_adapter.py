@@ -30,7 +30,9 @@ class CassieBraxEnv(Env):
 
     def step(self, state: State, action) -> State:
         s = env_lib.step(self.params, state.pipeline_state, action)
-        return self._wrap(s, {"tracking": s.info["tracking"]})
+        nxt = self._wrap(s, {"tracking": s.info["tracking"]})
+        # Brax's wrappers keep their own entries in info (step counts, first states): carry them over.
+        return nxt.replace(info={**state.info, **nxt.info})
 
     @property
     def observation_size(self) -> int:
