@@ -30,6 +30,7 @@ import tyro  # noqa: E402
 
 from dass_mjx import sim2sim  # noqa: E402
 from dass_mjx.runtime import DeployedPolicy  # noqa: E402
+from experiments.sim2sim import deploy_file  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -86,19 +87,9 @@ def render_strip(model: mujoco.MjModel, qpos_frames: np.ndarray, yaw: float, wid
     return np.concatenate(images, axis=1)
 
 
-def deploy_path(args: Args, workdir: Path) -> Path:
-    if args.deploy is not None:
-        return args.deploy
-    if args.policy is None:
-        raise SystemExit("give --deploy FILE (an exported policy) or --policy FILE (a policy)")
-    from dass_mjx import export  # JAX only here
-
-    return export.export_policy(args.policy, workdir / "policy.deploy.npz")
-
-
 def main(args: Args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        policy = DeployedPolicy.load(deploy_path(args, Path(tmp)))
+        policy = DeployedPolicy.load(deploy_file(args, Path(tmp)))
     cfg = sim2sim.Sim2SimConfig(model=args.model, sim_dt=args.sim_dt, steps=args.steps)
     model = sim2sim.load_model(policy, cfg)
     speed = args.speed if args.speed is not None else policy.gaits[0].design_speed
