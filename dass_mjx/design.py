@@ -7,7 +7,7 @@
   DASS term on tuples of the previous policy (dass_mjx.train.train, one code path); or, for the
   fine-tuning baseline, the previous policy continued on the new reward without DASS.
 - Shared shapes: every policy is evaluated and collected from in one env (`probe_env`) and
-  zero-padded to one hidden size (`pad_policy`, exact for ReLU MLPs), so one compiled rollout
+  zero-padded to one hidden size (`networks.pad_policy`, exact for ReLU MLPs), so one compiled rollout
   program serves every policy of every size. MJX programs take minutes to compile on a CPU.
 - Measures and figures: stepping (foot lift per gait cycle), pelvis angular velocity, phase
   portraits, foot apex, speed tracking.
@@ -105,29 +105,6 @@ def probe_env(max_steps: int) -> env_lib.EnvParams:
     """All gaits, tracking reward (Table I's cumulative reward); episodes end only by falls or the
     horizon, so policies trained on other rewards are not cut short by low tracking."""
     return env_lib.make_params(env_lib.EnvConfig(gaits=ALL_GAITS, min_reward=None, max_steps=max_steps))
-
-
-def pad_policy(policy: networks.Policy, hidden: tuple[int, ...]) -> networks.Policy:
-    """The same function as a wider MLP: extra units get zero weights in and out (ReLU(0) = 0)."""
-    if len(hidden) != len(policy.hidden) or any(h < p for h, p in zip(hidden, policy.hidden)):
-        raise ValueError(f"cannot pad hidden sizes {policy.hidden} to {hidden}")
-    params = dict(policy.actor["params"])
-    padded, prev_in = {}, None
-    for i, h in enumerate(hidden):
-        layer = params[f"hidden_{i}"]
-        k, b = np.asarray(layer["kernel"]), np.asarray(layer["bias"])
-        rows = k.shape[0] if prev_in is None else prev_in
-        kp = np.zeros((rows, h), k.dtype)
-        kp[: k.shape[0], : k.shape[1]] = k
-        bp = np.zeros((h,), b.dtype)
-        bp[: b.shape[0]] = b
-        padded[f"hidden_{i}"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(bp)}
-        prev_in = h
-    k, b = np.asarray(params["out"]["kernel"]), np.asarray(params["out"]["bias"])
-    kp = np.zeros((prev_in, k.shape[1]), k.dtype)
-    kp[: k.shape[0]] = k
-    padded["out"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(b)}
-    return policy.replace(actor={"params": padded}, hidden=tuple(hidden))
 
 
 @dataclasses.dataclass(frozen=True)

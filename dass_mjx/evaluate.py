@@ -10,6 +10,7 @@ import jax.numpy as jp
 import numpy as np
 
 from dass_mjx import env as env_lib
+from dass_mjx import networks
 from dass_mjx.networks import Policy
 
 
@@ -19,6 +20,9 @@ def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: i
 
     The deterministic policy acts (action_std 0) unless asked otherwise; perturbations come from
     each robot's task (default: the env config's). An episode that ends is frozen from then on.
+    A stack of G policies (networks.stack_policies) runs G equal groups of envs side by side, in one
+    compiled program: group g acts with policy g, and every group meets the same robots (initial
+    states, env noise and action noise repeat across groups), so the groups compare like for like.
     """
     steps = steps or env_params.cfg.max_steps
     return jax.device_get(_run(env_params, policy, key, num_envs, steps, tasks, action_std))
@@ -27,7 +31,11 @@ def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: i
 @functools.partial(jax.jit, static_argnums=(3, 4))
 def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
     k_reset, k_act = jax.random.split(key)
-    keys = jax.random.split(k_reset, num_envs)
+    groups = policy.log_std.shape[0] if networks.is_stacked(policy) else 1
+    if num_envs % groups:
+        raise ValueError(f"{num_envs} envs do not split into {groups} equal policy groups")
+    per_group = num_envs // groups
+    keys = jp.tile(jax.random.split(k_reset, per_group), (groups, 1))
     if tasks is None:
         state = jax.vmap(functools.partial(env_lib.reset, env_params))(keys)
     else:
@@ -36,8 +44,9 @@ def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
 
     def one(carry, k):
         state, alive = carry
-        mean = policy.mean_action(state.obs)
-        action = mean + action_std * jax.random.normal(k, mean.shape)
+        mean = networks.grouped_mean_action(policy, state.obs)
+        noise = jax.random.normal(k, (per_group,) + mean.shape[1:])
+        action = mean + action_std * jp.tile(noise, (groups, 1))
         nxt = env_step(state, action)
         # Frozen episodes keep their last state (no reset), and count nothing more.
         nxt = jax.tree.map(lambda a, b: jp.where(_bcast(alive, a), a, b), nxt, state)
@@ -102,19 +111,32 @@ def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int
     `speeds`) and initial phases. Per condition: mean/std/fall rate over all episodes, each seed's
     mean, and the mean of the seeds' means with the std across seeds (the paper's "mean +- std").
     """
+    return robustness_many(env_params, [policy], key, episodes, seeds, speeds, steps)[0]
+
+
+def robustness_many(env_params: env_lib.EnvParams, policies, key, episodes: int = 32, seeds: int = 1,
+                    speeds=None, steps: int = 400) -> list[dict]:
+    """robustness() of several policies (of one depth, any widths) in one batched run; each policy
+    meets the same robots, so its result is the one robustness() gives it alone."""
     names = list(ROBUSTNESS_CONDITIONS)
     seed_keys = jax.random.split(key, seeds + 1)
     k_run = seed_keys[0]
     speed_batches = [_robustness_speeds(env_params, k, episodes, speeds) for k in seed_keys[1:]]
     tasks = [condition_tasks(env_params, name, jp.concatenate(speed_batches)) for name in names]
     tasks = jax.tree.map(lambda *xs: jp.concatenate(xs), *tasks)
-    ep = run_episodes(env_params, policy, k_run, episodes * seeds * len(names), steps=steps, tasks=tasks)
-    out = {}
-    for i, name in enumerate(names):
-        sl = slice(i * episodes * seeds, (i + 1) * episodes * seeds)
-        out[name] = condition_summary(ep["cumulative_reward"][sl].reshape(seeds, episodes),
-                                      ep["fell"][sl].reshape(seeds, episodes))
-    return out
+    per_policy = episodes * seeds * len(names)
+    stacked = policies[0] if len(policies) == 1 else networks.stack_policies(policies)
+    tasks = jax.tree.map(lambda x: jp.concatenate([x] * len(policies)), tasks)
+    ep = run_episodes(env_params, stacked, k_run, per_policy * len(policies), steps=steps, tasks=tasks)
+    results = []
+    for g in range(len(policies)):
+        out = {}
+        for i, name in enumerate(names):
+            sl = slice(g * per_policy + i * episodes * seeds, g * per_policy + (i + 1) * episodes * seeds)
+            out[name] = condition_summary(ep["cumulative_reward"][sl].reshape(seeds, episodes),
+                                          ep["fell"][sl].reshape(seeds, episodes))
+        results.append(out)
+    return results
 
 
 def _robustness_speeds(env_params, key, episodes, speeds):

@@ -61,6 +61,57 @@ class Policy:
         return actor_net(self.hidden).apply(self.actor, normalize(obs, self.normalizer))
 
 
+def pad_policy(policy: Policy, hidden: tuple[int, ...]) -> Policy:
+    """The same function as a wider MLP: extra units get zero weights in and out (ReLU(0) = 0)."""
+    if len(hidden) != len(policy.hidden) or any(h < p for h, p in zip(hidden, policy.hidden)):
+        raise ValueError(f"cannot pad hidden sizes {policy.hidden} to {hidden}")
+    params = dict(policy.actor["params"])
+    padded, prev_in = {}, None
+    for i, h in enumerate(hidden):
+        layer = params[f"hidden_{i}"]
+        k, b = np.asarray(layer["kernel"]), np.asarray(layer["bias"])
+        kp = np.zeros((k.shape[0] if prev_in is None else prev_in, h), k.dtype)
+        kp[: k.shape[0], : k.shape[1]] = k
+        bp = np.zeros((h,), b.dtype)
+        bp[: b.shape[0]] = b
+        padded[f"hidden_{i}"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(bp)}
+        prev_in = h
+    k, b = np.asarray(params["out"]["kernel"]), np.asarray(params["out"]["bias"])
+    kp = np.zeros((prev_in, k.shape[1]), k.dtype)
+    kp[: k.shape[0]] = k
+    padded["out"] = {"kernel": jp.asarray(kp), "bias": jp.asarray(b)}
+    return policy.replace(actor={"params": padded}, hidden=tuple(hidden))
+
+
+def stack_policies(policies: Sequence[Policy]) -> Policy:
+    """G policies as one, every leaf with a leading axis G, zero-padded to the widest hidden sizes:
+    one compiled rollout then runs all of them side by side (see grouped_mean_action)."""
+    depths = {len(p.hidden) for p in policies}
+    if len(depths) != 1:
+        raise ValueError(f"policies of different depths cannot share a stack: {[p.hidden for p in policies]}")
+    hidden = tuple(max(sizes) for sizes in zip(*(p.hidden for p in policies)))
+    # One normalizer type for all (PPO's count is brax's UInt64, a loaded file's a float); the
+    # count is not used to normalize.
+    padded = [pad_policy(p, hidden).replace(normalizer=p.normalizer.replace(count=jp.zeros(()))) for p in policies]
+    return jax.tree.map(lambda *leaves: jp.stack([jp.asarray(x) for x in leaves]), *padded)
+
+
+def is_stacked(policy: Policy) -> bool:
+    return jp.ndim(policy.log_std) == 2
+
+
+def grouped_mean_action(policy: Policy, obs):
+    """mu(s) for a batch of envs. With a stack of G policies the batch is G equal, contiguous
+    groups and group g acts with policy g; a single policy acts for every env."""
+    if not is_stacked(policy):
+        return policy.mean_action(obs)
+    groups = policy.log_std.shape[0]
+    if obs.shape[0] % groups:
+        raise ValueError(f"{obs.shape[0]} envs do not split into {groups} equal policy groups")
+    act = jax.vmap(lambda p, o: p.mean_action(o))(policy, obs.reshape(groups, -1, obs.shape[-1]))
+    return act.reshape(obs.shape[:-1] + act.shape[-1:])
+
+
 def init_normalizer(obs_size: int):
     return running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jp.float32))
 

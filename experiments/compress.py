@@ -183,17 +183,21 @@ def row_students(dass_set, bc_set, preset: Preset, seed: int):
     return {name: (pools[(size, data)], val) for name, _, size, data in ROWS}
 
 
-def robustness_row(env_params, policy, seed, preset, speed):
-    result = eval_lib.robustness(
+def robustness_rows(env_params, policies: dict, seed, preset, speed) -> dict:
+    """Row name -> the four conditions' mean cumulative reward and fall rate; every row's policy
+    meets the same robots, all rows in one batched run (one compiled program for every width)."""
+    results = eval_lib.robustness_many(
         env_params,
-        policy,
+        list(policies.values()),
         jax.random.PRNGKey(1000 + seed),
         preset.eval_episodes,
         speeds=(speed,),
         steps=preset.eval_steps,
     )
-    return {name: r["mean"] for name, r in result.items()} | {
-        f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()
+    return {
+        row: {name: r["mean"] for name, r in result.items()}
+        | {f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()}
+        for row, result in zip(policies, results)
     }
 
 
@@ -201,13 +205,8 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
     dass_set, bc_set = collect_pair(env_params, expert, source, preset, args.speed, seed)
     if seed == 0:
         dass.save_dataset(out / "dass-seed0.npz", dass_set), dass.save_dataset(out / "bc-seed0.npz", bc_set)
-    rows = {
-        "expert": {
-            "train_loss": 0.0,
-            "validation_loss": 0.0,
-            **robustness_row(env_params, expert, seed, preset, args.speed),
-        }
-    }
+    rows = {"expert": {"train_loss": 0.0, "validation_loss": 0.0}}
+    policies = {"expert": expert}
     splits = row_students(dass_set, bc_set, preset, seed)
     for name, hidden, _, _ in ROWS:
         train, val = splits[name]
@@ -225,13 +224,15 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
             command=" ".join(["python -m experiments.compress", *sys.argv[1:]]),
             extra={"row": name, "expert": source},
         )
+        policies[name] = student
         rows[name] = {
             "train_loss": fit.train_loss,
             "validation_loss": fit.validation_loss,
             "iterations": fit.iterations,
             "stopped_by": fit.stopped_by,
-            **robustness_row(env_params, student, seed, preset, args.speed),
         }
+    for name, robust in robustness_rows(env_params, policies, seed, preset, args.speed).items():
+        rows[name].update(robust)
         print(
             f"seed {seed} {name}: "
             + json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in rows[name].items()}),
@@ -341,9 +342,10 @@ def main(args: Args) -> dict:
     )
     write_json(out / "config.json", record)
     start = time.perf_counter()
-    per_seed = [
-        run_seed(env_params, expert, source, preset, args, seed, max_iterations, out) for seed in range(seeds)
-    ]
+    per_seed = []
+    for seed in range(seeds):  # each seed's rows are written as they come: a run cut short keeps them
+        per_seed.append(run_seed(env_params, expert, source, preset, args, seed, max_iterations, out))
+        write_json(out / "results-partial.json", {"per_seed": per_seed, **record})
     table = table_markdown(per_seed, preset)
     header_line = (
         f"Table I on {args.expert} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "

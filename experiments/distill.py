@@ -31,7 +31,7 @@ import tyro
 from dass_mjx import dass
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import supervised
+from dass_mjx import networks, supervised
 from experiments.compress import expert_gaits, load_expert, mean_std, preset_of, run_record, write_json
 
 UNION_GAITS = ("in_place", "backward", "forward")
@@ -121,25 +121,31 @@ def collect_union(env_params, experts: dict, preset: Preset, seed: int) -> dass.
     return dass.union(sets)
 
 
-def per_speed_tracking(env_params, policy, speeds, preset: Preset, seed: int) -> dict:
-    """speed (the grid's float) -> mean step tracking reward, mean speed, fall rate (deterministic policy)."""
+def per_speed_tracking(env_params, policies: dict, speeds, preset: Preset, seed: int) -> dict:
+    """Policy name -> speed (the grid's float) -> mean step tracking reward, mean speed, fall rate
+    (deterministic policies). Every policy runs every speed on the same robots, all in one batched
+    run: a stack of policies (networks.stack_policies) shares one compiled rollout."""
     robot_speeds = np.repeat(np.asarray(speeds, np.float32), preset.eval_episodes)
-    tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(robot_speeds))
+    tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(np.tile(robot_speeds, len(policies))))
     ep = eval_lib.run_episodes(
         env_params,
-        policy,
+        networks.stack_policies(list(policies.values())),
         jax.random.PRNGKey(2000 + seed),
-        len(robot_speeds),
+        len(robot_speeds) * len(policies),
         steps=preset.eval_steps,
         tasks=tasks,
     )
     out = {}
-    for s in speeds:
-        rows = robot_speeds == np.float32(s)
-        out[float(s)] = {
-            "tracking": float(ep["mean_tracking"][rows].mean()),
-            "speed": float(ep["mean_speed"][rows].mean()),
-            "fall_rate": float(ep["fell"][rows].mean()),
+    for g, name in enumerate(policies):
+        group = slice(g * len(robot_speeds), (g + 1) * len(robot_speeds))
+        mine = {k: ep[k][group] for k in ("mean_tracking", "mean_speed", "fell")}
+        out[name] = {
+            float(s): {
+                "tracking": float(mine["mean_tracking"][robot_speeds == np.float32(s)].mean()),
+                "speed": float(mine["mean_speed"][robot_speeds == np.float32(s)].mean()),
+                "fall_rate": float(mine["fell"][robot_speeds == np.float32(s)].mean()),
+            }
+            for s in speeds
         }
     return out
 
@@ -165,15 +171,16 @@ def run_seed(env_params, experts, preset, seed, max_iterations, out: Path) -> di
         extra={"sources": list(data.sources), "union_gaits": list(UNION_GAITS)},
     )
     all_speeds = [s for speeds in preset.grids.values() for s in speeds]
+    policies = {"distilled": student, **{gait: experts[gait][0] for gait in preset.grids}}
+    tracked = per_speed_tracking(env_params, policies, all_speeds, preset, seed)
     result = {
         "train_loss": fit.train_loss,
         "validation_loss": fit.validation_loss,
         "iterations": fit.iterations,
-        "distilled": per_speed_tracking(env_params, student, all_speeds, preset, seed),
-        "experts": {},
+        "distilled": tracked["distilled"],
+        # each expert at the speeds of its own range
+        "experts": {s: tracked[gait][s] for gait, speeds in preset.grids.items() for s in map(float, speeds)},
     }
-    for gait, speeds in preset.grids.items():
-        result["experts"].update(per_speed_tracking(env_params, experts[gait][0], speeds, preset, seed))
     print(
         f"seed {seed}: train {fit.train_loss:.2e} val {fit.validation_loss:.2e} iterations {fit.iterations}",
         flush=True,
@@ -266,7 +273,10 @@ def main(args: Args) -> dict:
     )
     write_json(out / "config.json", record)
     start = time.perf_counter()
-    per_seed = [run_seed(env_params, experts, preset, seed, max_iterations, out) for seed in range(seeds)]
+    per_seed = []
+    for seed in range(seeds):  # written as they come: a run cut short keeps the finished seeds
+        per_seed.append(run_seed(env_params, experts, preset, seed, max_iterations, out))
+        write_json(out / "results-partial.json", {"per_seed": json.loads(json.dumps(per_seed)), **record})
     table = table_markdown(per_seed, preset.grids)
     title = (
         f"Distillation into {preset.hidden} ({args.preset}, {seeds} seeds, "

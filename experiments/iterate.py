@@ -72,7 +72,7 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
     # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
     c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))
     probe = design.probe_env(max(c.steps, preset.eval_steps))
-    return design.collect_grid(probe, lambda s: design.pad_policy(previous, preset.pad_hidden), speeds, keep, c,
+    return design.collect_grid(probe, lambda s: networks.pad_policy(previous, preset.pad_hidden), speeds, keep, c,
                                args.seed, source=dass.expert_source(args.previous, header))
 
 

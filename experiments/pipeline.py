@@ -111,7 +111,7 @@ class Pipeline:
         return networks.load_policy(path)[0]
 
     def padded(self, ref: str) -> networks.Policy:
-        return design.pad_policy(self.policy(ref), self.p.pad_hidden)
+        return networks.pad_policy(self.policy(ref), self.p.pad_hidden)
 
     def checksums(self, refs) -> dict:
         return {r: design.file_checksum(self.experts[r.split(":")[1]] if r.startswith("expert:") else self.path(r))

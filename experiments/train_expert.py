@@ -55,6 +55,7 @@ class Args:
     eval_every: int | None = None
     portable_checkpoints: bool = False  # leave the env state out of checkpoints (small, carriable; inexact resume)
     policy_out: Path | None = None  # also write the policy here (.npz, with its provenance) at each checkpoint
+    init_policy: Path | None = None  # start the actor and normalizer from this policy file (fresh critic)
 
 
 def main(args: Args) -> dict:
@@ -68,9 +69,23 @@ def main(args: Args) -> dict:
     def write_policy(ts, history):
         from dass_mjx import provenance
 
-        provenance.save_trained_policy(args.policy_out, ts.policy(cfg.ppo.actor_hidden), cfg, history, command=command)
+        provenance.save_trained_policy(args.policy_out, ts.policy(cfg.ppo.actor_hidden), cfg, history, command=command,
+                                       extra={"init_policy": lineage} if lineage else None)
 
-    ts, history = train.train(cfg, out, resume=args.resume, on_checkpoint=write_policy if args.policy_out else None)
+    init, lineage = None, None
+    if args.init_policy is not None:
+        from dass_mjx import networks
+
+        init, header = networks.load_policy(args.init_policy)
+        meta = header.get("metadata", {})
+        lineage = {"file": str(args.init_policy), "checksum": header["checksum"], "command": meta.get("command"),
+                   "device": meta.get("device"), "iterations": meta.get("iterations"),
+                   "env_steps": meta.get("env_steps"), "init_policy": meta.get("init_policy")}
+        if tuple(header["hidden"]) != tuple(cfg.ppo.actor_hidden):
+            raise ppo.ConfigError(f"--init-policy {args.init_policy} has hidden sizes {header['hidden']}, the preset's "
+                                  f"actor {cfg.ppo.actor_hidden}")
+    ts, history = train.train(cfg, out, resume=args.resume, on_checkpoint=write_policy if args.policy_out else None,
+                              init_policy=init)
     summary = {"expert": args.expert, "preset": args.preset, "iterations": int(ts.iteration),
                "env_steps": int(ts.iteration) * cfg.ppo.batch_size, "final": history[-1] if history else None}
     print(json.dumps(summary, indent=1, default=str))

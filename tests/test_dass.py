@@ -305,3 +305,22 @@ def test_robustness_runs_all_conditions_and_seeds(params, policy):
     assert set(out) == set(ev.ROBUSTNESS_CONDITIONS)
     for r in out.values():
         assert r["episodes"] == 2 and r["seeds"] == 2 and len(r["seed_means"]) == 2 and np.isfinite(r["mean"])
+
+
+def test_stacked_policies_meet_the_same_robots_as_each_alone(tmp_path, params, policy):
+    """robustness_many runs policies of different widths side by side in one program (zero-padded
+    to the widest, an exact function for ReLU MLPs); each must score what it scores alone. The
+    narrow one comes from a file, as compress stacks them (its normalizer differs in type)."""
+    actor = networks.actor_net((8, 8)).init(jax.random.PRNGKey(5), jp.zeros((1, E.OBS_SIZE)))
+    narrow = networks.Policy(jax.tree.map(lambda w: 0.3 * w, actor), policy.normalizer, policy.log_std, (8, 8))
+    narrow, _ = networks.load_policy(networks.save_policy(tmp_path / "narrow.npz", narrow))
+    key, kw = jax.random.PRNGKey(0), dict(episodes=1, seeds=2, speeds=(0.4,), steps=4)
+    together = ev.robustness_many(params, [policy, narrow], key, **kw)
+    for alone, both in zip((ev.robustness(params, policy, key, **kw), ev.robustness(params, narrow, key, **kw)), together):
+        for name in ev.ROBUSTNESS_CONDITIONS:
+            np.testing.assert_allclose(both[name]["seed_means"], alone[name]["seed_means"], rtol=1e-4, atol=1e-5)
+            assert both[name]["fall_rate"] == alone[name]["fall_rate"]
+    # different policies do differ on those robots (the stack is not one policy twice)
+    assert together[0]["no_noise"]["seed_means"] != together[1]["no_noise"]["seed_means"]
+    with pytest.raises(ValueError, match="depths"):
+        networks.stack_policies([policy, networks.Policy(actor, policy.normalizer, policy.log_std, (8, 8, 8))])

@@ -82,10 +82,10 @@ def _random_policy(hidden, seed=0):
 
 def test_padding_keeps_the_policy_function():
     policy, obs = _random_policy((16, 16))
-    padded = design.pad_policy(policy, (64, 64))
+    padded = networks.pad_policy(policy, (64, 64))
     np.testing.assert_allclose(np.asarray(padded.mean_action(obs)), np.asarray(policy.mean_action(obs)), atol=1e-6)
     with pytest.raises(ValueError):
-        design.pad_policy(policy, (8, 8))
+        networks.pad_policy(policy, (8, 8))
 
 
 def test_foot_lift_per_cycle_tells_stepping_from_standing():
