@@ -35,6 +35,7 @@ def configure_xla() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_multi_thread_eigen" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
+    from dass_mjx import xla_cpu  # noqa: F401  (batched CPU Cholesky without LAPACK's thread pool: see there)
 
 
 def _version(package: str) -> str | None:

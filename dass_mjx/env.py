@@ -22,6 +22,7 @@ from mujoco import mjx
 
 import cassie_model as cm
 from dass_mjx import reference as ref_lib
+from dass_mjx import xla_cpu  # noqa: F401  (CPU Cholesky without LAPACK's deadlock-prone thread pool)
 from dass_mjx import rewards as rewards_lib
 from dass_mjx.geometry import quat_mul, rotate_z, yaw_quat
 
