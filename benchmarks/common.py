@@ -11,6 +11,7 @@ import os
 import platform
 import re
 import subprocess
+import time
 from pathlib import Path
 
 import mujoco
@@ -27,15 +28,30 @@ REPO_DIR = Path(__file__).resolve().parent.parent
 # Device and result files
 
 
+def time_compiled(fn, args_for, state, repeats: int, stat=np.median):
+    """Compile jitted `fn` for args_for(state), run it once (warm-up), then time `repeats` runs,
+    each continuing from the last one's output state. Returns (compile_s, stat of the run times,
+    final state)."""
+    import jax
+
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args_for(state)).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(*args_for(state)))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args_for(out)))
+        times.append(time.perf_counter() - t0)
+    return compile_s, float(stat(times)), out
+
+
 def configure_xla() -> None:
-    """Call before the first JAX computation. XLA's multi-threaded Eigen pool on CPU can wedge on
-    large vmapped graphs: block_until_ready never returns, all threads idle (seen here at MJX batch
-    64 on 2 cores; reported upstream, e.g. PyAutoLabs/PyAutoFit#1530). Single-threaded Eigen avoids
-    it; GPU kernels do not use that pool. An XLA_FLAGS that already sets the option wins."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_multi_thread_eigen=false".strip()
-    from dass_mjx import xla_cpu  # noqa: F401  (batched CPU Cholesky without LAPACK's thread pool: see there)
+    """Call before the first JAX computation. Importing dass_mjx turns off XLA's multi-threaded
+    Eigen on CPU (an XLA_FLAGS that already sets the option wins), and dass_mjx.xla_cpu routes CPU
+    Cholesky around jaxlib's LAPACK thread pool, whose batched calls can deadlock on small machines
+    (block_until_ready never returns, all threads idle; see there). GPU kernels use neither."""
+    from dass_mjx import xla_cpu  # noqa: F401
 
 
 def _version(package: str) -> str | None:

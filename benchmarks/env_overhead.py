@@ -15,7 +15,6 @@ env adds nothing. Writes benchmarks/results/env-overhead-<device>.json.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
@@ -86,39 +85,21 @@ def time_env(params, batch: int, control_steps: int, repeats: int, kind: str, hi
 
     states = jax.jit(jax.vmap(env_lib.reset, in_axes=(None, 0)))(params, jax.random.split(jax.random.PRNGKey(seed), batch))
     actor, act = actions_fn(kind, hidden)
-    t0 = time.perf_counter()
-    compiled = make_env_rollout(control_steps, act).lower(params, states, actor).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(params, states, actor))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(params, out, actor))
-        times.append(time.perf_counter() - t0)
-    run_s = float(np.min(times))  # min: the least disturbed run, on a shared machine
+    # min: the least disturbed run, on a shared machine
+    compile_s, run_s, out = common.time_compiled(make_env_rollout(control_steps, act), lambda s: (params, s, actor),
+                                                 states, repeats, stat=np.min)
     return {"compile_s": compile_s, "run_s": run_s, "control_steps_per_s": batch * control_steps / run_s,
             "fell_fraction": float(np.mean(np.asarray(out.data.qpos[:, 2]) < params.cfg.min_height))}
 
 
 def time_raw(mj_model, mx, batch: int, nsteps: int, repeats: int, seed: int) -> dict:
-    """Raw jit(vmap(mjx.step)) with a PD hold, the same rollout benchmarks.physics times."""
+    """Raw jit(vmap(mjx.step)) with a PD hold, the rollout benchmarks.physics times, timed like
+    time_env (the least disturbed run), so the ratio compares like with like."""
     from benchmarks import physics
 
-    import jax
-
     qpos, qvel = physics.perturbed_starts(mj_model, batch, seed, qpos_noise=0.02, qvel_noise=0.05)
-    dx = physics.batched_data(mj_model, qpos, qvel)
-    t0 = time.perf_counter()
-    compiled = physics.make_rollout(nsteps, "pd").lower(mx, dx).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(mx, dx))  # warm-up
-    times = []
-    for _ in range(repeats):  # timed like time_env, so the ratio compares like with like
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(mx, out))
-        times.append(time.perf_counter() - t0)
-    run_s = float(np.min(times))
-    return {"compile_s": compile_s, "run_s": run_s, "steps_per_s": batch * nsteps / run_s}
+    row = physics.time_mjx(mx, physics.batched_data(mj_model, qpos, qvel), nsteps, repeats, "pd", stat=np.min)
+    return {"compile_s": row["compile_s"], "run_s": row["run_s"], "steps_per_s": row["steps_per_s"]}
 
 
 def measure(params, mj_model, batch: int, args) -> dict:

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from benchmarks.common import configure_xla, home_data, print_device, write_result
+from benchmarks.common import configure_xla, home_data, print_device, time_compiled, write_result
 from cassie_model import robot
 
 GPU_BATCH_SIZES = (1, 64, 256, 1024, 4096, 8192, 16384)
@@ -67,19 +67,10 @@ def make_rollout(nsteps: int, ctrl: str):
     return jax.jit(run)
 
 
-def time_mjx(mx, dx, nsteps: int, repeats: int, ctrl: str) -> dict:
-    """Compile once for this batch shape, then time `repeats` runs (median)."""
-    t0 = time.perf_counter()
-    compiled = make_rollout(nsteps, ctrl).lower(mx, dx).compile()
-    compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(mx, dx))  # warm-up run
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(mx, out))
-        times.append(time.perf_counter() - t0)
+def time_mjx(mx, dx, nsteps: int, repeats: int, ctrl: str, stat=np.median) -> dict:
+    """Compile once for this batch shape, then time `repeats` runs (their median, or `stat`)."""
+    compile_s, run_s, out = time_compiled(make_rollout(nsteps, ctrl), lambda d: (mx, d), dx, repeats, stat)
     batch = dx.qpos.shape[0]
-    run_s = float(np.median(times))
     finite = np.isfinite(np.asarray(out.qpos)).all(axis=1) & np.isfinite(np.asarray(out.qvel)).all(axis=1)
     return {"batch": batch, "nsteps": nsteps, "compile_s": compile_s, "run_s": run_s, "steps_per_s": batch * nsteps / run_s,
             "nan_fraction": float(1.0 - finite.mean()), "final_qpos": np.asarray(out.qpos)}

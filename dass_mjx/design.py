@@ -37,7 +37,7 @@ import cassie_model as cm
 from dass_mjx import dass
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, ppo, provenance, train
+from dass_mjx import networks, provenance, train
 
 ALL_GAITS = ("in_place", "backward", "forward", "fast")  # env.gait_index: first gait whose range holds the speed
 STAGE_FILE = "stage.json"
@@ -168,17 +168,6 @@ def gait_measures(ep: dict) -> dict:
     return {"foot_lift_per_cycle_m": float(np.nanmean(lift)) if np.isfinite(lift).any() else 0.0,
             "pelvis_angvel": float(np.mean(ep["pelvis_angvel"])), "fall_rate": float(np.mean(ep["fell"])),
             "mean_speed": float(np.mean(ep["mean_speed"])), "mean_tracking": float(np.mean(ep["mean_tracking"]))}
-
-
-def per_speed(ep: dict) -> dict:
-    """speed -> mean speed, tracking, fall rate."""
-    out = {}
-    for s in np.unique(ep["speed_command"]):
-        rows = ep["speed_command"] == s
-        out[round(float(s), 3)] = {"speed": float(ep["mean_speed"][rows].mean()),
-                                   "tracking": float(ep["mean_tracking"][rows].mean()),
-                                   "fall_rate": float(ep["fell"][rows].mean())}
-    return out
 
 
 def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: int = 0) -> dict:

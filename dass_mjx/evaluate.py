@@ -31,7 +31,7 @@ def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: i
 @functools.partial(jax.jit, static_argnums=(3, 4))
 def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
     k_reset, k_act = jax.random.split(key)
-    groups = policy.log_std.shape[0] if networks.is_stacked(policy) else 1
+    groups = networks.policy_groups(policy)
     if num_envs % groups:
         raise ValueError(f"{num_envs} envs do not split into {groups} equal policy groups")
     per_group = num_envs // groups
@@ -74,6 +74,23 @@ def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
 
 def _bcast(mask, x):
     return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+
+
+def split_groups(ep: dict, groups: int) -> list[dict]:
+    """Each policy's episodes of a run with a stack of `groups` policies (equal, contiguous groups)."""
+    return [{k: np.split(v, groups, axis=1 if k == "foot_height" else 0)[g] for k, v in ep.items()}
+            for g in range(groups)]
+
+
+def per_speed(ep: dict) -> dict:
+    """speed (rounded to mm/s) -> mean speed, tracking, fall rate over the episodes at that command."""
+    out = {}
+    for s in np.unique(ep["speed_command"]):
+        rows = ep["speed_command"] == s
+        out[round(float(s), 3)] = {"speed": float(ep["mean_speed"][rows].mean()),
+                                   "tracking": float(ep["mean_tracking"][rows].mean()),
+                                   "fall_rate": float(ep["fell"][rows].mean())}
+    return out
 
 
 def summarize(ep: dict) -> dict:
@@ -129,12 +146,12 @@ def robustness_many(env_params: env_lib.EnvParams, policies, key, episodes: int 
     tasks = jax.tree.map(lambda x: jp.concatenate([x] * len(policies)), tasks)
     ep = run_episodes(env_params, stacked, k_run, per_policy * len(policies), steps=steps, tasks=tasks)
     results = []
-    for g in range(len(policies)):
+    for group in split_groups(ep, len(policies)):
         out = {}
         for i, name in enumerate(names):
-            sl = slice(g * per_policy + i * episodes * seeds, g * per_policy + (i + 1) * episodes * seeds)
-            out[name] = condition_summary(ep["cumulative_reward"][sl].reshape(seeds, episodes),
-                                          ep["fell"][sl].reshape(seeds, episodes))
+            sl = slice(i * episodes * seeds, (i + 1) * episodes * seeds)
+            out[name] = condition_summary(group["cumulative_reward"][sl].reshape(seeds, episodes),
+                                          group["fell"][sl].reshape(seeds, episodes))
         results.append(out)
     return results
 

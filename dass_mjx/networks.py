@@ -96,16 +96,17 @@ def stack_policies(policies: Sequence[Policy]) -> Policy:
     return jax.tree.map(lambda *leaves: jp.stack([jp.asarray(x) for x in leaves]), *padded)
 
 
-def is_stacked(policy: Policy) -> bool:
-    return jp.ndim(policy.log_std) == 2
+def policy_groups(policy: Policy) -> int:
+    """How many policies this one holds: G for a stack of G (stack_policies), else 1."""
+    return policy.log_std.shape[0] if jp.ndim(policy.log_std) == 2 else 1
 
 
 def grouped_mean_action(policy: Policy, obs):
     """mu(s) for a batch of envs. With a stack of G policies the batch is G equal, contiguous
     groups and group g acts with policy g; a single policy acts for every env."""
-    if not is_stacked(policy):
+    groups = policy_groups(policy)
+    if groups == 1:
         return policy.mean_action(obs)
-    groups = policy.log_std.shape[0]
     if obs.shape[0] % groups:
         raise ValueError(f"{obs.shape[0]} envs do not split into {groups} equal policy groups")
     act = jax.vmap(lambda p, o: p.mean_action(o))(policy, obs.reshape(groups, -1, obs.shape[-1]))

@@ -135,7 +135,7 @@ def collect_union(env_params, experts: dict, preset: Preset, seed: int) -> dass.
 
 
 def per_speed_tracking(env_params, policies: dict, speeds, preset: Preset, seed: int) -> dict:
-    """Policy name -> speed (the grid's float) -> mean step tracking reward, mean speed, fall rate
+    """Policy name -> speed (rounded to mm/s, as the grid) -> mean step tracking reward, mean speed, fall rate
     (deterministic policies). Every policy runs every speed on the same robots, all in one batched
     run: a stack of policies (networks.stack_policies) shares one compiled rollout."""
     robot_speeds = np.repeat(np.asarray(speeds, np.float32), preset.eval_episodes)
@@ -148,19 +148,7 @@ def per_speed_tracking(env_params, policies: dict, speeds, preset: Preset, seed:
         steps=preset.eval_steps,
         tasks=tasks,
     )
-    out = {}
-    for g, name in enumerate(policies):
-        group = slice(g * len(robot_speeds), (g + 1) * len(robot_speeds))
-        mine = {k: ep[k][group] for k in ("mean_tracking", "mean_speed", "fell")}
-        out[name] = {
-            float(s): {
-                "tracking": float(mine["mean_tracking"][robot_speeds == np.float32(s)].mean()),
-                "speed": float(mine["mean_speed"][robot_speeds == np.float32(s)].mean()),
-                "fall_rate": float(mine["fell"][robot_speeds == np.float32(s)].mean()),
-            }
-            for s in speeds
-        }
-    return out
+    return {name: eval_lib.per_speed(group) for name, group in zip(policies, eval_lib.split_groups(ep, len(policies)))}
 
 
 def run_seed(env_params, experts, preset, seed, max_iterations, out: Path) -> dict:

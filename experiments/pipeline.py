@@ -45,6 +45,7 @@ import numpy as np
 import tyro
 
 from dass_mjx import dass, design, networks, ppo, supervised, train
+from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
@@ -248,7 +249,7 @@ class Pipeline:
                          "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
         # Speed tracking of C, D, D_sparse over the grid.
         speeds = np.repeat(np.asarray(self.full, np.float32), p.eval_episodes)
-        tracking = {r: design.per_speed(at(r, speeds)) for r in ("C", "D", "D_sparse")}
+        tracking = {r: eval_lib.per_speed(at(r, speeds)) for r in ("C", "D", "D_sparse")}
         design.plot_speed_tracking(tracking, d / "speed_tracking.png")
         # Foot apex before (E) and after (F), over the grid.
         apex = {r: design.gait_measures(at(r, speeds))["foot_lift_per_cycle_m"] for r in ("E", "F")}
