@@ -81,20 +81,25 @@ def training(rec: dict) -> list[str]:
 
 
 def time_to_walk(rec: dict) -> list[str]:
-    r, c = rec["results"], rec["config"]
-    rows = [[c["expert"], c["num_envs"], _num(r["goal_met"]), r["iterations"], f"{r['env_steps'] / 1e6:.1f} M",
-             _num(r["wall_s_incl_compile"]), f"it {r['first_episode_length_over_390']['iteration']} "
-             f"({_num(r['first_episode_length_over_390']['wall_s'])} s)", rec["seeds"]]]
-    return _table(["expert", "envs", "goal met", "iterations", "env steps", "wall s incl. compile",
-                   "episode length > 390 first", "seeds"], rows) + ["", rec.get("seeds_note", "")]
+    rows = [[r["seed"], _num(r["goal_met"]), r["iterations"], f"{r['env_steps'] / 1e6:.1f} M",
+             _num(r["wall_s_to_goal"]), _num(r["first_iteration_s"]), r.get("protocol", "evaluated every "
+             f"{rec['config']['eval_every']} iterations, stopped at the goal")] for r in rec["runs"]]
+    s = rec["results"]
+    spread = (f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
+              if "mean_s" in s else "no seed met the goal")
+    return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "first iteration s",
+                   "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
 
 
 def dass(rec: dict) -> list[str]:
     rows = [[r["envs"], r["steps"], _num(r["tuples_per_s"]), _num(r["compile_and_first_s"], 1)] for r in rec["collection"]]
-    c = rec["compression"]
-    return _table(["envs", "steps", "tuples/s", "compile + first s"], rows) + [
-        "", f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s incl. "
-        f"compile ({c['iterations']} iterations, {c['stopped_by']})."]
+    out = _table(["envs", "steps", "tuples/s", "compile + first s"], rows)
+    c = rec.get("compression")
+    if c:
+        out += ["", f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s "
+                f"incl. compile ({c['iterations']} iterations, {c['stopped_by']})."]
+    return out + ([""] + [f"Note: {rec['note']}"] if rec.get("note") else []) + (
+        ["", f"Not measured: {rec['not_measured']}"] if rec.get("not_measured") else [])
 
 
 def policy_latency(rec: dict) -> list[str]:
