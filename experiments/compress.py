@@ -60,7 +60,8 @@ PRESETS = {
         max_iterations=2000,
         window=500,
     ),
-    # The paper's sample counts on a 2-core CPU in about half an hour: short robustness episodes.
+    # The paper's sample counts and 400-step robustness episodes on a 2-core CPU in about half an hour,
+    # with fewer episodes per condition than the paper.
     "cpu": Preset(
         seeds=3,
         small_samples=300,
@@ -69,7 +70,7 @@ PRESETS = {
         envs_per_speed=16,
         rollout_steps=300,
         eval_episodes=6,
-        eval_steps=200,
+        eval_steps=400,
         max_iterations=50_000,
     ),
     "full": Preset(

@@ -70,8 +70,8 @@ PRESETS = {
         max_iterations=2000,
         window=500,
     ),
-    # The paper's 600 tuples per speed on a 2-core CPU in about 15 minutes: a coarser speed grid,
-    # 6 episodes of 200 steps per speed.
+    # The paper's 600 tuples per speed on a 2-core CPU in about 20 minutes: a coarser speed grid,
+    # 6 episodes of 400 steps per speed.
     "cpu": Preset(
         seeds=2,
         grids={"backward": (-0.3, -0.1), "in_place": (0.0,), "forward": (0.2, 0.5, 0.8)},
@@ -80,7 +80,7 @@ PRESETS = {
         envs_per_speed=8,
         rollout_steps=300,
         eval_episodes=6,
-        eval_steps=200,
+        eval_steps=400,
         max_iterations=50_000,
     ),
     "full": Preset(

@@ -1,7 +1,7 @@
 """The paper's design process (Fig. 3), policies A to F, end to end and resumable:
 
     python -m experiments.pipeline --preset cpu-smoke --out results/pipeline
-    python -m experiments.pipeline --preset gpu --out results/pipeline-gpu
+    python -m experiments.pipeline --preset gpu --out results/pipeline-gpu [--time-budget-s 1500]
 
 Stages (each a folder of --out with stage.json = its config and outputs; a stage whose recorded
 config matches and whose outputs exist is skipped, a changed one reruns, and since a stage's
@@ -24,6 +24,11 @@ config holds the checksums of the files it reads, everything downstream of a cha
               command), guided by DASS tuples of E
   report      robustness rows (Table I's four conditions) of every policy, stepping measure,
               figures, summary.md
+
+Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
+checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
+continues from there. The gpu preset needs about an hour of H100 time (7 PPO stages of 200 iterations
+of 8192 robots at ~80k steps/s, plus collections, compressions and compiles): two or three sittings.
 
 Scale (see PRESETS): gpu is the paper's (3000 guide tuples per speed, 600 per compression speed,
 0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke keeps every stage but
@@ -50,6 +55,12 @@ from dass_mjx.design import Collection, Iteration
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
 STABLE = (("stable_pelvis", 1.0),)
+CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
+SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the time budget ended the sitting; rerun to continue
+
+
+class SittingOver(Exception):
+    """The time budget ran out; the stage in progress stays pending and resumes on the next run."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +91,9 @@ PRESETS = {
     ),
     "gpu": Preset(
         ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
-        iterations=500, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        # 200 iterations = 33 M env steps per design iteration; the forward expert met its goal from
+        # scratch within 23 M (benchmarks/results/time-to-walk-*).
+        iterations=200, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
         collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
         sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400,
     ),
@@ -94,8 +107,10 @@ def grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
 class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
-    def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print):
+    def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print,
+                 time_budget_s: float | None = None):
         self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
+        self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
         self.full = grid(-0.4, 1.2, self.p.grid_step)
         self.sparse = grid(-0.4, 1.2, self.p.sparse_step)
@@ -118,8 +133,14 @@ class Pipeline:
         return {r: design.file_checksum(self.experts[r.split(":")[1]] if r.startswith("expert:") else self.path(r))
                 for r in refs}
 
+    def remaining_s(self) -> float | None:
+        return None if self.deadline is None else self.deadline - time.perf_counter()
+
     def stage(self, name: str, inputs: list[str], spec: dict, fn):
         config = {"preset": dataclasses.asdict(self.p), "inputs": self.checksums(inputs), "stage": spec}
+        if self.deadline is not None and self.remaining_s() <= 0 and not design.stage_is_current(self.out / name,
+                                                                                                 config):
+            raise SittingOver(f"time budget spent before stage {name}")
         self.records[name] = design.run_stage(self.out, name, config, fn, self.log)
         return self.records[name]
 
@@ -159,14 +180,19 @@ class Pipeline:
 
     def iterate(self, stage_dir: Path, it: Iteration, guide: dass.Dataset | None, previous: str | None,
                 seed: int) -> dict:
-        base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations, checkpoint_every=self.p.iterations,
-                                 eval_every=0, seed=seed)
+        remaining = self.remaining_s()
+        base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations,
+                                 checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations), eval_every=0, seed=seed,
+                                 time_budget_s=None if remaining is None else max(remaining, 0.0))
         if guide is not None:
             dass.save_dataset(stage_dir / "guide.npz", guide)
         prev = self.policy(previous) if it.fine_tune else None
         _, history = design.design_iteration(it, base, stage_dir / "run", prev, guide, stage_dir / "policy.npz",
                                              self.command)
         first, last = history[0], history[-1]
+        if last["iteration"] < self.p.iterations:  # stopped by the time budget: the stage stays pending
+            raise SittingOver(f"time budget reached in {stage_dir.name} at PPO iteration {last['iteration']} of "
+                              f"{self.p.iterations}")
         keys = ("reward", "episode_length", "dass_loss", "tracking")
         return {"outputs": ["policy.npz"] + (["guide.npz"] if guide is not None else []),
                 "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
@@ -311,6 +337,7 @@ class Args:
     forward: Path = EXPERT_DIR / "forward.npz"
     backward: Path = EXPERT_DIR / "backward.npz"
     fast: Path = EXPERT_DIR / "fast.npz"
+    time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
 
 
 def setup_jax() -> None:
@@ -334,7 +361,13 @@ def main(args: Args) -> dict:
     missing = [str(p) for p in experts.values() if not Path(p).is_file()]
     if missing:
         raise SystemExit(f"expert files not found: {missing}")
-    summary = Pipeline(args.preset, args.out, experts).run()
+    if args.time_budget_s is not None and args.time_budget_s <= 0:
+        raise SystemExit(f"--time-budget-s must be > 0, got {args.time_budget_s}")
+    try:
+        summary = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s).run()
+    except SittingOver as stop:
+        print(f"{stop}; run the same command again to continue", flush=True)
+        raise SystemExit(SITTING_OVER_EXIT) from None
     print(json.dumps(summary, indent=1))
     print(f"wrote {args.out}/report/summary.md")
     return summary

@@ -135,3 +135,34 @@ def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
     assert all(b < a for a, b in zip(losses[1:], losses[2:])), losses
     header = networks.load_policy(tmp_path / "policy.npz")[1]
     assert json.loads(json.dumps(header["metadata"]["iteration"]))["dass_weight"] == 10.0
+
+
+def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp_path):
+    """A spent budget stops the PPO stage at a checkpoint and leaves it pending (exit 75 from the
+    CLI); the next run resumes that training run and completes the stage, no iteration repeated."""
+    import time
+
+    from experiments import pipeline
+
+    teacher, obs = _random_policy((16,), seed=5)
+    obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])
+    n = obs.shape[0]
+    guide = dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
+                              phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
+                              source=np.zeros(n))
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None, time_budget_s=3600.0)
+
+    def spend_budget_then_iterate(d):
+        pipe.deadline = time.perf_counter() - 1.0  # the budget runs out as the stage starts
+        return pipe.iterate(d, TINY_IT, guide, None, seed=2)
+
+    with pytest.raises(pipeline.SittingOver, match=f"iteration 1 of {SMOKE.iterations}"):
+        pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
+    assert (tmp_path / "B_rl" / design.PENDING_FILE).is_file() and not (tmp_path / "B_rl" / design.STAGE_FILE).exists()
+    with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):  # a spent budget starts nothing
+        pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
+    pipe.deadline = None  # the next sitting: no budget
+    record = pipe.stage("B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, guide, None, seed=2))
+    assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
+    logged = [json.loads(x)["iteration"] for x in (tmp_path / "B_rl" / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == list(range(1, SMOKE.iterations + 1))
