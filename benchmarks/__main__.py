@@ -9,7 +9,8 @@
 physics, env_overhead and training run here (each writes its JSON); DASS collection and
 compression run through benchmarks.dass.main; the numpy policy latency runs as a subprocess,
 since it pins its process to one core. The timestep study is not part of the suite (it is a model
-study, not a throughput figure): run `python -m benchmarks.timestep_study` on its own.
+study, not a throughput figure): run `python -m benchmarks.timestep_study` on its own. Nor is time
+to walk (minutes of GPU training per seed): `python -m benchmarks.time_to_walk --seeds 0 1 2`.
 """
 
 from __future__ import annotations

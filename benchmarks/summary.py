@@ -1,9 +1,10 @@
 """SUMMARY.md from every result JSON in a results directory (CPU and GPU alike).
 
-    python -m benchmarks.summary [--results-dir DIR]
+    python -m benchmarks.summary [--results-dir DIR] [--readme README.md]
 
 One short table per benchmark; each row names the device and where its numbers came from. A
-file this module has no table for is still listed, with its top-level keys.
+file this module has no table for is still listed, with its top-level keys. --readme also rewrites
+the performance block of README.md (between its perf markers) from the GPU results.
 """
 
 from __future__ import annotations
@@ -168,10 +169,77 @@ def write_summary(results_dir: Path | None = None) -> Path:
     return path
 
 
+# ---------------------------------------------------------------------------------------------
+# README's performance block: headline figures of one accelerator's results.
+
+README_START, README_END = "<!-- perf:start (python -m benchmarks.summary --readme README.md) -->", "<!-- perf:end -->"
+
+
+def _k(x: float) -> str:
+    return f"{x / 1e6:.2f} M" if x >= 1e6 else f"{x / 1e3:.1f} k"
+
+
+def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
+    """Rows for the README from the files of the first accelerator found (their card is named)."""
+    gpu = [(p, r) for p, r in records if r.get("device", {}).get("backend") == "gpu"]
+    if not gpu:
+        return ["(no GPU results yet)"]
+    card = gpu[0][1]["device"]["device_kind"]
+    by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
+    rows = []
+    if "physics" in by:
+        r = by["physics"]["results"]
+        native = max((n["steps_per_s"] for n in r.get("native", [])), default=None)
+        rows.append(["MJX physics steps/s (dt 0.002, Newton x4)", ", ".join(
+            f"{_k(m['steps_per_s'])} at {m['batch']}" for m in r["mjx"]) + (
+            f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else "")])
+    if "env-overhead" in by:
+        rows.append(["env control steps/s (15 physics steps each) / raw physics", ", ".join(
+            f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}"
+            for m in by["env-overhead"]["results"])])
+    if "training" in by:
+        bench = [r for r in by["training"]["results"] if not r.get("expert")]
+        rows.append(["PPO env steps/s incl. learning, (256, 256) (peak GPU memory)", ", ".join(
+            f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({r.get('device_peak_bytes', 0) / 2**30:.2f} GiB)"
+            for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))])
+    if "time-to-walk" in by:
+        rec = by["time-to-walk"]
+        def one(r):  # a wall time without a timed evaluation is an upper bound (the goal was met by then)
+            if not r["goal_met"]:
+                return f"seed {r['seed']}: not met by its last evaluation at {r['evaluations'][-1]['wall_s'] / 60:.1f} min"
+            bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
+            return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
+
+        runs = ", ".join(one(r) for r in rec["runs"])
+        rows.append(["cold start to a forward expert that meets the goal", runs])
+    if "dass" in by:
+        rows.append(["DASS tuples/s", ", ".join(f"{_k(c['tuples_per_s'])} at {c['envs']} envs"
+                                                for c in by["dass"]["collection"])])
+    return [f"Generated from `benchmarks/results/*-{common.device_slug(gpu[0][1]['device'])}.json` ({card}); "
+            "every table and its caveats: `benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], rows)
+
+
+def write_readme(readme: Path, results_dir: Path | None = None) -> Path:
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        raise SystemExit(f"{readme}: no performance markers {README_START!r} ... {README_END!r}")
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    block = "\n".join(readme_block(load(Path(results_dir or common.results_dir()))))
+    readme.write_text(f"{head}{README_START}\n{block}\n{README_END}{tail}")
+    print(f"wrote {readme}", flush=True)
+    return readme
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results-dir", type=Path, default=None)
-    return write_summary(parser.parse_args(argv).results_dir)
+    parser.add_argument("--readme", type=Path, default=None, help="also rewrite this README's performance block")
+    args = parser.parse_args(argv)
+    path = write_summary(args.results_dir)
+    if args.readme is not None:
+        write_readme(args.readme, args.results_dir)
+    return path
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ conftest.py makes reruns much faster (139 s warm at load 7; tracing and lowering
 
 import json
 
+import pytest
+
 from benchmarks import __main__ as suite
 from benchmarks import common
 
@@ -52,3 +54,21 @@ def test_quick_suite_writes_real_numbers(tmp_path, monkeypatch):
         assert title in summary
     assert {p.name: p.stat().st_mtime_ns for p in guarded} == committed
     assert not list(common.RESULTS_DIR.glob("*-quick-*")), "a smoke run wrote into benchmarks/results"
+
+
+def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
+    from benchmarks import summary
+
+    records = summary.load(common.RESULTS_DIR)
+    gpu = {summary._base_name(r, p): r for p, r in records if r["device"]["backend"] == "gpu"}
+    ours = next(r for r in gpu["training"]["results"] if r["impl"] == "ours" and r["num_envs"] == 16384)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{summary.README_START}\nstale\n{summary.README_END}\nrest\n")
+    summary.write_readme(readme, common.RESULTS_DIR)
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
+    assert gpu["training"]["device"]["device_kind"] in text
+    assert f"ours {ours['steps_per_s'] / 1e3:.1f} k at 16384" in text
+    readme.write_text("no markers")
+    with pytest.raises(SystemExit, match="no performance markers"):
+        summary.write_readme(readme, common.RESULTS_DIR)
