@@ -161,11 +161,59 @@ def render(records: list[tuple[Path, dict]]) -> str:
     return "\n".join(lines)
 
 
+def plot_scaling(records: list[tuple[Path, dict]], path: Path) -> Path | None:
+    """How throughput grows with the number of envs: env rollout (and raw physics / substeps) and
+    PPO training (ours, Brax), one curve per device."""
+    env = [r for p, r in records if _base_name(r, p) == "env-overhead"]
+    training = [r for p, r in records if _base_name(r, p) == "training"]
+    if not env and not training:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    for rec in env:
+        rows = sorted(rec["results"], key=lambda r: r["batch"])
+        name = _short_device(rec)
+        n = [r["batch"] for r in rows]
+        left.plot(n, [r["control_steps_per_s"] for r in rows], "o-", label=f"env step, {name}")
+        left.plot(n, [r["raw_physics_steps_per_s"] / r["substeps"] for r in rows], "x--",
+                  label=f"raw mjx.step / substeps, {name}")
+    left.set(xscale="log", yscale="log", xlabel="envs", ylabel="control steps / s", title="Env rollout (no learning)")
+    for rec in training:
+        name = _short_device(rec)
+        for impl in ("ours", "brax"):
+            rows = sorted((r for r in rec["results"] if r["impl"] == impl and not r.get("expert")),
+                          key=lambda r: r["num_envs"])
+            if rows:
+                right.plot([r["num_envs"] for r in rows], [r["steps_per_s"] for r in rows], "o-",
+                           label=f"{impl}, {name}")
+    right.set(xscale="log", yscale="log", xlabel="envs", ylabel="env steps / s incl. learning",
+              title="PPO training")
+    for ax in (left, right):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}", flush=True)
+    return path
+
+
+def _short_device(rec: dict) -> str:
+    d = rec.get("device", {})
+    return f"CPU {d.get('cpu_cores', '?')} cores" if d.get("backend") == "cpu" else d.get("device_kind", "?")
+
+
 def write_summary(results_dir: Path | None = None) -> Path:
     results_dir = Path(results_dir or common.results_dir())
     path = results_dir / "SUMMARY.md"
-    path.write_text(render(load(results_dir)))
+    records = load(results_dir)
+    path.write_text(render(records))
     print(f"wrote {path}", flush=True)
+    plot_scaling(records, results_dir / "scaling.png")
     return path
 
 
