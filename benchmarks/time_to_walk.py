@@ -61,7 +61,9 @@ def run_seed(args) -> dict:
                                      checkpoint_env_state=False)
     goal, evals = eval_lib.GoalCheck(), []
 
-    def on_eval(record):
+    def goal_met(record) -> bool:
+        if "eval/fall_rate" not in record:  # not an evaluation iteration
+            return False
         summary = {k.removeprefix("eval/"): v for k, v in record.items() if k.startswith("eval/")}
         met = goal.passed(summary)
         evals.append({"iteration": record["iteration"], "wall_s": time.perf_counter() - T_PROCESS, "goal_met": met,
@@ -70,7 +72,7 @@ def run_seed(args) -> dict:
         print(f"seed {args.seed_case} iteration {record['iteration']}: {evals[-1]}", flush=True)
         return met
 
-    _, history = train.train(cfg, args.out / f"seed{args.seed_case}", progress=False, on_eval=on_eval)
+    _, history = train.train(cfg, args.out / f"seed{args.seed_case}", progress=False, stop_when=goal_met)
     met = [e for e in evals if e["goal_met"]]
     return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
             "iterations": met[0]["iteration"] if met else history[-1]["iteration"],

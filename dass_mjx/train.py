@@ -178,13 +178,14 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo.DassData | None = None,
-          progress: bool = True, on_eval=None, on_checkpoint=None,
+          progress: bool = True, on_eval=None, on_checkpoint=None, stop_when=None,
           init_policy: networks.Policy | None = None) -> tuple[ppo.TrainState, list[dict]]:
     """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl).
 
     init_policy: start the actor, log-std and normalizer from this policy (fine-tuning); a resume's
-    checkpoint wins over it. on_eval(record) is called after each evaluation; if it returns True,
-    training stops there (with a checkpoint), e.g. once a goal is met."""
+    checkpoint wins over it. stop_when(record) is asked after every iteration (the record holds
+    "eval/..." keys after an evaluation); True stops training there, with a checkpoint (e.g. once
+    a goal is met)."""
     cfg.validate()
     if dass is None and cfg.ppo.dass_weight > 0:
         raise ppo.ConfigError("dass_weight > 0 needs a DASS dataset")
@@ -223,16 +224,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
                                    f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept.")
         record = {"iteration": it, "env_steps": it * cfg.ppo.batch_size, "steps_per_s": cfg.ppo.batch_size / dt,
                   "wall_s": time.perf_counter() - t_start, **metrics}
-        stop_requested = False
         if cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations):
             ep = eval_lib.run_episodes(env_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it),
                                        cfg.eval_envs)
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
-            stop_requested = on_eval is not None and bool(on_eval(record))
+            if on_eval is not None:
+                on_eval(record)
         run.log(record)
         history.append(record)
         bar(it, record)
-        stop = stop_requested or (cfg.time_budget_s is not None and record["wall_s"] > cfg.time_budget_s)
+        out_of_time = cfg.time_budget_s is not None and record["wall_s"] > cfg.time_budget_s
+        stop = out_of_time or (stop_when is not None and bool(stop_when(record)))
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
             run.save(ts)
             last_good = it

@@ -135,17 +135,16 @@ def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
     assert not np.array_equal(np.asarray(ts.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
 
 
-def test_on_eval_can_stop_training_with_a_checkpoint(tmp_path):
-    """on_eval returning True (e.g. a goal met: benchmarks.time_to_walk) stops there and checkpoints."""
-    cfg = dataclasses.replace(TINY, iterations=5, eval_every=1, eval_envs=2, checkpoint_every=100)
+def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
+    """stop_when returning True (e.g. a goal met: benchmarks.time_to_walk) stops there and checkpoints."""
+    cfg = dataclasses.replace(TINY, iterations=5, checkpoint_every=100)
     seen = []
 
-    def on_eval(record):
+    def stop_when(record):
         seen.append(record["iteration"])
-        assert 0.0 <= record["eval/fall_rate"] <= 1.0
         return record["iteration"] == 2
 
-    ts, history = train.train(cfg, tmp_path / "stop", progress=False, on_eval=on_eval)
+    ts, history = train.train(cfg, tmp_path / "stop", progress=False, stop_when=stop_when)
     assert seen == [1, 2] and int(ts.iteration) == 2 and [h["iteration"] for h in history] == [1, 2]
     template = ppo.init(cfg.ppo, env_lib.make_params(cfg.env), jax.random.PRNGKey(0))
     assert int(train.Run(cfg, tmp_path / "stop", resume=True).restore(template).iteration) == 2
