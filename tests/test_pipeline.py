@@ -80,6 +80,16 @@ def _random_policy(hidden, seed=0):
     return networks.Policy(actor, networks.fitted_normalizer(obs), jp.full((10,), -2.0), tuple(hidden)), obs
 
 
+def _teacher_guide() -> dass.Dataset:
+    """DASS tuples of a random (16,) teacher, as many as the pipeline's smoke guide sets (one compile)."""
+    teacher, obs = _random_policy((16,), seed=5)
+    obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])
+    n = obs.shape[0]
+    return dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
+                             phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
+                             source=np.zeros(n))
+
+
 def test_padding_keeps_the_policy_function():
     policy, obs = _random_policy((16, 16))
     padded = networks.pad_policy(policy, (64, 64))
@@ -121,12 +131,7 @@ def test_fine_tuning_starts_from_the_policy():
 
 
 def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
-    teacher, obs = _random_policy((16,), seed=5)
-    obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])  # the pipeline's DASS set size
-    n = obs.shape[0]
-    guide = dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
-                              phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
-                              source=np.zeros(n))
+    guide = _teacher_guide()
     _, history = design.design_iteration(TINY_IT, TINY, tmp_path / "run", None, guide, tmp_path / "policy.npz", "test")
     losses = [h["dass_loss"] for h in history]
     # Iteration 1 normalizes with the initial statistics; from iteration 2 the normalizer has seen
@@ -144,12 +149,7 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
 
     from experiments import pipeline
 
-    teacher, obs = _random_policy((16,), seed=5)
-    obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])
-    n = obs.shape[0]
-    guide = dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
-                              phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
-                              source=np.zeros(n))
+    guide = _teacher_guide()
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None, time_budget_s=3600.0)
 
     def spend_budget_then_iterate(d):
