@@ -8,46 +8,37 @@ to run the pieces and the process hangs with all threads idle (gdb: every tf_XLA
 in ParallelBatchMap's BlockingCounter). Seen here on 2 cores with jaxlib 0.10.2 in evaluation,
 DASS compression and benchmarks; --xla_cpu_multi_thread_eigen=false makes it rarer, not gone.
 
-The fix routes CPU Cholesky through numpy's LAPACK in a host callback: the same factorization
-(potrf), run on the calling thread, with no thread pool to wedge. XLA's own HLO Cholesky would
-also avoid LAPACK but ran MJX about 70x slower here. GPUs are untouched (cuSOLVER).
+The fix lowers a batched CPU Cholesky as a loop over its matrices (lax.map), each an unbatched
+LAPACK potrf: jaxlib runs a batch of one inline on the calling thread (ParallelBatchMap starts no
+tasks when the batch is within one task's share), so no pool thread waits on another. It stays a
+plain XLA program, so the persistent compilation cache keeps it (an earlier version of this fix
+called numpy through a host callback, which JAX never caches: every MJX program compiled anew).
+XLA's own HLO Cholesky would also avoid LAPACK but ran MJX about 70x slower here. A public report
+finds the parallel path compiled out of open-source jaxlib from 0.11.1; the fix is harmless there.
+GPUs are untouched (cuSOLVER).
 """
 
 from __future__ import annotations
 
 import warnings
 
-import numpy as np
-
 _applied = False
 
 
-def _host_cholesky(x: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors of a batch of matrices; NaN for a matrix that is not positive
-    definite (as JAX's own CPU lowering returns)."""
-    x = np.asarray(x)
-    try:
-        return np.linalg.cholesky(x)
-    except np.linalg.LinAlgError:
-        flat = x.reshape((-1,) + x.shape[-2:])
-        out = np.full_like(flat, np.nan)
-        for i, m in enumerate(flat):
-            try:
-                out[i] = np.linalg.cholesky(m)
-            except np.linalg.LinAlgError:
-                pass
-        return out.reshape(x.shape)
-
-
-def _callback_cholesky(x):
+def _one_at_a_time(x):
+    """Lower Cholesky factors of a batch, one matrix per LAPACK call (NaN where one is not
+    positive definite, as JAX's CPU lowering returns)."""
     import jax
 
-    return jax.pure_callback(_host_cholesky, jax.ShapeDtypeStruct(x.shape, x.dtype), x,
-                             vmap_method="broadcast_all")
+    from jax._src.lax import linalg
+
+    flat = x.reshape((-1,) + x.shape[-2:])
+    return jax.lax.map(linalg.cholesky_p.bind, flat).reshape(x.shape)
 
 
-def use_host_cholesky_on_cpu() -> bool:
-    """Register the host-callback lowering of cholesky for the CPU platform; True if registered."""
+def use_sequential_cholesky_on_cpu() -> bool:
+    """Register the one-matrix-at-a-time lowering of batched cholesky for the CPU platform
+    (unbatched calls keep JAX's own LAPACK lowering); True if registered."""
     global _applied
     if _applied:
         return True
@@ -55,9 +46,15 @@ def use_host_cholesky_on_cpu() -> bool:
         from jax._src.interpreters import mlir
         from jax._src.lax import linalg
 
-        mlir.register_lowering(linalg.cholesky_p, mlir.lower_fun(_callback_cholesky, multiple_results=False),
-                               platform="cpu")
-    except (ImportError, AttributeError) as err:
+        lapack = mlir._platform_specific_lowerings["cpu"][linalg.cholesky_p].rule
+        sequential = mlir.lower_fun(_one_at_a_time, multiple_results=False)
+
+        def lowering(ctx, operand):
+            batched = len(ctx.avals_in[0].shape) > 2
+            return sequential(ctx, operand) if batched else lapack(ctx, operand)
+
+        mlir.register_lowering(linalg.cholesky_p, lowering, platform="cpu")
+    except (ImportError, AttributeError, KeyError) as err:
         warnings.warn(f"dass_mjx: could not route CPU Cholesky around jaxlib's LAPACK thread pool ({err}); "
                       "on small CPUs batched MJX rollouts may hang", RuntimeWarning, stacklevel=2)
         return False
@@ -65,4 +62,4 @@ def use_host_cholesky_on_cpu() -> bool:
     return True
 
 
-use_host_cholesky_on_cpu()
+use_sequential_cholesky_on_cpu()
