@@ -74,11 +74,13 @@ def training(rec: dict) -> list[str]:
     out = _table(["impl", "expert", "envs", "hidden", "unroll/minibatches/epochs", "env steps/s incl. learning",
                   "compile s (or first iteration)", "peak memory"], rows)
     out += [""] + failed if failed else []
-    if rec.get("note"):
-        out += ["", f"Note: {rec['note']}"]
-    if rec.get("not_measured"):
-        out += ["", f"Not measured: {rec['not_measured']}"]
-    return out
+    return out + _notes(rec)
+
+
+def _notes(rec: dict) -> list[str]:
+    """A result file's note and what it left unmeasured, as paragraphs under its table."""
+    return [line for key, label in (("note", "Note"), ("not_measured", "Not measured")) if rec.get(key)
+            for line in ("", f"{label}: {rec[key]}")]
 
 
 def time_to_walk(rec: dict) -> list[str]:
@@ -99,8 +101,7 @@ def dass(rec: dict) -> list[str]:
     if c:
         out += ["", f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s "
                 f"incl. compile ({c['iterations']} iterations, {c['stopped_by']})."]
-    return out + ([""] + [f"Note: {rec['note']}"] if rec.get("note") else []) + (
-        ["", f"Not measured: {rec['not_measured']}"] if rec.get("not_measured") else [])
+    return out + _notes(rec)
 
 
 def policy_latency(rec: dict) -> list[str]:
@@ -247,8 +248,8 @@ def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
             for m in by["env-overhead"]["results"])])
     if "training" in by:
         bench = [r for r in by["training"]["results"] if not r.get("expert")]
-        rows.append(["PPO env steps/s incl. learning, (256, 256) (peak GPU memory)", ", ".join(
-            f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({r.get('device_peak_bytes', 0) / 2**30:.2f} GiB)"
+        rows.append(["PPO env steps/s incl. learning, (256, 256) (peak memory)", ", ".join(
+            f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
             for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))])
     if "time-to-walk" in by:
         rec = by["time-to-walk"]

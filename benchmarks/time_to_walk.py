@@ -74,9 +74,9 @@ def run_seed(args) -> dict:
 
     _, history = train.train(cfg, args.out / f"seed{args.seed_case}", progress=False, stop_when=goal_met)
     met = [e for e in evals if e["goal_met"]]
+    last = met[0]["iteration"] if met else history[-1]["iteration"]
     return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
-            "iterations": met[0]["iteration"] if met else history[-1]["iteration"],
-            "env_steps": (met[0]["iteration"] if met else history[-1]["iteration"]) * cfg.ppo.batch_size,
+            "iterations": last, "env_steps": last * cfg.ppo.batch_size,
             "first_iteration_s": history[0]["wall_s"], "median_steps_per_s": float(np.median(
                 [h["steps_per_s"] for h in history[1:]] or [history[0]["steps_per_s"]])),
             "evaluations": evals, "peak_memory": common.peak_memory()}

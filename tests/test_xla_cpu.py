@@ -18,14 +18,13 @@ def _spd(n=6, batch=5, seed=0):
     return a @ a.transpose(0, 2, 1) + n * np.eye(n, dtype=np.float32)
 
 
-def _factor(m):
-    return jax.jit(jax.vmap(lambda x: jax.scipy.linalg.cho_factor(x, lower=True)[0]))(m)
+_factor = jax.jit(jax.vmap(lambda x: jax.scipy.linalg.cho_factor(x, lower=True)[0]))
 
 
 def test_batched_cho_factor_on_cpu_is_a_loop_of_unbatched_lapack_calls():
     assert xla_cpu.use_sequential_cholesky_on_cpu()
     m = _spd()
-    text = jax.jit(jax.vmap(lambda x: jax.scipy.linalg.cho_factor(x, lower=True)[0])).lower(m).as_text()
+    text = _factor.lower(m).as_text()
     potrf = [line for line in text.splitlines() if "potrf" in line and "custom_call" in line]
     assert potrf and all(re.search(r"tensor<6x6xf32>", line) and "5x6x6" not in line for line in potrf), potrf
     assert "callback" not in text  # a host callback would keep the program out of the persistent cache
