@@ -18,6 +18,8 @@ TRACKING_JOINT_WEIGHTS = np.array([0.15, 0.15, 0.1, 0.05, 0.05] * 2)
 # Scale of the joint-acceleration reward: exp(-scale * sum qdd^2). Walking gaits show motor
 # accelerations of tens of rad/s^2; this scale gives about 0.5 for an rms of 80 rad/s^2.
 JOINT_ACCEL_SCALE = 1e-5
+# Width of the speed-tracking kernel, (m/s)^2: 0.1 m/s off the command gives 0.82, 0.2 m/s 0.45.
+SPEED_KERNEL = 0.05
 
 
 @struct.dataclass
@@ -60,6 +62,13 @@ def velocity(x: RewardInputs):
     return jp.exp(-((vx - x.speed) ** 2) - vy**2)
 
 
+def speed(x: RewardInputs):
+    """Forward speed at the command with a kernel narrow enough to tell 0.2 m/s apart (the
+    velocity term's exp(-dv^2) gives 0.96 there), no sideways drift."""
+    vx, vy = _heading_velocity(x)
+    return jp.exp(-((vx - x.speed) ** 2 + vy**2) / SPEED_KERNEL)
+
+
 def stable_pelvis(x: RewardInputs):
     """r = 0.5 exp(-|w_pelvis|^2) + 0.5 r_velocity."""
     return 0.5 * jp.exp(-jp.sum(x.qvel[3:6] ** 2)) + 0.5 * velocity(x)
@@ -85,6 +94,7 @@ TERMS = {
     "tracking": tracking,
     "stable_pelvis": stable_pelvis,
     "velocity": velocity,
+    "speed": speed,
     "joint_accel": joint_accel,
     "foot_clearance": foot_clearance,
     "zero": zero,

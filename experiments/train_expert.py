@@ -19,7 +19,10 @@ from dass_mjx import ppo, train
 EXPERTS = {
     "in_place": env_lib.EnvConfig(gaits=("in_place",)),
     "forward": env_lib.EnvConfig(gaits=("forward",)),
-    "backward": env_lib.EnvConfig(gaits=("backward",)),
+    # Tracking alone left the backward expert stepping almost in place (-0.045 m/s for -0.245):
+    # its pelvis-position term fades once the robot lags its reference by a metre, so a speed
+    # term keeps pulling it backward.
+    "backward": env_lib.EnvConfig(gaits=("backward",), reward=(("tracking", 0.75), ("speed", 0.25))),
     "fast": env_lib.EnvConfig(gaits=("fast",)),
 }
 

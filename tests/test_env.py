@@ -69,6 +69,20 @@ def test_tracking_reward_maximal_on_reference_and_falls_with_error(params):
     assert r[0] > r[1] > r[2] > r[3]
 
 
+def test_speed_reward_peaks_at_the_command_in_the_heading_frame(params):
+    x = _inputs_from_reference(params, 5)  # heading yaw 0.3, command 0.4 m/s
+
+    def at(vx, vy=0.0):  # velocity given in the heading frame, rotated into the world
+        c, s = np.cos(0.3), np.sin(0.3)
+        return float(rewards.speed(x.replace(qvel=x.qvel.at[0:2].set(jp.array([c * vx - s * vy, s * vx + c * vy])))))
+
+    assert at(0.4) == pytest.approx(1.0, abs=1e-5)
+    assert at(0.3) == pytest.approx(np.exp(-0.01 / rewards.SPEED_KERNEL), rel=1e-4)
+    assert at(0.2) < 0.5 < at(0.3)  # sharp enough to tell 0.2 m/s apart, unlike the velocity term
+    assert rewards.velocity(x.replace(qvel=x.qvel.at[0:2].set(0.0))) > 0.8
+    assert at(0.5) == pytest.approx(at(0.3), rel=1e-4) and at(0.4, 0.1) == pytest.approx(at(0.3), rel=1e-4)
+
+
 def test_mirror_twice_is_identity_and_matches_half_cycle(params):
     o = jax.random.normal(jax.random.PRNGKey(3), (E.ROBOT_OBS_SIZE,))
     np.testing.assert_allclose(E.mirror_robot_observation(E.mirror_robot_observation(o)), o, atol=1e-7)
