@@ -79,6 +79,9 @@ class Preset:
     grid_step: float = 0.08
     sparse_step: float = 0.4
     pad_hidden: tuple[int, ...] = (256, 256)  # every policy is evaluated at this size (zero-padded)
+    # Leave the env state out of PPO checkpoints: at 8192 robots it is hundreds of MB, too much to
+    # carry a sitting to the next machine. A resumed stage then restarts its episodes.
+    portable_checkpoints: bool = False
 
 
 PRESETS = {
@@ -95,7 +98,7 @@ PRESETS = {
         # scratch within 23 M (benchmarks/results/time-to-walk-*).
         iterations=200, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
         collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
-        sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400,
+        sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400, portable_checkpoints=True,
     ),
 }
 
@@ -183,6 +186,7 @@ class Pipeline:
         remaining = self.remaining_s()
         base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations,
                                  checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations), eval_every=0, seed=seed,
+                                 checkpoint_env_state=not self.p.portable_checkpoints,
                                  time_budget_s=None if remaining is None else max(remaining, 0.0))
         if guide is not None:
             dass.save_dataset(stage_dir / "guide.npz", guide)
