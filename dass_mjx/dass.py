@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Sequence
 
@@ -32,7 +31,7 @@ import jax.numpy as jp
 import numpy as np
 
 from dass_mjx import env as env_lib
-from dass_mjx import networks
+from dass_mjx import networks, npzfile
 
 DATASET_SCHEMA = "dass-mjx-dataset/1"
 # The meaning of the 85 observation numbers: env.observe (robot values of env.robot_observation,
@@ -366,35 +365,12 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
         "checksum": networks.checksum(arrays),
         "metadata": metadata or {},
     }
-    encoded = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, header=encoded, **arrays)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return npzfile.write(path, arrays, header)
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"dataset file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            flat = {k: f[k] for k in f.files}
-    except Exception as err:  # zip and CRC errors of truncated or corrupted files
-        raise DatasetError(f"{path} is not a readable dataset file (truncated or corrupted?): {err}") from err
-    if "header" not in flat:
-        raise DatasetError(f"{path}: no header; not a {DATASET_SCHEMA} file")
-    try:
-        header = json.loads(bytes(flat.pop("header")).decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DatasetError(f"{path}: unreadable header: {err}") from err
-    if header.get("schema") != DATASET_SCHEMA:
-        raise DatasetError(f"{path}: schema {header.get('schema')!r}, expected {DATASET_SCHEMA!r}")
+    flat, header = npzfile.read(path, schema=DATASET_SCHEMA, checksum=lambda arrays, _: networks.checksum(arrays),
+                                error=DatasetError, what="dataset file")
     if header.get("obs_layout") != OBS_LAYOUT or header.get("obs_size") != env_lib.OBS_SIZE:
         raise DatasetError(
             f"{path}: observation layout {header.get('obs_layout')!r} of size "
@@ -403,15 +379,12 @@ def load_dataset(path: str | Path) -> Dataset:
     missing = sorted(set(TUPLE_FIELDS) - set(flat))
     if missing:
         raise DatasetError(f"{path}: missing arrays {missing}")
-    if networks.checksum(flat) != header.get("checksum"):
-        raise DatasetError(f"{path}: checksum mismatch, the file was modified or corrupted")
     return Dataset(**{k: flat[k] for k in TUPLE_FIELDS}, sources=tuple(header["sources"])).validate(str(path))
 
 
 def dataset_header(path: str | Path) -> dict:
     """The JSON header alone (for provenance of students trained on the file)."""
-    with np.load(Path(path), allow_pickle=False) as f:
-        return json.loads(bytes(f["header"]).decode())
+    return npzfile.read_header(path)
 
 
 def file_sha256(path: str | Path) -> str:

@@ -8,7 +8,6 @@ Policies are saved as .npz (plain arrays + a JSON header with a schema version a
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -18,6 +17,8 @@ import jax.numpy as jp
 import numpy as np
 from brax.training.acme import running_statistics
 from flax import struct
+
+from dass_mjx import npzfile
 
 POLICY_SCHEMA = "dass-mjx-policy/1"
 OBS_CLIP = 10.0  # z-scored observations are clipped to +-10, as the authors did
@@ -167,32 +168,16 @@ def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
 
 
 def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = policy_arrays(policy)
     header = {"schema": POLICY_SCHEMA, "hidden": list(policy.hidden), "activation": "relu", "out": "tanh",
               "obs_size": int(arrays["obs_mean"].shape[0]), "action_size": int(arrays["log_std"].shape[0]),
               "obs_clip": OBS_CLIP, "checksum": checksum(arrays), "metadata": metadata or {}}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
-    tmp.replace(path)  # atomic: a crash never leaves a half-written policy
-    return path
+    return npzfile.write(path, arrays, header)
 
 
 def load_policy(path: str | Path) -> tuple[Policy, dict]:
-    path = Path(path)
-    if not path.is_file():
-        raise PolicyFileError(f"policy file not found: {path}")
-    try:
-        with np.load(path) as f:
-            flat = {k: f[k] for k in f.files}
-        header = json.loads(bytes(flat.pop("header")).decode())
-    except Exception as err:
-        raise PolicyFileError(f"{path} is not a readable dass-mjx policy file: {err}") from err
-    if header.get("schema") != POLICY_SCHEMA:
-        raise PolicyFileError(f"{path}: schema {header.get('schema')!r}, expected {POLICY_SCHEMA!r}")
-    if checksum(flat) != header["checksum"]:
-        raise PolicyFileError(f"{path}: checksum mismatch, the file was modified or corrupted")
+    flat, header = npzfile.read(path, schema=POLICY_SCHEMA, checksum=lambda arrays, _: checksum(arrays),
+                                error=PolicyFileError, what="dass-mjx policy file")
     actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
     mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])
     normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std)
