@@ -369,7 +369,7 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    flat, header = npzfile.read(path, schema=DATASET_SCHEMA, checksum=lambda arrays, _: networks.checksum(arrays),
+    flat, header = npzfile.read(path, schema=DATASET_SCHEMA, checksum=networks.checksum,
                                 error=DatasetError, what="dataset file")
     if header.get("obs_layout") != OBS_LAYOUT or header.get("obs_size") != env_lib.OBS_SIZE:
         raise DatasetError(

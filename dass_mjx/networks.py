@@ -176,7 +176,7 @@ def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) 
 
 
 def load_policy(path: str | Path) -> tuple[Policy, dict]:
-    flat, header = npzfile.read(path, schema=POLICY_SCHEMA, checksum=lambda arrays, _: checksum(arrays),
+    flat, header = npzfile.read(path, schema=POLICY_SCHEMA, checksum=checksum,
                                 error=PolicyFileError, what="dass-mjx policy file")
     actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
     mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])

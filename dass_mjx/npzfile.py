@@ -29,10 +29,10 @@ def write(path: str | Path, arrays: dict[str, np.ndarray], header: dict) -> Path
     return path
 
 
-def read(path: str | Path, *, schema: str, checksum: Callable[[dict, dict], str], error: type[Exception],
+def read(path: str | Path, *, schema: str, checksum: Callable[[dict], str], error: type[Exception],
          what: str) -> tuple[dict[str, np.ndarray], dict]:
     """Arrays and header of a file of `schema`; anything else raises `error` naming the file and
-    what is wrong with it. `checksum(arrays, header)` must reproduce the header's checksum."""
+    what is wrong with it. `checksum(arrays)` must reproduce the header's checksum."""
     path = Path(path)
     if not path.is_file():
         raise error(f"{what} not found: {path}")
@@ -44,7 +44,7 @@ def read(path: str | Path, *, schema: str, checksum: Callable[[dict, dict], str]
         raise error(f"{path} is not a readable {what} (truncated or corrupted?): {type(err).__name__}: {err}") from err
     if header.get("schema") != schema:
         raise error(f"{path}: schema {header.get('schema')!r}, expected {schema!r}")
-    if header.get("checksum") != checksum(arrays, header):
+    if header.get("checksum") != checksum(arrays):
         raise error(f"{path}: checksum mismatch, the file was modified or corrupted")
     return arrays, header
 

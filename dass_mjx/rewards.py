@@ -56,17 +56,21 @@ def tracking(x: RewardInputs):
     return 0.5 * jp.exp(-joint) + 0.3 * jp.exp(-com) + 0.2 * jp.exp(-10.0 * _orientation_error(x))
 
 
+def _velocity_error(x: RewardInputs):
+    """Squared distance of the heading-frame velocity from (command, 0)."""
+    vx, vy = _heading_velocity(x)
+    return (vx - x.speed) ** 2 + vy**2
+
+
 def velocity(x: RewardInputs):
     """Forward speed at the command, no sideways drift (the paper's r_rp)."""
-    vx, vy = _heading_velocity(x)
-    return jp.exp(-((vx - x.speed) ** 2) - vy**2)
+    return jp.exp(-_velocity_error(x))
 
 
 def speed(x: RewardInputs):
-    """Forward speed at the command with a kernel narrow enough to tell 0.2 m/s apart (the
-    velocity term's exp(-dv^2) gives 0.96 there), no sideways drift."""
-    vx, vy = _heading_velocity(x)
-    return jp.exp(-((vx - x.speed) ** 2 + vy**2) / SPEED_KERNEL)
+    """The velocity term with a kernel narrow enough to tell 0.2 m/s apart (exp(-dv^2) gives
+    0.96 there)."""
+    return jp.exp(-_velocity_error(x) / SPEED_KERNEL)
 
 
 def stable_pelvis(x: RewardInputs):
