@@ -95,17 +95,16 @@ def main(args: Args) -> Path:
 
     policy, header = networks.load_policy(args.policy)
     env_params = env_lib.make_params(env_lib.EnvConfig(gaits=("forward",), max_steps=400))
-    collection, data = [], None
-    for batch in args.batch_sizes:
-        result, data = time_collection(env_params, policy, args.speeds, batch, args.steps, args.repeats)
-        collection.append(result)
-    compression = time_compression(data, args.compress_tuples, args.max_iterations)
     payload = {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(args).items()},
         "policy_checksum": header.get("checksum"),
-        "collection": collection,
-        "compression": compression,
+        "collection": [],
     }
+    for batch in args.batch_sizes:  # written after each batch, so a run cut short keeps what it measured
+        result, data = time_collection(env_params, policy, args.speeds, batch, args.steps, args.repeats)
+        payload["collection"].append(result)
+        common.write_result("dass", payload)
+    payload["compression"] = time_compression(data, args.compress_tuples, args.max_iterations)
     return common.write_result("dass", payload)
 
 
