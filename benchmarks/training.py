@@ -115,7 +115,8 @@ def cases(args) -> list[Case]:
 
 
 def _key(row: dict) -> tuple:
-    return row["impl"], row["num_envs"], tuple(row["hidden"])
+    # Rows transcribed from train_expert runs name their expert; they are never this benchmark's cases.
+    return row["impl"], row["num_envs"], tuple(row["hidden"]), row.get("expert")
 
 
 def merged(name: str, rows: list[dict]) -> list[dict]:
