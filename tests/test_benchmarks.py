@@ -72,3 +72,17 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     readme.write_text("no markers")
     with pytest.raises(SystemExit, match="no performance markers"):
         summary.write_readme(readme, common.RESULTS_DIR)
+
+
+def test_training_append_replaces_only_rerun_cases(tmp_path, monkeypatch):
+    from benchmarks import training
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
+    old = [dict(impl="brax", num_envs=8192, hidden=[256, 256], steps_per_s=1.0),
+           dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=2.0, expert="in_place"),
+           dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=3.0)]
+    common.result_path("training").write_text(json.dumps({"results": old}))
+    new = dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=4.0)
+    rows = training.merged("training", [new])
+    # The transcribed train_expert row (it names an expert) stays; only the same benchmark case is replaced.
+    assert [r["steps_per_s"] for r in rows] == [1.0, 2.0, 4.0]
