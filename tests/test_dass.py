@@ -6,12 +6,12 @@ synthetic arrays and need no MJX.
 """
 
 import dataclasses
-import json
 
 import jax
 import jax.numpy as jp
 import numpy as np
 import pytest
+from npz_edit import rewrite
 
 from dass_mjx import dass, networks, supervised
 from dass_mjx import env as E
@@ -153,15 +153,6 @@ def test_save_load_round_trip(tmp_path, collected):
     assert dass.to_dass_data(back).obs.shape == (len(noisy), E.OBS_SIZE)
 
 
-def _rewrite(path, mutate):
-    """Re-write a dataset file with its header or arrays changed (bypassing save's validation)."""
-    with np.load(path) as f:
-        flat = {k: f[k] for k in f.files}
-    header = json.loads(bytes(flat.pop("header")).decode())
-    header, flat = mutate(header, flat)
-    np.savez(path, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **flat)
-
-
 def _with_checksum(header, flat):
     return {**header, "checksum": networks.checksum(flat)}, flat
 
@@ -173,21 +164,21 @@ BAD_FILES = {
     ),
     "garbage": (lambda p: p.write_bytes(b"not a zip file at all"), "not a readable"),
     "checksum": (
-        lambda p: _rewrite(p, lambda h, f: (h, {**f, "action": f["action"] + 1.0})),
+        lambda p: rewrite(p, lambda h, f: (h, {**f, "action": f["action"] + 1.0})),
         "checksum mismatch",
     ),
-    "schema": (lambda p: _rewrite(p, lambda h, f: ({**h, "schema": "other/9"}, f)), "schema"),
+    "schema": (lambda p: rewrite(p, lambda h, f: ({**h, "schema": "other/9"}, f)), "schema"),
     "obs_size": (
-        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "obs": f["obs"][:, :84]})),
+        lambda p: rewrite(p, lambda h, f: _with_checksum(h, {**f, "obs": f["obs"][:, :84]})),
         "observation size",
     ),
-    "layout": (lambda p: _rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
+    "layout": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
     "lengths": (
-        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})),
+        lambda p: rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})),
         "mismatched array lengths",
     ),
     "missing_array": (
-        lambda p: _rewrite(p, lambda h, f: _with_checksum(h, {k: v for k, v in f.items() if k != "phase"})),
+        lambda p: rewrite(p, lambda h, f: _with_checksum(h, {k: v for k, v in f.items() if k != "phase"})),
         "missing arrays",
     ),
 }

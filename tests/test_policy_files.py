@@ -2,12 +2,12 @@
 error that names what is wrong and leave the file as it was."""
 
 import io
-import json
 
 import jax
 import jax.numpy as jp
 import numpy as np
 import pytest
+from npz_edit import rewrite
 
 from dass_mjx import networks
 
@@ -22,15 +22,6 @@ def small_policy(seed=0):
 
 def mean_action(policy, obs):
     return np.asarray(networks.actor_net(policy.hidden).apply(policy.actor, networks.normalize(obs, policy.normalizer)))
-
-
-def _rewrite(path, mutate):
-    with np.load(path) as f:
-        flat = {k: f[k] for k in f.files}
-    header = json.loads(bytes(flat.pop("header")).decode())
-    header, flat = mutate(header, flat)
-    with open(path, "wb") as f:
-        np.savez(f, header=np.frombuffer(json.dumps(header).encode(), np.uint8), **flat)
 
 
 def test_round_trip_keeps_the_function_and_metadata(tmp_path):
@@ -63,9 +54,9 @@ BAD = {
     "truncated": (lambda p: p.write_bytes(p.read_bytes()[:200]), "truncated or corrupted"),
     "garbage": (lambda p: p.write_bytes(b"not an npz"), "not a readable dass-mjx policy file"),
     "no header": (lambda p: p.write_bytes(_without_header(p)), "not a readable"),
-    "schema": (lambda p: _rewrite(p, lambda h, f: ({**h, "schema": "dass-mjx-policy/9"}, f)),
+    "schema": (lambda p: rewrite(p, lambda h, f: ({**h, "schema": "dass-mjx-policy/9"}, f)),
                "schema 'dass-mjx-policy/9', expected 'dass-mjx-policy/1'"),
-    "weights changed": (lambda p: _rewrite(p, lambda h, f: (h, {**f, "log_std": f["log_std"] + 1.0})),
+    "weights changed": (lambda p: rewrite(p, lambda h, f: (h, {**f, "log_std": f["log_std"] + 1.0})),
                         "checksum mismatch"),
 }
 
