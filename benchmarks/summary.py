@@ -229,43 +229,55 @@ def _k(x: float) -> str:
 
 
 def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
-    """Rows for the README from the files of the first accelerator found (their card is named)."""
+    """Rows for the README from the accelerators' files; with more than one card, each row names its card."""
     gpu = [(p, r) for p, r in records if r.get("device", {}).get("backend") == "gpu"]
     if not gpu:
         return ["(no GPU results yet)"]
-    card = gpu[0][1]["device"]["device_kind"]
-    by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
+    devices = {r["device"]["device_kind"]: r["device"] for _, r in gpu}  # card -> its device record, file order
     rows = []
-    if "physics" in by:
-        r = by["physics"]["results"]
-        native = max((n["steps_per_s"] for n in r.get("native", [])), default=None)
-        rows.append(["MJX physics steps/s (dt 0.002, Newton x4)", ", ".join(
-            f"{_k(m['steps_per_s'])} at {m['batch']}" for m in r["mjx"]) + (
-            f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else "")])
-    if "env-overhead" in by:
-        rows.append(["env control steps/s (15 physics steps each) / raw physics", ", ".join(
-            f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}"
-            for m in by["env-overhead"]["results"])])
-    if "training" in by:
-        bench = [r for r in by["training"]["results"] if not r.get("expert")]
-        rows.append(["PPO env steps/s incl. learning, (256, 256) (peak memory)", ", ".join(
-            f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
-            for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))])
-    if "time-to-walk" in by:
-        rec = by["time-to-walk"]
-        def one(r):  # a wall time without a timed evaluation is an upper bound (the goal was met by then)
-            if not r["goal_met"]:
-                return f"seed {r['seed']}: not met by its last evaluation at {r['evaluations'][-1]['wall_s'] / 60:.1f} min"
-            bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
-            return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
+    for card in devices:
+        by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
+        for name, (what, figure) in _README_ROWS.items():
+            if name in by:
+                rows.append((list(_README_ROWS).index(name), what + (f", {card}" if len(devices) > 1 else ""),
+                             figure(by[name])))
+    files = ", ".join(f"`*-{common.device_slug(d)}.json` ({card})" for card, d in devices.items())
+    return [f"Generated from `benchmarks/results/` {files}; every table and its caveats: "
+            "`benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], [r[1:] for r in sorted(rows)])
 
-        runs = ", ".join(one(r) for r in rec["runs"])
-        rows.append(["cold start to a forward expert that meets the goal", runs])
-    if "dass" in by:
-        rows.append(["DASS tuples/s", ", ".join(f"{_k(c['tuples_per_s'])} at {c['envs']} envs"
-                                                for c in by["dass"]["collection"])])
-    return [f"Generated from `benchmarks/results/*-{common.device_slug(gpu[0][1]['device'])}.json` ({card}); "
-            "every table and its caveats: `benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], rows)
+
+def _physics_figure(rec: dict) -> str:
+    r = rec["results"]
+    native = max((n["steps_per_s"] for n in r.get("native", [])), default=None)
+    return ", ".join(f"{_k(m['steps_per_s'])} at {m['batch']}" for m in r["mjx"]) + (
+        f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else "")
+
+
+def _training_figure(rec: dict) -> str:
+    bench = [r for r in rec["results"] if not r.get("expert")]
+    return ", ".join(f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
+                     for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))
+
+
+def _time_to_walk_figure(rec: dict) -> str:
+    def one(r):  # a wall time without a timed evaluation is an upper bound (the goal was met by then)
+        if not r["goal_met"]:
+            return f"seed {r['seed']}: not met by its last evaluation at {r['evaluations'][-1]['wall_s'] / 60:.1f} min"
+        bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
+        return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
+    return ", ".join(one(r) for r in rec["runs"])
+
+
+# benchmark name -> (README row label, figure from its record); the README table keeps this order
+_README_ROWS = {
+    "physics": ("MJX physics steps/s (dt 0.002, Newton x4)", _physics_figure),
+    "env-overhead": ("env control steps/s (15 physics steps each) / raw physics", lambda rec: ", ".join(
+        f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}" for m in rec["results"])),
+    "training": ("PPO env steps/s incl. learning, (256, 256) (peak memory)", _training_figure),
+    "time-to-walk": ("cold start to a forward expert that meets the goal", _time_to_walk_figure),
+    "dass": ("DASS tuples/s", lambda rec: ", ".join(
+        f"{_k(c['tuples_per_s'])} at {c['envs']} envs" for c in rec["collection"])),
+}
 
 
 def write_readme(readme: Path, results_dir: Path | None = None) -> Path:

@@ -69,6 +69,12 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
     assert gpu["training"]["device"]["device_kind"] in text
     assert f"ours {ours['steps_per_s'] / 1e3:.1f} k at 16384" in text
+    dass_by_card = {r["device"]["device_kind"]: r for p, r in records
+                    if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == "dass"}
+    assert len(dass_by_card) > 1  # results from two cards: each row names its own
+    for card, rec in dass_by_card.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| DASS tuples/s, {card} |"))
+        assert all(f"at {c['envs']} envs" in row for c in rec["collection"])
     readme.write_text("no markers")
     with pytest.raises(SystemExit, match="no performance markers"):
         summary.write_readme(readme, common.RESULTS_DIR)
