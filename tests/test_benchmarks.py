@@ -7,6 +7,7 @@ conftest.py makes reruns much faster (139 s warm at load 7; tracing and lowering
 """
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -92,3 +93,23 @@ def test_training_append_replaces_only_rerun_cases(tmp_path, monkeypatch):
     rows = training.merged("training", [new])
     # The transcribed train_expert row (it names an expert) stays; only the same benchmark case is replaced.
     assert [r["steps_per_s"] for r in rows] == [1.0, 2.0, 4.0]
+
+
+def test_training_rows_get_rollout_ratio_from_the_same_gpu_only():
+    from benchmarks import summary
+
+    def dev(kind, backend="gpu"):
+        return {"device_kind": kind, "backend": backend, "jax": "x", "mujoco": "y"}
+    env = {"name": "env-overhead", "device": dev("H100"), "results": [{"batch": 4096, "control_steps_per_s": 50.0}]}
+    cpu_env = {"name": "env-overhead", "device": dev("cpu", "cpu"), "results": [{"batch": 16, "control_steps_per_s": 9.0}]}
+    train = {"name": "training", "device": dev("H100"),
+             "results": [{"num_envs": 4096, "steps_per_s": 40.0}, {"num_envs": 8192, "steps_per_s": 70.0}]}
+    other = {"name": "training", "device": dev("H200"), "results": [{"num_envs": 4096, "steps_per_s": 45.0}]}
+    cpu = {"name": "training", "device": dev("cpu", "cpu"), "results": [{"num_envs": 16, "steps_per_s": 10.0}]}
+    out = dict((p.name, r) for p, r in summary.with_rollout_ratios(
+        [(Path(f"{i}.json"), r) for i, r in enumerate([env, cpu_env, train, other, cpu])]))
+    assert out["2.json"]["results"][0]["rollout_ratio"] == pytest.approx(0.8)
+    assert "rollout_ratio" not in out["2.json"]["results"][1]  # no env-overhead case at 8192
+    assert "rollout_ratio" not in out["3.json"]["results"][0]  # another card's env-overhead is not used
+    assert "rollout_ratio" not in out["4.json"]["results"][0]  # CPU runs are not divided
+    assert "rollout_ratio" not in train["results"][0]  # the records read from disk are left as they are
