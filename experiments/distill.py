@@ -70,11 +70,11 @@ PRESETS = {
         max_iterations=2000,
         window=500,
     ),
-    # The paper's 600 tuples per speed on a 2-core CPU in about 20 minutes: a coarser speed grid,
-    # 6 episodes of 400 steps per speed.
+    # The paper's 600 tuples per speed on a 2-core CPU in about 20 minutes: a coarser speed grid
+    # (the ends of the range among its speeds), 6 episodes of 400 steps per speed.
     "cpu": Preset(
         seeds=2,
-        grids={"backward": (-0.3, -0.1), "in_place": (0.0,), "forward": (0.2, 0.5, 0.8)},
+        grids={"backward": (-0.4, -0.2), "in_place": (0.0,), "forward": (0.2, 0.5, 0.8)},
         tuples_per_speed=600,
         validation=300,
         envs_per_speed=8,
