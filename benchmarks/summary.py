@@ -259,10 +259,9 @@ def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
     rows = []
     for card in devices:
         by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
-        for name, (what, figure) in _README_ROWS.items():
+        for order, (name, (what, figure)) in enumerate(_README_ROWS.items()):
             if name in by:
-                rows.append((list(_README_ROWS).index(name), what + (f", {card}" if len(devices) > 1 else ""),
-                             figure(by[name])))
+                rows.append((order, what + (f", {card}" if len(devices) > 1 else ""), figure(by[name])))
     files = ", ".join(f"`*-{common.device_slug(d)}.json` ({card})" for card, d in devices.items())
     return [f"Generated from `benchmarks/results/` {files}; every table and its caveats: "
             "`benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], [r[1:] for r in sorted(rows)])
