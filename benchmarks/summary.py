@@ -152,14 +152,14 @@ def with_rollout_ratios(records: list[tuple[Path, dict]]) -> list[tuple[Path, di
     rollout = {(_device(r), m["batch"]): m["control_steps_per_s"] for p, r in records
                if _base_name(r, p) == "env-overhead" and r.get("device", {}).get("backend") == "gpu"
                for m in r.get("results", [])}
-    out = []
-    for path, rec in records:
-        if _base_name(rec, path) == "training":
-            rec = dict(rec, results=[dict(row, rollout_ratio=row["steps_per_s"] / rollout[key])
-                                     if "steps_per_s" in row and (key := (_device(rec), row["num_envs"])) in rollout
-                                     else row for row in rec["results"]])
-        out.append((path, rec))
-    return out
+    def with_ratio(row: dict, device: str) -> dict:
+        env_steps_per_s = rollout.get((device, row.get("num_envs")))
+        if env_steps_per_s is None or "steps_per_s" not in row:
+            return row
+        return dict(row, rollout_ratio=row["steps_per_s"] / env_steps_per_s)
+
+    return [(path, dict(rec, results=[with_ratio(row, _device(rec)) for row in rec["results"]])
+             if _base_name(rec, path) == "training" else rec) for path, rec in records]
 
 
 def render(records: list[tuple[Path, dict]]) -> str:
