@@ -113,3 +113,12 @@ def test_training_rows_get_rollout_ratio_from_the_same_gpu_only():
     assert "rollout_ratio" not in out["3.json"]["results"][0]  # another card's env-overhead is not used
     assert "rollout_ratio" not in out["4.json"]["results"][0]  # CPU runs are not divided
     assert "rollout_ratio" not in train["results"][0]  # the records read from disk are left as they are
+
+
+@pytest.mark.parametrize("bad, named", [(dict(batch_sizes=()), "--batch-sizes"), (dict(batch_sizes=(0, 4)), "--batch-sizes"),
+                                        (dict(steps=0), "--steps"), (dict(speeds=()), "--speeds")])
+def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
+    from benchmarks import dass as dass_bench
+
+    with pytest.raises(ValueError, match=named):
+        dass_bench.main(dass_bench.Args(**bad))
