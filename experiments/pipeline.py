@@ -1,6 +1,7 @@
 """The paper's design process (Fig. 3), policies A to F, end to end and resumable:
 
     python -m experiments.pipeline --preset cpu-smoke --out results/pipeline
+    python -m experiments.pipeline --preset cpu --out results/pipeline-cpu        # hours on a CPU
     python -m experiments.pipeline --preset gpu --out results/pipeline-gpu [--time-budget-s 1500]
 
 Stages (each a folder of --out with stage.json = its config and outputs; a stage whose recorded
@@ -34,7 +35,9 @@ Scale (see PRESETS): gpu is the paper's (3000 guide tuples per speed, 600 per co
 0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke keeps every stage but
 shrinks them: a 0.4 m/s grid, 60 tuples, 40-step rollouts, 10 PPO iterations of 16 robots, and one
 DASS set size for every guided run, so that one compiled program serves them (MJX programs take
-minutes to compile on a CPU; the persistent compilation cache makes a rerun fast).
+minutes to compile on a CPU; the persistent compilation cache makes a rerun fast). cpu is for a
+machine without a GPU: the paper's tuple counts and evaluation length with 32 robots, 300 PPO
+iterations and a 0.2 m/s grid (hours on 2 cores, in sittings: the same --time-budget-s applies).
 """
 
 from __future__ import annotations
@@ -92,6 +95,17 @@ PRESETS = {
         collection=Collection(per_call=100, envs_per_speed=4, steps=40, survived_only=False),
         sup_max_iterations=1000, sup_window=500, eval_episodes=2, eval_steps=40, grid_step=0.4, sparse_step=0.8,
     ),
+    # Between the two, for a machine without a GPU: the paper's tuple counts and 400-step
+    # evaluations, PPO small enough for a CPU (32 robots, 300 iterations = 154 k env steps per
+    # design iteration; the DASS term does most of the work: guided from scratch, B_rl walked its
+    # 400 steps after ~120 iterations, while C_mid still fell at 0 and 0.2 m/s after 150), a
+    # 0.2 m/s grid and 4 episodes per condition. About three hours on 2 cores, in sittings.
+    "cpu": Preset(
+        ppo=ppo.PPOConfig(num_envs=32, unroll_length=16, num_minibatches=4, update_epochs=4),
+        iterations=300, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
+        sup_max_iterations=20_000, sup_window=1000, eval_episodes=4, eval_steps=400, grid_step=0.2,
+    ),
     "gpu": Preset(
         ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
         # 200 iterations = 33 M env steps per design iteration; the forward expert met its goal from
@@ -101,6 +115,21 @@ PRESETS = {
         sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400, portable_checkpoints=True,
     ),
 }
+
+
+def check_preset(p: Preset) -> None:
+    """What would otherwise fail minutes into a run, named before anything compiles."""
+    p.ppo.validate()
+    if p.iterations < 1 or p.eval_episodes < 1 or p.eval_steps < 1 or p.sup_max_iterations < 1:
+        raise ValueError("iterations, eval_episodes, eval_steps and sup_max_iterations must be >= 1")
+    compress_keep = p.compress_per_speed + p.validation + 1  # A and B compress one speed
+    for name, keep in (("guide_per_speed", p.guide_per_speed), ("compress_per_speed + validation + 1", compress_keep)):
+        if keep > p.collection.per_call:
+            raise ValueError(f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives")
+    for name, step in (("grid_step", p.grid_step), ("sparse_step", p.sparse_step)):
+        n = (1.2 - -0.4) / step
+        if step <= 0 or abs(n - round(n)) > 1e-6:
+            raise ValueError(f"{name} {step} must divide the -0.4..1.2 m/s range into whole steps")
 
 
 def grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
@@ -361,6 +390,7 @@ def main(args: Args) -> dict:
     setup_jax()
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
+    check_preset(PRESETS[args.preset])
     experts = {"in_place": args.in_place, "forward": args.forward, "backward": args.backward, "fast": args.fast}
     missing = [str(p) for p in experts.values() if not Path(p).is_file()]
     if missing:

@@ -10,6 +10,7 @@ import pytest
 
 from dass_mjx import dass, design, networks, ppo, train
 from dass_mjx import env as env_lib
+from experiments import pipeline
 from experiments.pipeline import PRESETS
 
 # ---------------------------------------------------------------------------------------------
@@ -147,8 +148,6 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     CLI); the next run resumes that training run and completes the stage, no iteration repeated."""
     import time
 
-    from experiments import pipeline
-
     guide = _teacher_guide()
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None, time_budget_s=3600.0)
 
@@ -166,3 +165,16 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
     logged = [json.loads(x)["iteration"] for x in (tmp_path / "B_rl" / "run" / "metrics.jsonl").read_text().splitlines()]
     assert logged == list(range(1, SMOKE.iterations + 1))
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_passes_its_check(name):
+    pipeline.check_preset(PRESETS[name])
+
+
+@pytest.mark.parametrize("change, named", [(dict(guide_per_speed=10**6), "guide_per_speed"),
+                                           (dict(validation=10**6), "compress_per_speed"),
+                                           (dict(grid_step=0.3), "grid_step"), (dict(iterations=0), "iterations")])
+def test_a_bad_preset_is_named_before_compiling(change, named):
+    with pytest.raises(ValueError, match=named):
+        pipeline.check_preset(dataclasses.replace(PRESETS["cpu-smoke"], **change))
