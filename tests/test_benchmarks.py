@@ -61,20 +61,22 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     from benchmarks import summary
 
     records = summary.load(common.RESULTS_DIR)
-    gpu = {summary._base_name(r, p): r for p, r in records if r["device"]["backend"] == "gpu"}
-    ours = next(r for r in gpu["training"]["results"] if r["impl"] == "ours" and r["num_envs"] == 16384)
+    by_card = lambda name: {r["device"]["device_kind"]: r for p, r in records  # noqa: E731
+                            if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == name}
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{summary.README_START}\nstale\n{summary.README_END}\nrest\n")
     summary.write_readme(readme, common.RESULTS_DIR)
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
-    assert gpu["training"]["device"]["device_kind"] in text
-    assert f"ours {ours['steps_per_s'] / 1e3:.1f} k at 16384" in text
-    dass_by_card = {r["device"]["device_kind"]: r for p, r in records
-                    if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == "dass"}
-    assert len(dass_by_card) > 1  # results from two cards: each row names its own
+    lines = text.splitlines()
+    for card, rec in by_card("training").items():  # each card's row has that card's benchmark cases
+        row = next(line for line in lines if line.startswith("| PPO env steps/s") and f", {card} |" in line)
+        assert all(f"{r['impl']} {r['steps_per_s'] / 1e3:.1f} k at {r['num_envs']}" in row
+                   for r in rec["results"] if "expert" not in r)
+    dass_by_card = by_card("dass")
+    assert len(dass_by_card) > 1 and len(by_card("training")) > 1  # results from two cards: each row names its own
     for card, rec in dass_by_card.items():
-        row = next(line for line in text.splitlines() if line.startswith(f"| DASS tuples/s, {card} |"))
+        row = next(line for line in lines if line.startswith(f"| DASS tuples/s, {card} |"))
         assert all(f"at {c['envs']} envs" in row for c in rec["collection"])
     readme.write_text("no markers")
     with pytest.raises(SystemExit, match="no performance markers"):
