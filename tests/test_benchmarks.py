@@ -61,8 +61,11 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     from benchmarks import summary
 
     records = summary.load(common.RESULTS_DIR)
-    by_card = lambda name: {r["device"]["device_kind"]: r for p, r in records  # noqa: E731
-                            if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == name}
+
+    def by_card(name):
+        return {r["device"]["device_kind"]: r for p, r in records
+                if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == name}
+
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{summary.README_START}\nstale\n{summary.README_END}\nrest\n")
     summary.write_readme(readme, common.RESULTS_DIR)
