@@ -162,6 +162,14 @@ def write_result(name: str, payload: dict) -> Path:
     return path
 
 
+def merged_rows(name: str, rows: list[dict], key) -> list[dict]:
+    """--append: rows of the existing result file whose key this run did not redo, then this run's."""
+    path = result_path(name)
+    old = json.loads(path.read_text())["results"] if path.exists() else []
+    redone = {key(r) for r in rows}
+    return [r for r in old if key(r) not in redone] + rows
+
+
 def _to_json(x):
     if isinstance(x, np.generic):
         return x.item()

@@ -36,6 +36,8 @@ def parse_args(argv=None):
     parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="actor for --actions policy")
     parser.add_argument("--gait", default="forward")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--append", action="store_true",
+                        help="merge into the existing result file (rows of the same batch size are replaced)")
     args = parser.parse_args(argv)
     if args.quick:
         args.batch_sizes = args.batch_sizes or [2]
@@ -136,7 +138,8 @@ def main(argv=None):
     rows, path = [], None
     for batch in args.batch_sizes:  # written after each batch, so a run cut short keeps what it measured
         rows.append(measure(params, mj_model, batch, args))
-        path = common.write_result(name, {"config": config, "results": rows})
+        out = common.merged_rows(name, rows, lambda r: r["batch"]) if args.append else rows
+        path = common.write_result(name, {"config": config, "results": sorted(out, key=lambda r: r["batch"])})
     return path
 
 

@@ -119,14 +119,6 @@ def _key(row: dict) -> tuple:
     return row["impl"], row["num_envs"], tuple(row["hidden"]), row.get("expert")
 
 
-def merged(name: str, rows: list[dict]) -> list[dict]:
-    """Rows of the existing result file that this run did not redo, then this run's."""
-    path = common.result_path(name)
-    old = json.loads(path.read_text())["results"] if path.exists() else []
-    redone = {_key(r) for r in rows}
-    return [r for r in old if _key(r) not in redone] + rows
-
-
 # ---------------------------------------------------------------------------------------------
 # Ours
 
@@ -276,7 +268,7 @@ def main(argv=None):
     for case in cases(args):  # written after each case, so a run cut short keeps what it measured
         rows.append(run_case(case) if args.in_process else run_case_subprocess(case))
         print(describe(rows[-1]), flush=True)
-        out = merged(name, rows) if args.append else rows
+        out = common.merged_rows(name, rows, _key) if args.append else rows
         path = common.write_result(name, {"config": config, "results": out})
     return path
 

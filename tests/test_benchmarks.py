@@ -95,9 +95,25 @@ def test_training_append_replaces_only_rerun_cases(tmp_path, monkeypatch):
            dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=3.0)]
     common.result_path("training").write_text(json.dumps({"results": old}))
     new = dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=4.0)
-    rows = training.merged("training", [new])
+    rows = common.merged_rows("training", [new], training._key)
     # The transcribed train_expert row (it names an expert) stays; only the same benchmark case is replaced.
     assert [r["steps_per_s"] for r in rows] == [1.0, 2.0, 4.0]
+    assert common.merged_rows("no-such-file", [new], training._key) == [new]  # nothing to merge with
+
+
+def test_env_overhead_append_keeps_other_batch_sizes(tmp_path, monkeypatch):
+    from benchmarks import env_overhead
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
+    old = [dict(batch=4096, ratio=0.9), dict(batch=16384, ratio=0.95)]
+    path = common.result_path("env-overhead-quick")
+    path.write_text(json.dumps({"results": old}))
+    env_overhead.main(["--quick", "--batch-sizes", "2", "--append"])
+    rows = json.loads(path.read_text())["results"]
+    assert [r["batch"] for r in rows] == [2, 4096, 16384] and rows[1:] == old
+    assert rows[0]["control_steps_per_s"] > 0
+    env_overhead.main(["--quick", "--batch-sizes", "2"])  # without --append the file holds this run only
+    assert [r["batch"] for r in json.loads(path.read_text())["results"]] == [2]
 
 
 def test_training_rows_get_rollout_ratio_from_the_same_gpu_only():
