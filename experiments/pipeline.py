@@ -58,6 +58,7 @@ from dass_mjx.design import Collection, Iteration
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
 STABLE = (("stable_pelvis", 1.0),)
+SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the time budget ended the sitting; rerun to continue
 
@@ -126,10 +127,11 @@ def check_preset(p: Preset) -> None:
     for name, keep in (("guide_per_speed", p.guide_per_speed), ("compress_per_speed + validation + 1", compress_keep)):
         if keep > p.collection.per_call:
             raise ValueError(f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives")
+    lo, hi = SPEED_RANGE
     for name, step in (("grid_step", p.grid_step), ("sparse_step", p.sparse_step)):
-        n = (1.2 - -0.4) / step
+        n = (hi - lo) / step
         if step <= 0 or abs(n - round(n)) > 1e-6:
-            raise ValueError(f"{name} {step} must divide the -0.4..1.2 m/s range into whole steps")
+            raise ValueError(f"{name} {step} must divide the {lo}..{hi} m/s range into whole steps")
 
 
 def grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
@@ -144,8 +146,8 @@ class Pipeline:
         self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
-        self.full = grid(-0.4, 1.2, self.p.grid_step)
-        self.sparse = grid(-0.4, 1.2, self.p.sparse_step)
+        self.full = grid(*SPEED_RANGE, self.p.grid_step)
+        self.sparse = grid(*SPEED_RANGE, self.p.sparse_step)
         self.command = " ".join(["python -m experiments.pipeline", *sys.argv[1:]])
         self.records: dict[str, dict] = {}
 
@@ -265,12 +267,12 @@ class Pipeline:
                    lambda d: self.compress(d, "C", full, (64, 64), seed=9))
         self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
                    lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
-        it_e = guided((("joint_accel", 1.0),), -0.4, 1.2, min_reward=None)
+        it_e = guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None)
         self.stage("E_rl", ["D"], {"iteration": dataclasses.asdict(it_e), "guide_speeds": full},
                    lambda d: self.iterate(d, it_e, self.guide_set(lambda s: "D", full, 11), None, 11))
         self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
-        it_f = guided(STABLE + (("foot_clearance", 5.0),), -0.4, 1.2, min_reward=None)
+        it_f = guided(STABLE + (("foot_clearance", 5.0),), *SPEED_RANGE, min_reward=None)
         self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
                    lambda d: self.iterate(d, it_f, self.guide_set(lambda s: "E", full, 13), None, 13))
         policies = ["expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
