@@ -179,34 +179,51 @@ def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
 
 
 def collect(
-    env_params: env_lib.EnvParams, policy: networks.Policy, cfg: CollectConfig, source: dict | None = None
+    env_params: env_lib.EnvParams,
+    policy: networks.Policy,
+    cfg: CollectConfig,
+    source: dict | None = None,
+    max_rollouts: int = 1,
 ) -> Dataset:
     """Exactly cfg.tuples_per_speed tuples for each speed of cfg.speeds (in the order of the grid).
 
-    Raises CollectionError when a speed's rollouts kept fewer tuples than asked (too many falls).
+    With survived_only, a speed whose rollout kept too few tuples (its robots fell under the
+    exploration noise) is rolled out again with fresh keys, by the same compiled program, and the
+    surviving tuples of all rollouts are pooled: up to max_rollouts rollouts in all. Raises
+    CollectionError when even those kept fewer tuples than asked.
     """
     cfg.validate(env_params)
+    if max_rollouts < 1:
+        raise CollectionError(f"max_rollouts must be >= 1, got {max_rollouts}")
     std = action_std_of(policy, cfg)
-    out = jax.device_get(
-        _collect(
-            env_params,
-            policy,
-            jp.asarray(cfg.speeds, jp.float32),
-            jp.asarray(std),
-            jp.bool_(cfg.survived_only),
-            jax.random.PRNGKey(cfg.seed),
-            cfg.envs_per_speed,
-            cfg.steps,
-            cfg.tuples_per_speed,
+    n, robots = cfg.tuples_per_speed, len(cfg.speeds) * cfg.envs_per_speed
+    rollouts, kept = [], np.zeros(len(cfg.speeds), np.int64)
+    while len(rollouts) < max_rollouts and (not rollouts or (kept < n).any()):
+        key = jax.random.PRNGKey(cfg.seed)
+        out = jax.device_get(
+            _collect(
+                env_params,
+                policy,
+                jp.asarray(cfg.speeds, jp.float32),
+                jp.asarray(std),
+                jp.bool_(cfg.survived_only),
+                jax.random.fold_in(key, len(rollouts)) if rollouts else key,  # the first: as before pooling
+                cfg.envs_per_speed,
+                cfg.steps,
+                n,
+            )
         )
-    )
-    kept = np.asarray(out.pop("kept_per_speed"))
-    short = {float(s): int(k) for s, k in zip(cfg.speeds, kept) if k < cfg.tuples_per_speed}
+        kept += np.asarray(out.pop("kept_per_speed"))
+        # Episode ids stay unique across rollouts: a robot ends at most `steps` episodes per rollout.
+        out["episode"] = out["episode"] + len(rollouts) * robots * (cfg.steps + 1)
+        rollouts.append(out)
+    short = {float(s): int(k) for s, k in zip(cfg.speeds, kept) if k < n}
     if short:
         raise CollectionError(
-            f"too few kept tuples at speeds {short} (kept count each) for tuples_per_speed "
-            f"{cfg.tuples_per_speed}: raise envs_per_speed or steps, or set survived_only=False"
+            f"too few kept tuples at speeds {short} (kept count each, over {len(rollouts)} rollout(s)) for "
+            f"tuples_per_speed {n}: raise envs_per_speed, steps or max_rollouts, or set survived_only=False"
         )
+    out = rollouts[0] if len(rollouts) == 1 else _pool(rollouts, n, cfg.survived_only, cfg.seed)
     meta = {
         **(source or {}),
         "obs_layout": OBS_LAYOUT,
@@ -220,11 +237,23 @@ def collect(
         "survived_only": cfg.survived_only,
         "seed": cfg.seed,
         "kept_per_speed": kept.tolist(),
+        "rollouts": len(rollouts),
         "env": dataclasses.asdict(env_params.cfg),
     }
     meta = json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
     flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in out.items()}
     return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
+
+
+def _pool(rollouts: list[dict], n: int, survived_only: bool, seed: int) -> dict:
+    """n tuples per speed drawn uniformly from the kept tuples of several rollouts, in (rollout,
+    robot, step) order. Arrays are (speeds, n, ...) as _collect returns them."""
+    joined = {k: np.concatenate([r[k] for r in rollouts], axis=1) for k in rollouts[0]}
+    keep = ~joined["episode_fell"] if survived_only else np.ones(joined["episode_fell"].shape, bool)
+    rng = np.random.default_rng([seed, len(rollouts)])
+    index = np.stack([np.sort(rng.choice(np.flatnonzero(row), n, replace=False)) for row in keep])
+    return {k: np.take_along_axis(v, index.reshape(index.shape + (1,) * (v.ndim - 2)), axis=1)
+            for k, v in joined.items()}
 
 
 def _speed_set_axes(env_params: env_lib.EnvParams):

@@ -107,6 +107,11 @@ def probe_env(max_steps: int) -> env_lib.EnvParams:
     return env_lib.make_params(env_lib.EnvConfig(gaits=ALL_GAITS, min_reward=None, max_steps=max_steps))
 
 
+# A policy that falls now and then under the exploration noise (C_mid at 0 m/s kept 1854 of the
+# 4800 states of one 16-robot rollout) gets more rollouts of the same shape, pooled, up to this many.
+MAX_ROLLOUTS = 4
+
+
 @dataclasses.dataclass(frozen=True)
 class Collection:
     """One collection shape for every call (tuples per call, envs, horizon are compile-time
@@ -129,7 +134,8 @@ def collect_grid(env_params, policies: Callable[[float], networks.Policy], speed
     for i, s in enumerate(speeds):
         cfg = dass.CollectConfig(speeds=(float(s),), tuples_per_speed=c.per_call, envs_per_speed=c.envs_per_speed,
                                  steps=c.steps, action_std=action_std, survived_only=c.survived_only, seed=seed + i)
-        sets.append(dass.subset(dass.collect(env_params, policies(float(s)), cfg, source), keep, seed + i))
+        data = dass.collect(env_params, policies(float(s)), cfg, source, max_rollouts=MAX_ROLLOUTS)
+        sets.append(dass.subset(data, keep, seed + i))
     return dass.union(sets)
 
 

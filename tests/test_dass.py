@@ -108,6 +108,27 @@ def test_survived_only_drops_fallen_episodes_or_says_too_few(params, policy):
         dass.collect(params, policy, dataclasses.replace(shaky, action_std=1.0, survived_only=True))
 
 
+def test_too_few_survivors_are_pooled_over_more_rollouts(params, policy):
+    # Noise 1.0 leaves fewer than 16 survivors per speed in one rollout (the test above); more
+    # rollouts of the same program, pooled, give the 16 (same shapes: no new compile).
+    shaky = dataclasses.replace(COLLECT, action_std=1.0, survived_only=True)
+    pooled = dass.collect(params, policy, shaky, max_rollouts=8)
+    meta = pooled.sources[0]
+    assert 1 < meta["rollouts"] <= 8 and all(k >= 16 for k in meta["kept_per_speed"])
+    assert len(pooled) == 2 * 16 and not pooled.episode_fell.any()
+    np.testing.assert_allclose(pooled.speed, np.repeat(SPEEDS, 16))
+    np.testing.assert_allclose(supervised.predict(policy, pooled.obs), pooled.action, atol=1e-5)
+    # Episode ids of different rollouts do not collide: each (episode, step) names one state.
+    pairs = set(zip(pooled.episode.tolist(), pooled.step.tolist()))
+    assert len(pairs) == len(pooled)
+    assert pooled.episode.max() >= 2 * 2 * (COLLECT.steps + 1)  # some tuples from a later rollout
+    # Without survived_only one rollout always suffices; max_rollouts is then never used.
+    assert dass.collect(params, policy, dataclasses.replace(shaky, survived_only=False),
+                        max_rollouts=8).sources[0]["rollouts"] == 1
+    with pytest.raises(dass.CollectionError, match="max_rollouts"):
+        dass.collect(params, policy, shaky, max_rollouts=0)
+
+
 def test_selection_takes_n_kept_tuples_per_speed_in_robot_step_order():
     steps, speeds, envs = 5, 2, 3
     ids = jp.arange(steps * speeds * envs).reshape(steps, speeds * envs)  # (step, robot)
