@@ -87,15 +87,21 @@ def _notes(rec: dict) -> list[str]:
             for line in ("", f"{label}: {rec[key]}")]
 
 
+def _first_without_falls(run: dict) -> float | None:
+    """Wall s of the first timed evaluation with at most 5 % falls (the goal's fall criterion alone)."""
+    return next((e["wall_s"] for e in run["evaluations"] if e.get("wall_s") and e["fall_rate"] <= 0.05), None)
+
+
 def time_to_walk(rec: dict) -> list[str]:
     rows = [[r["seed"], _num(r["goal_met"]), r["iterations"], f"{r['env_steps'] / 1e6:.1f} M",
-             _num(r["wall_s_to_goal"]), _num(r["first_iteration_s"]), r.get("protocol", "evaluated every "
+             _num(r["wall_s_to_goal"]), _num(_first_without_falls(r)), _num(r["first_iteration_s"]),
+             r.get("protocol", "evaluated every "
              f"{rec['config']['eval_every']} iterations, stopped at the goal")] for r in rec["runs"]]
     s = rec["results"]
     spread = (f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
               if "mean_s" in s else "no seed met the goal")
-    return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "first iteration s",
-                   "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
+    return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "wall s to <= 5 % falls",
+                   "first iteration s", "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
 
 
 def dass(rec: dict) -> list[str]:
@@ -259,9 +265,10 @@ def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
     rows = []
     for card in devices:
         by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
-        for order, (name, (what, figure)) in enumerate(_README_ROWS.items()):
-            if name in by:
-                rows.append((order, what + (f", {card}" if len(devices) > 1 else ""), figure(by[name])))
+        for order, (name, what, figure) in enumerate(_README_ROWS):
+            text = figure(by[name]) if name in by else None
+            if text:
+                rows.append((order, what + (f", {card}" if len(devices) > 1 else ""), text))
     files = ", ".join(f"`*-{common.device_slug(d)}.json` ({card})" for card, d in devices.items())
     return [f"Generated from `benchmarks/results/` {files}; every table and its caveats: "
             "`benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], [r[1:] for r in sorted(rows)])
@@ -274,31 +281,57 @@ def _physics_figure(rec: dict) -> str:
         f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else "")
 
 
+def _benchmark_rows(rec: dict) -> list[dict]:
+    return [r for r in rec["results"] if not r.get("expert") and "error" not in r]
+
+
 def _training_figure(rec: dict) -> str:
-    bench = [r for r in rec["results"] if not r.get("expert")]
+    bench = [r for r in _benchmark_rows(rec) if tuple(r["hidden"]) == (256, 256)]
     return ", ".join(f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
                      for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))
+
+
+def _width_figure(rec: dict) -> str | None:
+    """Ours at the width sweep's env count, by width; None when fewer than two widths were run there."""
+    ours = [r for r in _benchmark_rows(rec) if r["impl"] == "ours"]
+    counts = {r["num_envs"] for r in ours if tuple(r["hidden"]) != (256, 256)}
+    if not counts:
+        return None
+    n = max(counts)
+    rows = sorted((r for r in ours if r["num_envs"] == n), key=lambda r: r["hidden"])
+    return ", ".join(f"{'x'.join(map(str, r['hidden']))} {_k(r['steps_per_s'])}" for r in rows) + f" at {n} envs"
 
 
 def _time_to_walk_figure(rec: dict) -> str:
     def one(r):  # a wall time without a timed evaluation is an upper bound (the goal was met by then)
         if not r["goal_met"]:
-            return f"seed {r['seed']}: not met by its last evaluation at {r['evaluations'][-1]['wall_s'] / 60:.1f} min"
+            last = r["evaluations"][-1]
+            stable = _first_without_falls(r)
+            head = f"seed {r['seed']}: not met by its last evaluation at {last['wall_s'] / 60:.1f} min"
+            return head + (f" (no falls from {stable / 60:.1f} min; then tracking {last['mean_step_tracking_reward']:.2f},"
+                           f" speed error {last['mean_speed_error']:.2f} m/s)" if stable else "")
         bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
         return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
     return ", ".join(one(r) for r in rec["runs"])
 
 
-# benchmark name -> (README row label, figure from its record); the README table keeps this order
-_README_ROWS = {
-    "physics": ("MJX physics steps/s (dt 0.002, Newton x4)", _physics_figure),
-    "env-overhead": ("env control steps/s (15 physics steps each) / raw physics", lambda rec: ", ".join(
+def _dass_figure(rec: dict) -> str:
+    c = rec["collection"]
+    repeated = len({r["envs"] for r in c}) < len(c)  # repeat runs of one size: name each run
+    return ", ".join(f"{_k(r['tuples_per_s'])} at {r['envs']} envs" + (f" ({r['run']})" if repeated else "")
+                     for r in c)
+
+
+# (benchmark name, README row label, figure from its record or None); the README table keeps this order
+_README_ROWS = [
+    ("physics", "MJX physics steps/s (dt 0.002, Newton x4)", _physics_figure),
+    ("env-overhead", "env control steps/s (15 physics steps each) / raw physics", lambda rec: ", ".join(
         f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}" for m in rec["results"])),
-    "training": ("PPO env steps/s incl. learning, (256, 256) (peak memory)", _training_figure),
-    "time-to-walk": ("cold start to a forward expert that meets the goal", _time_to_walk_figure),
-    "dass": ("DASS tuples/s", lambda rec: ", ".join(
-        f"{_k(c['tuples_per_s'])} at {c['envs']} envs" for c in rec["collection"])),
-}
+    ("training", "PPO env steps/s incl. learning, (256, 256) (peak memory)", _training_figure),
+    ("training", "PPO env steps/s incl. learning by network width (ours)", _width_figure),
+    ("time-to-walk", "cold start to a forward expert that meets the goal", _time_to_walk_figure),
+    ("dass", "DASS tuples/s", _dass_figure),
+]
 
 
 def write_readme(readme: Path, results_dir: Path | None = None) -> Path:

@@ -72,10 +72,17 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
     lines = text.splitlines()
-    for card, rec in by_card("training").items():  # each card's row has that card's benchmark cases
-        row = next(line for line in lines if line.startswith("| PPO env steps/s") and f", {card} |" in line)
+    def row_of(label, card):
+        return next(line for line in lines if line.startswith(f"| {label}") and f", {card} |" in line)
+
+    for card, rec in by_card("training").items():  # each card's rows have that card's benchmark cases
+        cases = [r for r in rec["results"] if "expert" not in r]
+        row = row_of("PPO env steps/s incl. learning, (256, 256)", card)
         assert all(f"{r['impl']} {r['steps_per_s'] / 1e3:.1f} k at {r['num_envs']}" in row
-                   for r in rec["results"] if "expert" not in r)
+                   for r in cases if r["hidden"] == [256, 256])
+        for r in (r for r in cases if r["hidden"] != [256, 256]):  # the width sweep: its own row
+            assert f"{'x'.join(map(str, r['hidden']))} {r['steps_per_s'] / 1e3:.1f} k" in row_of(
+                "PPO env steps/s incl. learning by network width", card)
     dass_by_card = by_card("dass")
     assert len(dass_by_card) > 1 and len(by_card("training")) > 1  # results from two cards: each row names its own
     for card, rec in dass_by_card.items():
