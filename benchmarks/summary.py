@@ -100,6 +100,10 @@ def time_to_walk(rec: dict) -> list[str]:
     s = rec["results"]
     spread = (f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
               if "mean_s" in s else "no seed met the goal")
+    stopped = [f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s" for r in rec["runs"] if not r["goal_met"]]
+    if stopped and "mean_s" in s:  # censored seeds: their times are only known to be longer
+        spread += (f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
+                   "are longer than these)")
     return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "wall s to <= 5 % falls",
                    "first iteration s", "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
 
