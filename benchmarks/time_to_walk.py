@@ -10,6 +10,15 @@ construction and every compile are inside the time. Training is experiments.trai
 (preset gpu), evaluated deterministically every --eval-every iterations on its eval envs (256
 episodes); the clock stops after the first evaluation that meets the goal. Seeds merge into
 benchmarks/results/time-to-walk-<device>.json (a seed run again replaces its row).
+
+Sittings: where one process may not run long enough (a device call limit), --max-wall-s stops a
+seed with a checkpoint, and `--resume` on the same machine continues it from there, with the
+compilation cache the first sitting filled (the first sitting's starts empty). The seed's time is
+the sum of its sittings' wall times; each later sitting pays its own process start, env
+construction and cache load, so the sum is an upper bound on one process's time.
+
+    python -m benchmarks.time_to_walk --seeds 1 --max-wall-s 500            # sitting 1
+    python -m benchmarks.time_to_walk --seeds 1 --max-wall-s 900 --resume   # sitting 2, same machine
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
+import shutil  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -36,49 +45,69 @@ def parse_args(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--preset", default="gpu")
     parser.add_argument("--eval-every", type=int, default=20)
-    parser.add_argument("--max-iterations", type=int, default=400)
-    parser.add_argument("--max-wall-s", type=float, default=900.0, help="give up on a seed after this long")
+    parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
+    parser.add_argument("--max-wall-s", type=float, default=900.0,
+                        help="give up on a seed after this long (its sittings together)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue each seed from its earlier sitting's checkpoint in --out (same machine)")
     parser.add_argument("--quick", action="store_true", help="cpu-smoke preset, 2 iterations, one seed")
     parser.add_argument("--out", type=Path, default=Path("runs/time-to-walk"), help="run folders (metrics.jsonl)")
     parser.add_argument("--seed-case", type=int, help=argparse.SUPPRESS)  # internal: one seed, here
     args = parser.parse_args(argv)
     if args.quick:
-        args.seeds, args.preset, args.eval_every, args.max_iterations = [0], "cpu-smoke", 2, 2
+        args.seeds, args.preset, args.eval_every = [0], "cpu-smoke", 2
+    args.max_iterations = args.max_iterations or (2 if args.quick else 400)
     if args.eval_every < 1 or args.max_iterations < 1:
         parser.error("--eval-every and --max-iterations must be >= 1")
     return args
 
 
+SITTINGS_FILE = "sittings.json"  # per seed folder: the wall time and evaluations of its sittings so far
+
+
 def run_seed(args) -> dict:
-    """One seed in this process: train until the goal is met (or the limits), timing from T_PROCESS."""
+    """One sitting of one seed in this process: train until the goal is met (or the limits), timing
+    from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
     from dass_mjx import train
     from experiments import train_expert
 
+    seed_dir = args.out / f"seed{args.seed_case}"
+    earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
+        "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
+    offset = earlier["wall_s"]
+    if offset >= args.max_wall_s:
+        raise SystemExit(f"seed {args.seed_case}: its sittings already took {offset:.0f} s of --max-wall-s "
+                         f"{args.max_wall_s:.0f}; raise --max-wall-s to continue")
     cfg = train_expert.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
-                                     eval_every=args.eval_every, checkpoint_every=10**9, time_budget_s=args.max_wall_s,
-                                     checkpoint_env_state=False)
-    goal, evals = eval_lib.GoalCheck(), []
+                                     eval_every=args.eval_every, checkpoint_every=10**9,
+                                     time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
+    goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
 
     def goal_met(record) -> bool:
         if "eval/fall_rate" not in record:  # not an evaluation iteration
             return False
         summary = {k.removeprefix("eval/"): v for k, v in record.items() if k.startswith("eval/")}
         met = goal.passed(summary)
-        evals.append({"iteration": record["iteration"], "wall_s": time.perf_counter() - T_PROCESS, "goal_met": met,
-                      **{k: summary[k] for k in ("episodes", "fall_rate", "mean_step_tracking_reward",
-                                                 "mean_speed_error")}})
+        evals.append({"iteration": record["iteration"], "wall_s": offset + time.perf_counter() - T_PROCESS,
+                      "goal_met": met, **{k: summary[k] for k in ("episodes", "fall_rate",
+                                                                  "mean_step_tracking_reward", "mean_speed_error")}})
         print(f"seed {args.seed_case} iteration {record['iteration']}: {evals[-1]}", flush=True)
         return met
 
-    _, history = train.train(cfg, args.out / f"seed{args.seed_case}", progress=False, stop_when=goal_met)
+    _, history = train.train(cfg, seed_dir, resume=args.resume, progress=False, stop_when=goal_met)
+    # A sitting's first iteration pays the compile (or the cache load): not a steady-state figure.
+    rates = earlier["steps_per_s"] + [h["steps_per_s"] for h in history[1:]]
+    first = earlier["first_iteration_s"] or history[0]["wall_s"]
+    sittings = {"sittings": earlier["sittings"] + 1, "wall_s": offset + time.perf_counter() - T_PROCESS,
+                "evaluations": evals, "steps_per_s": rates, "first_iteration_s": first}
+    (seed_dir / SITTINGS_FILE).write_text(json.dumps(sittings))
     met = [e for e in evals if e["goal_met"]]
     last = met[0]["iteration"] if met else history[-1]["iteration"]
     return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
-            "iterations": last, "env_steps": last * cfg.ppo.batch_size,
-            "first_iteration_s": history[0]["wall_s"], "median_steps_per_s": float(np.median(
-                [h["steps_per_s"] for h in history[1:]] or [history[0]["steps_per_s"]])),
+            "iterations": last, "env_steps": last * cfg.ppo.batch_size, "sittings": sittings["sittings"],
+            "first_iteration_s": first, "median_steps_per_s": float(np.median(rates or [history[0]["steps_per_s"]])),
             "evaluations": evals, "peak_memory": common.peak_memory()}
 
 
@@ -103,22 +132,31 @@ def main(argv=None) -> dict:
     old = json.loads(path.read_text()) if path.exists() and not args.quick else {}
     runs = [r for r in old.get("runs", []) if r.get("seed") not in args.seeds and r.get("preset") == args.preset]
     for seed in args.seeds:
-        with tempfile.TemporaryDirectory() as cache:  # empty: a cold start compiles everything
-            env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache}
-            cmd = [sys.executable, "-m", "benchmarks.time_to_walk", "--seed-case", str(seed), "--preset", args.preset,
-                   "--eval-every", str(args.eval_every), "--max-iterations", str(args.max_iterations),
-                   "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)]
-            lines = []
-            with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as proc:  # stderr passes through
-                for line in proc.stdout:  # echoed as they come: a run cut short still shows its evaluations
-                    print(line, end="", flush=True)
-                    lines += [line] if line.startswith(CASE_TAG) else []
+        seed_dir = args.out / f"seed{seed}"
+        if args.resume and not (seed_dir / SITTINGS_FILE).exists():
+            raise SystemExit(f"--resume: no earlier sitting of seed {seed} in {seed_dir} on this machine")
+        if not args.resume:
+            shutil.rmtree(seed_dir, ignore_errors=True)  # a cold start: no checkpoint, an empty cache
+        cache = seed_dir / "jax-cache"  # kept for the seed's later sittings
+        cache.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+        cmd = [sys.executable, "-m", "benchmarks.time_to_walk", "--seed-case", str(seed), "--preset", args.preset,
+               "--eval-every", str(args.eval_every), "--max-iterations", str(args.max_iterations),
+               "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)] + (["--resume"] if args.resume else [])
+        lines = []
+        with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as proc:  # stderr passes through
+            for line in proc.stdout:  # echoed as they come: a run cut short still shows its evaluations
+                print(line, end="", flush=True)
+                lines += [line] if line.startswith(CASE_TAG) else []
         if proc.returncode or not lines:
             raise RuntimeError(f"time-to-walk seed {seed} failed (rc {proc.returncode}); its output is above")
         row = json.loads(lines[-1][len(CASE_TAG):])
         stopped = "at the goal" if row["goal_met"] else f"by the {args.max_wall_s:.0f} s / {args.max_iterations} iteration cap"
-        runs.append({**row, "preset": args.preset, "protocol": f"fresh process, empty compile cache; evaluated every "
-                     f"{args.eval_every} iterations; stopped {stopped}"})
+        parts = ("fresh process, empty compile cache" if row["sittings"] == 1 else f"{row['sittings']} sittings (fresh "
+                 "processes; the first with an empty compile cache, later ones resume its checkpoint with that cache; "
+                 "wall times summed: an upper bound on one process)")
+        runs.append({**row, "preset": args.preset, "protocol": f"{parts}; evaluated every {args.eval_every} "
+                     f"iterations; stopped {stopped}"})
         runs.sort(key=lambda r: r["seed"])
         record = {"config": {"expert": "forward", "preset": args.preset, "eval_every": args.eval_every,
                              "max_iterations": args.max_iterations, "max_wall_s": args.max_wall_s,

@@ -150,3 +150,25 @@ def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
 
     with pytest.raises(ValueError, match=named):
         dass_bench.main(dass_bench.Args(**bad))
+
+
+def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
+    # Two sittings of the quick run (cpu-smoke preset): the second resumes the first's checkpoint
+    # and cache, and the seed's row sums their wall times and keeps both sittings' evaluations.
+    from benchmarks import time_to_walk
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path / "results"))
+    out = ["--quick", "--out", str(tmp_path / "runs")]
+    first = time_to_walk.main(out)["runs"][0]
+    assert first["sittings"] == 1 and first["iterations"] == 2 and [e["iteration"] for e in first["evaluations"]] == [2]
+    assert "empty compile cache" in first["protocol"]
+    with pytest.raises(SystemExit, match="no earlier sitting"):
+        time_to_walk.main(out + ["--resume", "--out", str(tmp_path / "elsewhere")])
+    record = time_to_walk.main(out + ["--resume", "--max-iterations", "4"])
+    (second,) = record["runs"]
+    assert second["sittings"] == 2 and second["iterations"] == 4 and "2 sittings" in second["protocol"]
+    walls = [e["wall_s"] for e in second["evaluations"]]
+    assert [e["iteration"] for e in second["evaluations"]] == [2, 4] and walls[0] == first["evaluations"][0]["wall_s"]
+    assert walls[1] > walls[0]  # the second sitting's clock starts where the first stopped
+    (written,) = (tmp_path / "results").glob("time-to-walk-*.json")
+    assert record["results"]["seeds"] == 1 and json.loads(written.read_text())["runs"][0]["sittings"] == 2
