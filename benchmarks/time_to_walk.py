@@ -77,6 +77,8 @@ def run_seed(args) -> dict:
     earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
         "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
     offset = earlier["wall_s"]
+    if any(e["goal_met"] for e in earlier["evaluations"]):
+        raise SystemExit(f"seed {args.seed_case} met the goal in an earlier sitting: nothing to resume")
     if offset >= args.max_wall_s:
         raise SystemExit(f"seed {args.seed_case}: its sittings already took {offset:.0f} s of --max-wall-s "
                          f"{args.max_wall_s:.0f}; raise --max-wall-s to continue")

@@ -246,8 +246,8 @@ def collect(
 
 
 def _pool(rollouts: list[dict], n: int, survived_only: bool, seed: int) -> dict:
-    """n tuples per speed drawn uniformly from the kept tuples of several rollouts, in (rollout,
-    robot, step) order. Arrays are (speeds, n, ...) as _collect returns them."""
+    """n tuples per speed drawn uniformly from the kept ones the rollouts returned (each returns all
+    it kept up to n per speed), in (rollout, robot, step) order. Arrays: (speeds, n, ...) each."""
     joined = {k: np.concatenate([r[k] for r in rollouts], axis=1) for k in rollouts[0]}
     keep = ~joined["episode_fell"] if survived_only else np.ones(joined["episode_fell"].shape, bool)
     rng = np.random.default_rng([seed, len(rollouts)])
