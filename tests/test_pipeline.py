@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jp
@@ -178,3 +179,29 @@ def test_every_preset_passes_its_check(name):
 def test_a_bad_preset_is_named_before_compiling(change, named):
     with pytest.raises(ValueError, match=named):
         pipeline.check_preset(dataclasses.replace(PRESETS["cpu-smoke"], **change))
+
+
+# ---------------------------------------------------------------------------------------------
+# The shipped cpu-preset run (docs/pipeline-cpu): its files are the ones its stages read and wrote.
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "docs" / "pipeline-cpu"
+
+
+def test_shipped_cpu_run_is_one_consistent_chain():
+    stages = {p.parent.name: json.loads(p.read_text()) for p in SHIPPED.glob("*/stage.json")}
+    assert set(stages) >= {"A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse",
+                           "E_rl", "E", "F", "report"}
+    cpu = dataclasses.asdict(pipeline.PRESETS["cpu"])
+    for name, record in stages.items():
+        assert json.loads(json.dumps(cpu)) == record["config"]["preset"], f"{name}: not the cpu preset"
+        for ref, checksum in record["config"]["inputs"].items():
+            path = (REPO / pipeline.EXPERT_DIR / f"{ref.split(':')[1]}.npz" if ref.startswith("expert:")
+                    else SHIPPED / ref / "policy.npz")
+            assert design.file_checksum(path) == checksum, f"{name} read another {ref} than the one shipped"
+        if name != "report":
+            policy, header = networks.load_policy(SHIPPED / name / "policy.npz")  # schema and checksum checked
+            assert np.isfinite(np.asarray(policy.log_std)).all() and header.get("checksum")
+    hidden = {n: tuple(networks.load_policy(SHIPPED / n / "policy.npz")[0].hidden) for n in ("A", "B", "D", "D_sparse", "E")}
+    assert hidden == {"A": (16, 16), "B": (16, 16), "D": (64, 64), "D_sparse": (64, 64), "E": (64, 64)}
+    assert (SHIPPED / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu)")
