@@ -296,7 +296,8 @@ def _training_figure(rec: dict) -> str:
 
 
 def _width_figure(rec: dict) -> str | None:
-    """Ours at the width sweep's env count, by width; None when fewer than two widths were run there."""
+    """Ours at the width sweep's env count (the largest one with a width other than (256, 256)), by
+    width; None when no other width was run."""
     ours = [r for r in _benchmark_rows(rec) if r["impl"] == "ours"]
     counts = {r["num_envs"] for r in ours if tuple(r["hidden"]) != (256, 256)}
     if not counts:

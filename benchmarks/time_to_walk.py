@@ -76,12 +76,7 @@ def run_seed(args) -> dict:
     seed_dir = args.out / f"seed{args.seed_case}"
     earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
         "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
-    offset = earlier["wall_s"]
-    if any(e["goal_met"] for e in earlier["evaluations"]):
-        raise SystemExit(f"seed {args.seed_case} met the goal in an earlier sitting: nothing to resume")
-    if offset >= args.max_wall_s:
-        raise SystemExit(f"seed {args.seed_case}: its sittings already took {offset:.0f} s of --max-wall-s "
-                         f"{args.max_wall_s:.0f}; raise --max-wall-s to continue")
+    offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
     cfg = train_expert.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
                                      eval_every=args.eval_every, checkpoint_every=10**9,
                                      time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
@@ -113,6 +108,18 @@ def run_seed(args) -> dict:
             "evaluations": evals, "peak_memory": common.peak_memory()}
 
 
+def check_resumable(seed: int, seed_dir: Path, max_wall_s: float) -> None:
+    """Before a later sitting starts a process: an earlier sitting exists, left time, missed the goal."""
+    if not (seed_dir / SITTINGS_FILE).exists():
+        raise SystemExit(f"--resume: no earlier sitting of seed {seed} in {seed_dir} on this machine")
+    earlier = json.loads((seed_dir / SITTINGS_FILE).read_text())
+    if any(e["goal_met"] for e in earlier["evaluations"]):
+        raise SystemExit(f"seed {seed} met the goal in an earlier sitting: nothing to resume")
+    if earlier["wall_s"] >= max_wall_s:
+        raise SystemExit(f"seed {seed}: its sittings already took {earlier['wall_s']:.0f} s of --max-wall-s "
+                         f"{max_wall_s:.0f}; raise --max-wall-s to continue")
+
+
 def summarize(runs: list[dict]) -> dict:
     walls = [r["wall_s_to_goal"] for r in runs if r["goal_met"]]
     out = {"seeds": len(runs), "seeds_meeting_goal": len(walls)}
@@ -135,9 +142,9 @@ def main(argv=None) -> dict:
     runs = [r for r in old.get("runs", []) if r.get("seed") not in args.seeds and r.get("preset") == args.preset]
     for seed in args.seeds:
         seed_dir = args.out / f"seed{seed}"
-        if args.resume and not (seed_dir / SITTINGS_FILE).exists():
-            raise SystemExit(f"--resume: no earlier sitting of seed {seed} in {seed_dir} on this machine")
-        if not args.resume:
+        if args.resume:
+            check_resumable(seed, seed_dir, args.max_wall_s)
+        else:
             shutil.rmtree(seed_dir, ignore_errors=True)  # a cold start: no checkpoint, an empty cache
         cache = seed_dir / "jax-cache"  # kept for the seed's later sittings
         cache.mkdir(parents=True, exist_ok=True)

@@ -197,9 +197,9 @@ def collect(
         raise CollectionError(f"max_rollouts must be >= 1, got {max_rollouts}")
     std = action_std_of(policy, cfg)
     n, robots = cfg.tuples_per_speed, len(cfg.speeds) * cfg.envs_per_speed
-    rollouts, kept = [], np.zeros(len(cfg.speeds), np.int64)
+    rollouts, kept, key = [], np.zeros(len(cfg.speeds), np.int64), jax.random.PRNGKey(cfg.seed)
+    # Without survived_only every state is kept, and validate() ensured one rollout visits n.
     while len(rollouts) < max_rollouts and (not rollouts or (kept < n).any()):
-        key = jax.random.PRNGKey(cfg.seed)
         out = jax.device_get(
             _collect(
                 env_params,
@@ -223,7 +223,7 @@ def collect(
             f"too few kept tuples at speeds {short} (kept count each, over {len(rollouts)} rollout(s)) for "
             f"tuples_per_speed {n}: raise envs_per_speed, steps or max_rollouts, or set survived_only=False"
         )
-    out = rollouts[0] if len(rollouts) == 1 else _pool(rollouts, n, cfg.survived_only, cfg.seed)
+    out = rollouts[0] if len(rollouts) == 1 else _pool_survivors(rollouts, n, cfg.seed)
     meta = {
         **(source or {}),
         "obs_layout": OBS_LAYOUT,
@@ -245,11 +245,12 @@ def collect(
     return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
 
 
-def _pool(rollouts: list[dict], n: int, survived_only: bool, seed: int) -> dict:
-    """n tuples per speed drawn uniformly from the kept ones the rollouts returned (each returns all
-    it kept up to n per speed), in (rollout, robot, step) order. Arrays: (speeds, n, ...) each."""
+def _pool_survivors(rollouts: list[dict], n: int, seed: int) -> dict:
+    """n tuples per speed drawn uniformly from the surviving ones the rollouts returned (each returns
+    all it kept up to n per speed), in (rollout, robot, step) order. Arrays: (speeds, n, ...) each.
+    Only survived_only collections need more than one rollout."""
     joined = {k: np.concatenate([r[k] for r in rollouts], axis=1) for k in rollouts[0]}
-    keep = ~joined["episode_fell"] if survived_only else np.ones(joined["episode_fell"].shape, bool)
+    keep = ~joined["episode_fell"]
     rng = np.random.default_rng([seed, len(rollouts)])
     index = np.stack([np.sort(rng.choice(np.flatnonzero(row), n, replace=False)) for row in keep])
     return {k: np.take_along_axis(v, index.reshape(index.shape + (1,) * (v.ndim - 2)), axis=1)

@@ -72,6 +72,7 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
     lines = text.splitlines()
+
     def row_of(label, card):
         return next(line for line in lines if line.startswith(f"| {label}") and f", {card} |" in line)
 

@@ -192,7 +192,7 @@ def test_shipped_cpu_run_is_one_consistent_chain():
     stages = {p.parent.name: json.loads(p.read_text()) for p in SHIPPED.glob("*/stage.json")}
     assert set(stages) >= {"A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse",
                            "E_rl", "E", "F", "report"}
-    cpu = dataclasses.asdict(pipeline.PRESETS["cpu"])
+    cpu, hidden = dataclasses.asdict(pipeline.PRESETS["cpu"]), {}
     for name, record in stages.items():
         assert json.loads(json.dumps(cpu)) == record["config"]["preset"], f"{name}: not the cpu preset"
         for ref, checksum in record["config"]["inputs"].items():
@@ -202,6 +202,6 @@ def test_shipped_cpu_run_is_one_consistent_chain():
         if name != "report":
             policy, header = networks.load_policy(SHIPPED / name / "policy.npz")  # schema and checksum checked
             assert np.isfinite(np.asarray(policy.log_std)).all() and header.get("checksum")
-    hidden = {n: tuple(networks.load_policy(SHIPPED / n / "policy.npz")[0].hidden) for n in ("A", "B", "D", "D_sparse", "E")}
-    assert hidden == {"A": (16, 16), "B": (16, 16), "D": (64, 64), "D_sparse": (64, 64), "E": (64, 64)}
+            hidden[name] = tuple(policy.hidden)
+    assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {"A": (16, 16), "B": (16, 16), "D": (64, 64), "D_sparse": (64, 64), "E": (64, 64)}
     assert (SHIPPED / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu)")
