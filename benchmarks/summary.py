@@ -105,7 +105,7 @@ def time_to_walk(rec: dict) -> list[str]:
         spread += (f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
                    "are longer than these)")
     return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "wall s to <= 5 % falls",
-                   "first iteration s", "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
+                   "first iteration s", "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."] + _notes(rec)
 
 
 def dass(rec: dict) -> list[str]:
