@@ -46,7 +46,9 @@ CYCLE = env_lib.PHASES  # control steps per gait cycle
 
 
 # ---------------------------------------------------------------------------------------------
-# Stages: skip when the config matches and the outputs exist.
+# Stages: skip when the config matches and the outputs exist. A stage's datasets (DASS tuples it
+# collected) are kept beside its outputs but are not needed to skip it: no later stage reads them
+# and a rerun rebuilds them, so a run can move to another machine with its policies alone.
 
 
 def file_checksum(path: str | Path) -> str:
@@ -64,9 +66,10 @@ def stage_is_current(stage_dir: Path, config: dict) -> bool:
 
 
 def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print) -> dict:
-    """Run fn(stage_dir) -> {"outputs": [file names], ...summary} unless the stage is current.
+    """Run fn(stage_dir) -> {"outputs": [file names], "datasets": [file names] (optional), ...summary}
+    unless the stage is current.
 
-    Returns the stage record (config, outputs, summary, wall_s, skipped)."""
+    Returns the stage record (config, outputs, datasets, summary, wall_s, skipped)."""
     stage_dir = Path(root) / name
     if stage_is_current(stage_dir, config):
         record = json.loads((stage_dir / STAGE_FILE).read_text())
@@ -82,9 +85,10 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
     log(f"[{name}] running")
     start = time.perf_counter()
     result = fn(stage_dir)
-    record = {"config": _jsonable(config), "outputs": list(result.pop("outputs")), "summary": _jsonable(result),
+    record = {"config": _jsonable(config), "outputs": list(result.pop("outputs")),
+              "datasets": list(result.pop("datasets", ())), "summary": _jsonable(result),
               "wall_s": time.perf_counter() - start}
-    missing = [o for o in record["outputs"] if not (stage_dir / o).exists()]
+    missing = [o for o in record["outputs"] + record["datasets"] if not (stage_dir / o).exists()]
     if missing:
         raise RuntimeError(f"stage {name} did not write its outputs {missing}")
     (stage_dir / STAGE_FILE).write_text(json.dumps(record, indent=1))

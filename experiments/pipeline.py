@@ -30,6 +30,10 @@ Sittings: with --time-budget-s the run stops once that much wall-clock has passe
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
 continues from there. The gpu preset needs about an hour of H100 time (7 PPO stages of 200 iterations
 of 8192 robots at ~80k steps/s, plus collections, compressions and compiles): two or three sittings.
+A run moves between machines without its DASS datasets (dataset.npz, guide.npz: no later stage
+reads them and a rerun of their stage rebuilds them): the stage folders' stage.json and policy.npz
+mark the finished stages, and the pending stage's run/ (portable checkpoints in the gpu preset)
+continues it.
 
 Scale (see PRESETS): gpu is the paper's (3000 guide tuples per speed, 600 per compression speed,
 0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke keeps every stage but
@@ -204,7 +208,7 @@ class Pipeline:
         student, fit = supervised.train_on_dataset(train_set, cfg, validation=val, log_std=-2.0 * np.ones(10))
         dass.save_dataset(stage_dir / "dataset.npz", train_set)
         supervised.save_student(stage_dir / "policy.npz", student, fit, cfg, train_set.checksum(), self.command, extra)
-        return {"outputs": ["policy.npz", "dataset.npz"], "tuples": len(train_set), "train_loss": fit.train_loss,
+        return {"outputs": ["policy.npz"], "datasets": ["dataset.npz"], "tuples": len(train_set), "train_loss": fit.train_loss,
                 "validation_loss": fit.validation_loss, "iterations": fit.iterations}
 
     def guide_set(self, refs_by_speed, speeds, seed: int) -> dass.Dataset:
@@ -229,7 +233,7 @@ class Pipeline:
             raise SittingOver(f"time budget reached in {stage_dir.name} at PPO iteration {last['iteration']} of "
                               f"{self.p.iterations}")
         keys = ("reward", "episode_length", "dass_loss", "tracking")
-        return {"outputs": ["policy.npz"] + (["guide.npz"] if guide is not None else []),
+        return {"outputs": ["policy.npz"], "datasets": ["guide.npz"] if guide is not None else [],
                 "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
                 "dass_tuples": len(guide) if guide is not None else 0, "iterations": last["iteration"]}
 

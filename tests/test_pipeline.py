@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import jax
@@ -28,7 +29,8 @@ class FakeStage:
         if self.fail:
             raise RuntimeError("crash mid-stage")
         (d / "out.txt").write_text(self.content)
-        return {"outputs": ["out.txt"], "value": self.calls}
+        (d / "tuples.txt").write_text("collected")
+        return {"outputs": ["out.txt"], "datasets": ["tuples.txt"], "value": self.calls}
 
 
 def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
@@ -44,6 +46,20 @@ def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
     assert fn.calls == 3
     design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
     assert fn.calls == 3
+    # A stage's datasets are not needed to skip it: a run moved with its policies alone stays done.
+    (tmp_path / "s" / "tuples.txt").unlink()
+    moved = design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
+    assert (fn.calls, moved["skipped"], moved["datasets"]) == (3, True, ["tuples.txt"])
+
+
+def test_stage_that_does_not_write_its_dataset_fails(tmp_path):
+    def forgets(d):
+        (d / "out.txt").write_text("x")
+        return {"outputs": ["out.txt"], "datasets": ["tuples.txt"]}
+
+    with pytest.raises(RuntimeError, match="tuples.txt"):
+        design.run_stage(tmp_path, "s", {"a": 1}, forgets, log=lambda m: None)
+    assert not (tmp_path / "s" / design.STAGE_FILE).exists()
 
 
 def test_crashed_stage_resumes_in_place_and_other_config_starts_clean(tmp_path):
@@ -205,3 +221,13 @@ def test_shipped_cpu_run_is_one_consistent_chain():
             hidden[name] = tuple(policy.hidden)
     assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {"A": (16, 16), "B": (16, 16), "D": (64, 64), "D_sparse": (64, 64), "E": (64, 64)}
     assert (SHIPPED / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu)")
+
+
+def test_shipped_cpu_run_resumes_as_done(tmp_path):
+    """Copied without its datasets, the shipped run is complete: the same command skips every stage
+    (the time budget is spent at once, so a stage that would rerun stops the test instead)."""
+    out = tmp_path / "pipeline-cpu"
+    shutil.copytree(SHIPPED, out)
+    experts = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
+    summary = pipeline.Pipeline("cpu", out, experts, log=lambda m: None, time_budget_s=1e-9).run()
+    assert len(summary["stages"]) == 14 and all(s["skipped"] for s in summary["stages"].values())
