@@ -90,7 +90,7 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
               "wall_s": time.perf_counter() - start}
     missing = [o for o in record["outputs"] + record["datasets"] if not (stage_dir / o).exists()]
     if missing:
-        raise RuntimeError(f"stage {name} did not write its outputs {missing}")
+        raise RuntimeError(f"stage {name} did not write the files it named: {missing}")
     (stage_dir / STAGE_FILE).write_text(json.dumps(record, indent=1))
     pending.unlink()
     log(f"[{name}] done in {record['wall_s']:.0f} s")
