@@ -28,8 +28,8 @@ config holds the checksums of the files it reads, everything downstream of a cha
 
 Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
-continues from there. The gpu preset needs about an hour of H100 time (7 PPO stages of 200 iterations
-of 8192 robots at ~80k steps/s, plus collections, compressions and compiles): two or three sittings.
+continues from there. The gpu preset needs about half an hour of H100 time (7 PPO stages of 100
+iterations of 8192 robots at ~80k steps/s, plus collections, compressions and compiles): sittings.
 A run moves between machines without its DASS datasets (dataset.npz, guide.npz: no later stage
 reads them and a rerun of their stage rebuilds them): the stage folders' stage.json and policy.npz
 mark the finished stages, and the pending stage's run/ (portable checkpoints in the gpu preset)
@@ -113,9 +113,11 @@ PRESETS = {
     ),
     "gpu": Preset(
         ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
-        # 200 iterations = 33 M env steps per design iteration; the forward expert met its goal from
-        # scratch within 23 M (benchmarks/results/time-to-walk-*).
-        iterations=200, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        # 100 iterations = 16 M env steps per design iteration. Unguided, the forward expert met its
+        # goal from scratch within 26 M (benchmarks/results/time-to-walk-*); a guided run starts
+        # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
+        # RL term gets the rest to move the new reward.
+        iterations=100, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
         collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
         sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400, portable_checkpoints=True,
     ),
