@@ -204,7 +204,8 @@ def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
     obs_n = networks.normalize(mb["obs"], normalizer)
     mean = actor_apply(actor, obs_n)
     value = networks.critic_net(cfg.critic_hidden).apply(critic, obs_n)[..., 0]
-    ratio = jp.exp(gaussian_log_prob(mb["action"], mean, log_std) - mb["log_prob"])
+    log_ratio = gaussian_log_prob(mb["action"], mean, log_std) - mb["log_prob"]
+    ratio = jp.exp(log_ratio)
     adv = mb["advantage"]
     surrogate = -jp.mean(jp.minimum(ratio * adv, jp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
     value_loss = 0.5 * jp.mean((value - mb["target"]) ** 2)
@@ -214,7 +215,9 @@ def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
     rl_loss = surrogate + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
     total = cfg.rl_weight * rl_loss + cfg.dass_weight * dass_loss
     return total, {"loss": total, "surrogate": surrogate, "value_loss": value_loss, "dass_loss": dass_loss,
-                   "approx_kl": jp.mean((ratio - 1) - jp.log(ratio)), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
+                   # from the log-ratio: a ratio that underflows to 0 (the first, DASS-driven update
+                   # of a guided run moves the policy far) would make log(ratio) -inf
+                   "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
 
 
 def make_train_iteration(cfg: PPOConfig):

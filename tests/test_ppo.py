@@ -52,6 +52,16 @@ def _loss_setup(**cfg_changes):
     return cfg, (actor, log_std), critic, norm, mb, dass
 
 
+def test_approx_kl_stays_finite_when_the_ratio_underflows():
+    """Actions far more likely under the sampling policy (log-ratio -200, a ratio of 0 in float32)
+    give the KL estimate (r - 1) - log r = 199, not infinity, and a finite loss."""
+    cfg, a, c, norm, mb, dass = _loss_setup()
+    far = {**mb, "log_prob": mb["log_prob"].at[0].add(200.0)}
+    total, m = ppo.loss_fn(cfg, a, c, norm, far, dass)
+    assert np.isfinite(float(total))
+    assert float(m["approx_kl"]) == pytest.approx(199.0 / 32, rel=1e-3)
+
+
 def test_one_loss_for_ppo_dass_and_imitation():
     cfg, a, c, norm, mb, dass = _loss_setup(rl_weight=1.0, dass_weight=0.0)
     ppo_only, m = ppo.loss_fn(cfg, a, c, norm, mb, dass)
