@@ -2,6 +2,7 @@
 error that names what is wrong and leave the file as it was."""
 
 import io
+from pathlib import Path
 
 import jax
 import jax.numpy as jp
@@ -77,3 +78,17 @@ def test_bad_policy_files_fail_clearly_and_change_nothing(tmp_path, case):
 def test_missing_policy_file(tmp_path):
     with pytest.raises(networks.PolicyFileError, match="policy file not found"):
         networks.load_policy(tmp_path / "nope.npz")
+
+
+def test_evaluating_a_student_asks_for_its_gaits(tmp_path):
+    """A compressed policy records no training env: evaluate says so instead of guessing a gait."""
+    from experiments import evaluate
+
+    path = networks.save_policy(tmp_path / "student.npz", small_policy(), {"command": "compress"})
+    _, header = networks.load_policy(path)
+    with pytest.raises(SystemExit, match="--gaits"):
+        evaluate.env_config_of(header, evaluate.Args(policy=path))
+    cfg = evaluate.env_config_of(header, evaluate.Args(policy=path, gaits=("in_place",), speed_range=(0.0, 0.0)))
+    assert cfg.gaits == ("in_place",) and tuple(cfg.speed_range) == (0.0, 0.0)
+    expert = networks.load_policy(Path(__file__).resolve().parents[1] / "dass_mjx/data/experts/backward.npz")[1]
+    assert evaluate.env_config_of(expert, evaluate.Args(policy=path)).gaits == ("backward",)
