@@ -231,3 +231,22 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
     experts = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
     summary = pipeline.Pipeline("cpu", out, experts, log=lambda m: None, time_budget_s=1e-9).run()
     assert len(summary["stages"]) == 14 and all(s["skipped"] for s in summary["stages"].values())
+
+
+def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
+    """docs/pipeline-gpu is a run in progress: its finished stage is skipped by the gpu preset, and
+    its pending stage's recorded config is the one the preset builds, so the next sitting resumes
+    that stage's checkpoint instead of wiping it (the spent time budget stops the test there)."""
+    out = tmp_path / "pipeline-gpu"
+    shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
+    experts = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
+    run = pipeline.Pipeline("gpu", out, experts, log=lambda m: None, time_budget_s=1e-9)
+    with pytest.raises(pipeline.SittingOver, match="B_rl"):
+        run.run()
+    assert run.records["A"]["skipped"]
+    it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
+    expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
+                "stage": {"iteration": dataclasses.asdict(it_b)}}
+    pending = json.loads((out / "B_rl" / design.PENDING_FILE).read_text())
+    assert design._jsonable(expected) == pending
+    assert (out / "B_rl" / "run" / "checkpoints").is_dir()
