@@ -114,7 +114,7 @@ PRESETS = {
     "gpu": Preset(
         ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
         # 100 iterations = 16 M env steps per design iteration. Unguided, the forward expert met its
-        # goal from scratch within 26 M (benchmarks/results/time-to-walk-*); a guided run starts
+        # goal from scratch in 23 to 26 M (benchmarks/results/time-to-walk-*); a guided run starts
         # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
         # RL term gets the rest to move the new reward.
         iterations=100, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
