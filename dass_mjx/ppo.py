@@ -215,8 +215,8 @@ def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
     rl_loss = surrogate + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
     total = cfg.rl_weight * rl_loss + cfg.dass_weight * dass_loss
     return total, {"loss": total, "surrogate": surrogate, "value_loss": value_loss, "dass_loss": dass_loss,
-                   # from the log-ratio: a ratio that underflows to 0 (the first, DASS-driven update
-                   # of a guided run moves the policy far) would make log(ratio) -inf
+                   # from the log-ratio: a ratio that underflows to 0 (the first updates of a fresh
+                   # network move the policy far) would make log(ratio) -inf
                    "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
 
 

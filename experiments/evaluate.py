@@ -41,12 +41,12 @@ class Args:
 
 def env_config_of(header: dict, args: Args) -> env_lib.EnvConfig:
     saved = header.get("metadata", {}).get("config", {}).get("env", {})
-    if not (args.gaits or saved.get("gaits")):  # a compressed or distilled student names no env
+    gaits = args.gaits or saved.get("gaits")
+    if not gaits:  # a compressed or distilled student names no env
         raise SystemExit(f"{args.policy}: the file records no training gaits (a compressed or distilled policy?); "
                          "pass --gaits (and --speed-range), e.g. --gaits in_place --speed-range 0 0")
-    gaits = tuple(args.gaits or saved["gaits"])
     speed_range = args.speed_range or (tuple(saved["speed_range"]) if saved.get("speed_range") else None)
-    return env_lib.EnvConfig(gaits=gaits, speed_range=speed_range, max_steps=args.steps).validate()
+    return env_lib.EnvConfig(gaits=tuple(gaits), speed_range=speed_range, max_steps=args.steps).validate()
 
 
 def main(args: Args) -> dict:

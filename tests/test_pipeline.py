@@ -202,6 +202,7 @@ def test_a_bad_preset_is_named_before_compiling(change, named):
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "docs" / "pipeline-cpu"
+SHIPPED_EXPERTS = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
 
 
 def test_shipped_cpu_run_is_one_consistent_chain():
@@ -212,8 +213,7 @@ def test_shipped_cpu_run_is_one_consistent_chain():
     for name, record in stages.items():
         assert json.loads(json.dumps(cpu)) == record["config"]["preset"], f"{name}: not the cpu preset"
         for ref, checksum in record["config"]["inputs"].items():
-            path = (REPO / pipeline.EXPERT_DIR / f"{ref.split(':')[1]}.npz" if ref.startswith("expert:")
-                    else SHIPPED / ref / "policy.npz")
+            path = SHIPPED_EXPERTS[ref.split(":")[1]] if ref.startswith("expert:") else SHIPPED / ref / "policy.npz"
             assert design.file_checksum(path) == checksum, f"{name} read another {ref} than the one shipped"
         if name != "report":
             policy, header = networks.load_policy(SHIPPED / name / "policy.npz")  # schema and checksum checked
@@ -228,8 +228,7 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
     (the time budget is spent at once, so a stage that would rerun stops the test instead)."""
     out = tmp_path / "pipeline-cpu"
     shutil.copytree(SHIPPED, out)
-    experts = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
-    summary = pipeline.Pipeline("cpu", out, experts, log=lambda m: None, time_budget_s=1e-9).run()
+    summary = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
     assert len(summary["stages"]) == 14 and all(s["skipped"] for s in summary["stages"].values())
 
 
@@ -239,8 +238,7 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
     that stage's checkpoint instead of wiping it (the spent time budget stops the test there)."""
     out = tmp_path / "pipeline-gpu"
     shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
-    experts = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
-    run = pipeline.Pipeline("gpu", out, experts, log=lambda m: None, time_budget_s=1e-9)
+    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
     with pytest.raises(pipeline.SittingOver, match="B_rl"):
         run.run()
     assert run.records["A"]["skipped"]
