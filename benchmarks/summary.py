@@ -317,7 +317,10 @@ def _time_to_walk_figure(rec: dict) -> str:
                            f" speed error {last['mean_speed_error']:.2f} m/s)" if stable else "")
         bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
         return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
-    return ", ".join(one(r) for r in rec["runs"])
+    s = rec["results"]
+    spread = (f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the {s['seeds_meeting_goal']} seeds"
+              " that met it" if s["seeds_meeting_goal"] > 1 else "")
+    return ", ".join(one(r) for r in rec["runs"]) + spread
 
 
 def _dass_figure(rec: dict) -> str:
