@@ -233,18 +233,25 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
 
 
 def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
-    """docs/pipeline-gpu is a run in progress: its finished stage is skipped by the gpu preset, and
-    its pending stage's recorded config is the one the preset builds, so the next sitting resumes
-    that stage's checkpoint instead of wiping it (the spent time budget stops the test there)."""
+    """docs/pipeline-gpu is a run in progress: each finished stage's recorded config is the one the
+    gpu preset builds, so the next sitting skips them all and starts at the first missing stage (the
+    spent time budget stops the test there) instead of redoing any."""
     out = tmp_path / "pipeline-gpu"
     shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
     run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
-    with pytest.raises(pipeline.SittingOver, match="B_rl"):
+    with pytest.raises(pipeline.SittingOver, match="before stage C_mid"):
         run.run()
-    assert run.records["A"]["skipped"]
+    assert list(run.records) == ["A", "B_rl", "B", "B_finetune"]
+    assert all(r["skipped"] for r in run.records.values())
     it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
-    pending = json.loads((out / "B_rl" / design.PENDING_FILE).read_text())
-    assert design._jsonable(expected) == pending
-    assert (out / "B_rl" / "run" / "checkpoints").is_dir()
+    assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
+
+
+def test_stage_report_refuses_unfinished_stages_and_unknown_experts():
+    from experiments import stage_report
+
+    args = stage_report.Args(out=REPO / "docs" / "pipeline-gpu", stages=("B_rl", "C_mid", "expert:sideways"))
+    with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways'\]"):
+        stage_report.main(args)

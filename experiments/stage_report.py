@@ -1,0 +1,69 @@
+"""Measure finished stages of a pipeline run that is still in progress (its report stage comes last):
+python -m experiments.stage_report --out docs/pipeline-gpu --stages expert:in_place B_rl B B_finetune
+
+For each stage (or 'expert:NAME'), at the speeds it was trained on, the report's two measures: the
+gait (foot lift per gait cycle, pelvis angular velocity, falls, speed, tracking; 4 x episodes robots
+at once, as the report's stepping measure) and the robustness row (Table I's four conditions,
+`episodes` each). Prints JSON; --json-out also writes it, with the command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from experiments import pipeline as pl
+
+
+@dataclasses.dataclass
+class Args:
+    out: Path  # the pipeline run's folder
+    stages: tuple[str, ...]
+    preset: str = "gpu"
+    episodes: int = 16  # per robustness condition
+    json_out: Path | None = None
+
+
+def measure(run: pl.Pipeline, ref: str, episodes: int) -> dict:
+    from dass_mjx import design
+
+    policy, speeds = run.padded(ref), run.speeds_of(ref)
+    batch, steps = 4 * episodes, run.p.eval_steps
+    gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
+    return {"speeds": list(speeds), "gait": gait,
+            "robustness": design.robustness_row(run.probe, policy, episodes, steps, speeds)}
+
+
+def _finished(out: Path, ref: str, experts: dict) -> bool:
+    if ref.startswith("expert:"):
+        return ref.split(":", 1)[1] in experts
+    return (out / ref / "stage.json").is_file()
+
+
+def main(args: Args) -> dict:
+    if args.preset not in pl.PRESETS:
+        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(pl.PRESETS)}")
+    experts = {k: pl.EXPERT_DIR / f"{k}.npz" for k in ("in_place", "forward", "backward", "fast")}
+    missing = [r for r in args.stages if not _finished(args.out, r, experts)]
+    if missing:
+        raise SystemExit(f"not finished stages (no stage.json under {args.out}) or unknown experts: {missing}")
+    pl.setup_jax()
+    run = pl.Pipeline(args.preset, args.out, experts)
+    result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
+              "episodes": args.episodes, "eval_steps": run.p.eval_steps, "stages": {}}
+    for ref in args.stages:
+        result["stages"][ref] = measure(run, ref, args.episodes)
+        print(ref, json.dumps(result["stages"][ref]), file=sys.stderr, flush=True)
+    if args.json_out:
+        args.json_out.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
