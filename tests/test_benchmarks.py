@@ -144,6 +144,21 @@ def test_training_rows_get_rollout_ratio_from_the_same_gpu_only():
     assert "rollout_ratio" not in train["results"][0]  # the records read from disk are left as they are
 
 
+def test_time_to_walk_figure_gives_mean_and_spread_only_over_seeds_that_met_the_goal():
+    from benchmarks import summary, time_to_walk
+
+    ev = [{"wall_s": 100.0, "mean_step_tracking_reward": 0.5, "mean_speed_error": 0.3, "fall_rate": 1.0}]
+    runs = [{"seed": 0, "goal_met": True, "wall_s_to_goal": 480.0, "evaluations": ev},
+            {"seed": 1, "goal_met": True, "wall_s_to_goal": 720.0, "evaluations": ev},
+            {"seed": 2, "goal_met": False, "wall_s_to_goal": None, "evaluations": ev}]
+    rec = {"runs": runs, "results": time_to_walk.summarize(runs)}
+    text = summary._time_to_walk_figure(rec)
+    assert text.startswith("seed 0: 8.0 min, seed 1: 12.0 min, seed 2: not met")
+    assert text.endswith("; mean 10.0 min, std 2.0 min over the 2 seeds that met it")
+    one = runs[:1] + runs[2:]
+    assert "mean" not in summary._time_to_walk_figure({"runs": one, "results": time_to_walk.summarize(one)})
+
+
 @pytest.mark.parametrize("bad, named", [(dict(batch_sizes=()), "--batch-sizes"), (dict(batch_sizes=(0, 4)), "--batch-sizes"),
                                         (dict(steps=0), "--steps"), (dict(speeds=()), "--speeds")])
 def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
