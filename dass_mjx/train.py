@@ -196,7 +196,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     if resume:
-        restored = run.restore(ts)
+        restored = restore_for_training(run, ts, cfg)
         if restored is not None:
             ts = shard_train_state(restored, mesh)
             run.truncate_metrics(int(ts.iteration))
@@ -244,6 +244,23 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             break
     bar(None, None)
     return ts, history
+
+
+def restore_for_training(run: Run, template: ppo.TrainState, cfg: TrainConfig) -> ppo.TrainState | None:
+    """The run's latest checkpoint. A portable one restarts every episode at once; their step counters
+    are spread over the episode, else all robots would reach the time limit and restart together every
+    max_steps steps (periodic dips in the batch reward that a run in one process does not have)."""
+    ts = run.restore(template)
+    if ts is None or cfg.checkpoint_env_state:
+        return ts
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), int(ts.iteration))
+    return ts.replace(env_state=stagger_episodes(ts.env_state, key, cfg.env.max_steps))
+
+
+def stagger_episodes(env_state, key, max_steps: int):
+    """Batched env states with step counters drawn uniformly from [0, max_steps)."""
+    count = env_state.step_count
+    return env_state.replace(step_count=jax.random.randint(key, count.shape, 0, max_steps, dtype=count.dtype))
 
 
 def start_from_policy(ts: ppo.TrainState, policy: networks.Policy, count: int = 2**30) -> ppo.TrainState:

@@ -1,7 +1,8 @@
 """Training curves from metrics.jsonl logs: python -m experiments.plot_training LOG... --out FILE.png
 
-Plots mean step reward and mean episode length against env steps, and episode length against
-wall-clock (compile included), one line per log. A log resumed in several sittings is read as one run;
+Plots mean step reward and mean length of the episodes that ended against env steps, and that
+length against wall-clock (compile included), one line per log (labelled by its file name, or by its
+folder for a run's metrics.jsonl). A log resumed in several sittings is read as one run;
 its wall-clock restarts at each sitting, so the sittings are laid end to end.
 """
 
@@ -22,8 +23,18 @@ def read_log(path: Path) -> dict[str, list[float]]:
             offset += prev
         prev = r["wall_s"]
         wall.append(offset + r["wall_s"])
+    # An iteration in which no episode ended logs length 0: a gap in the curve, not a length.
+    length = [r["episode_length"] if r.get("episodes", 1) > 0 and r["episode_length"] > 0 else float("nan")
+              for r in rows]
     return {"env_steps": [r["env_steps"] for r in rows], "wall_s": wall,
-            "reward": [r["reward"] for r in rows], "episode_length": [r["episode_length"] for r in rows]}
+            "reward": [r["reward"] for r in rows], "episode_length": length}
+
+
+def label_of(path: Path) -> str:
+    """'forward-metrics.jsonl' -> 'forward'; a run folder's 'B_rl/metrics.jsonl' -> 'B_rl'."""
+    if path.name == "metrics.jsonl":
+        return path.parent.name
+    return path.name.replace("-metrics.jsonl", "").replace(".jsonl", "")
 
 
 @dataclasses.dataclass
@@ -41,12 +52,12 @@ def main(args: Args) -> Path:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     for path in args.logs:
-        log, label = read_log(path), path.name.replace("-metrics.jsonl", "").replace(".jsonl", "")
+        log, label = read_log(path), label_of(path)
         steps_m = [s / 1e6 for s in log["env_steps"]]
         axes[0].plot(steps_m, log["reward"], label=label)
         axes[1].plot(steps_m, log["episode_length"], label=label)
         axes[2].plot([w / 60 for w in log["wall_s"]], log["episode_length"], label=label)
-    axes[0].set(xlabel="env steps (M)", ylabel="mean step reward (tracking)")
+    axes[0].set(xlabel="env steps (M)", ylabel="mean step reward")
     axes[1].set(xlabel="env steps (M)", ylabel="episode length (control steps, max 400)")
     axes[2].set(xlabel="wall-clock incl. compile (min)", ylabel="episode length")
     for ax in axes:

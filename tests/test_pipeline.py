@@ -255,3 +255,20 @@ def test_stage_report_refuses_unfinished_stages_and_unknown_experts():
     args = stage_report.Args(out=REPO / "docs" / "pipeline-gpu", stages=("B_rl", "C_mid", "expert:sideways"))
     with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways'\]"):
         stage_report.main(args)
+
+
+def test_training_log_of_a_resumed_stage_reads_as_one_run():
+    """B_rl's log spans two sittings: the second's clock restarts, and iterations in which no
+    episode ended log length 0. plot_training lays the sittings end to end and leaves those gaps."""
+    from experiments import plot_training
+
+    path = REPO / "docs" / "pipeline-gpu" / "B_rl" / "metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    log = plot_training.read_log(path)
+    assert plot_training.label_of(path) == "B_rl" and plot_training.label_of(Path("forward-metrics.jsonl")) == "forward"
+    assert rows[30]["wall_s"] < rows[29]["wall_s"]  # the second sitting's clock restarted
+    assert all(b > a for a, b in zip(log["wall_s"], log["wall_s"][1:]))
+    assert log["wall_s"][30] == pytest.approx(rows[29]["wall_s"] + rows[30]["wall_s"])
+    none_ended = [i for i, r in enumerate(rows) if r["episode_length"] == 0]
+    assert none_ended and all(np.isnan(log["episode_length"][i]) for i in none_ended)
+    assert log["episode_length"][0] == pytest.approx(rows[0]["episode_length"])

@@ -143,6 +143,14 @@ def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(restored.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
     assert not np.array_equal(np.asarray(ts.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
+    # Resuming training spreads the fresh episodes over the episode length, so they do not all reach
+    # the time limit (and restart) together (a full checkpoint resumes its env state as saved: the
+    # split-run test above).
+    resumed = train.restore_for_training(train.Run(cfg, tmp_path / "portable", resume=True), template, cfg)
+    counts = np.asarray(resumed.env_state.step_count)
+    assert np.all(template.env_state.step_count == 0) and counts.min() >= 0 and counts.max() < cfg.env.max_steps
+    assert len(set(counts.tolist())) > 1
+    np.testing.assert_array_equal(np.asarray(resumed.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
 
 
 def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
