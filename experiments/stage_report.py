@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
+from dass_mjx import design
 from experiments import pipeline as pl
 
 
@@ -30,8 +31,6 @@ class Args:
 
 
 def measure(run: pl.Pipeline, ref: str, episodes: int) -> dict:
-    from dass_mjx import design
-
     policy, speeds = run.padded(ref), run.speeds_of(ref)
     batch, steps = 4 * episodes, run.p.eval_steps
     gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
@@ -48,6 +47,8 @@ def _finished(out: Path, ref: str, experts: dict) -> bool:
 def main(args: Args) -> dict:
     if args.preset not in pl.PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(pl.PRESETS)}")
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
     experts = {k: pl.EXPERT_DIR / f"{k}.npz" for k in ("in_place", "forward", "backward", "fast")}
     missing = [r for r in args.stages if not _finished(args.out, r, experts)]
     if missing:
