@@ -196,7 +196,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     if resume:
-        restored = restore_for_training(run, ts, cfg)
+        restored = restore_for_training(run, ts)
         if restored is not None:
             ts = shard_train_state(restored, mesh)
             run.truncate_metrics(int(ts.iteration))
@@ -246,11 +246,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     return ts, history
 
 
-def restore_for_training(run: Run, template: ppo.TrainState, cfg: TrainConfig) -> ppo.TrainState | None:
+def restore_for_training(run: Run, template: ppo.TrainState) -> ppo.TrainState | None:
     """The run's latest checkpoint. A portable one restarts every episode at once; their step counters
     are spread over the episode, else all robots would reach the time limit and restart together every
     max_steps steps (periodic dips in the batch reward that a run in one process does not have)."""
-    ts = run.restore(template)
+    ts, cfg = run.restore(template), run.cfg
     if ts is None or cfg.checkpoint_env_state:
         return ts
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), int(ts.iteration))

@@ -62,6 +62,7 @@ from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
+EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}  # shipped
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
@@ -375,10 +376,10 @@ def _by_phase(values: np.ndarray, phase: np.ndarray) -> np.ndarray:
 class Args:
     preset: str = "cpu-smoke"
     out: Path = Path("results/pipeline")
-    in_place: Path = EXPERT_DIR / "in_place.npz"
-    forward: Path = EXPERT_DIR / "forward.npz"
-    backward: Path = EXPERT_DIR / "backward.npz"
-    fast: Path = EXPERT_DIR / "fast.npz"
+    in_place: Path = EXPERTS["in_place"]
+    forward: Path = EXPERTS["forward"]
+    backward: Path = EXPERTS["backward"]
+    fast: Path = EXPERTS["fast"]
     time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
 
 

@@ -49,12 +49,11 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(pl.PRESETS)}")
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    experts = {k: pl.EXPERT_DIR / f"{k}.npz" for k in ("in_place", "forward", "backward", "fast")}
-    missing = [r for r in args.stages if not _finished(args.out, r, experts)]
+    missing = [r for r in args.stages if not _finished(args.out, r, pl.EXPERTS)]
     if missing:
         raise SystemExit(f"not finished stages (no stage.json under {args.out}) or unknown experts: {missing}")
     pl.setup_jax()
-    run = pl.Pipeline(args.preset, args.out, experts)
+    run = pl.Pipeline(args.preset, args.out, pl.EXPERTS)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
               "episodes": args.episodes, "eval_steps": run.p.eval_steps, "stages": {}}
     for ref in args.stages:

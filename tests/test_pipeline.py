@@ -202,7 +202,7 @@ def test_a_bad_preset_is_named_before_compiling(change, named):
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "docs" / "pipeline-cpu"
-SHIPPED_EXPERTS = {name: REPO / pipeline.EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}
+SHIPPED_EXPERTS = {name: REPO / path for name, path in pipeline.EXPERTS.items()}
 
 
 def test_shipped_cpu_run_is_one_consistent_chain():

@@ -146,7 +146,7 @@ def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
     # Resuming training spreads the fresh episodes over the episode length, so they do not all reach
     # the time limit (and restart) together (a full checkpoint resumes its env state as saved: the
     # split-run test above).
-    resumed = train.restore_for_training(train.Run(cfg, tmp_path / "portable", resume=True), template, cfg)
+    resumed = train.restore_for_training(train.Run(cfg, tmp_path / "portable", resume=True), template)
     counts = np.asarray(resumed.env_state.step_count)
     assert np.all(template.env_state.step_count == 0) and counts.min() >= 0 and counts.max() < cfg.env.max_steps
     assert len(set(counts.tolist())) > 1
