@@ -1,5 +1,9 @@
 """Measure finished stages of a pipeline run that is still in progress (its report stage comes last):
 python -m experiments.stage_report --out docs/pipeline-gpu --stages expert:in_place B_rl B B_finetune
+python -m experiments.stage_report --out docs/pipeline-gpu --stages B_rl=runs/B_rl-w1/policy.npz
+
+A stage given as NAME=PATH measures the policy file PATH as stage NAME would be measured (at its
+speeds): a policy trained outside the pipeline, compared on equal terms.
 
 For each stage (or 'expert:NAME'), at the speeds it was trained on, the report's two measures: the
 gait (foot lift per gait cycle, pelvis angular velocity, falls, speed, tracking; 4 x episodes robots
@@ -17,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from dass_mjx import design
+from dass_mjx import design, networks
 from experiments import pipeline as pl
 
 
@@ -30,8 +34,9 @@ class Args:
     json_out: Path | None = None
 
 
-def measure(run: pl.Pipeline, ref: str, episodes: int) -> dict:
-    policy, speeds = run.padded(ref), run.speeds_of(ref)
+def measure(run: pl.Pipeline, ref: str, episodes: int, path: Path | None = None) -> dict:
+    policy = run.padded(ref) if path is None else networks.pad_policy(networks.load_policy(path)[0], run.p.pad_hidden)
+    speeds = run.speeds_of(ref)
     batch, steps = 4 * episodes, run.p.eval_steps
     gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
     return {"speeds": list(speeds), "gait": gait,
@@ -39,6 +44,8 @@ def measure(run: pl.Pipeline, ref: str, episodes: int) -> dict:
 
 
 def _finished(out: Path, ref: str, experts: dict) -> bool:
+    if "=" in ref:
+        return Path(ref.split("=", 1)[1]).is_file()
     if ref.startswith("expert:"):
         return ref.split(":", 1)[1] in experts
     return (out / ref / "stage.json").is_file()
@@ -51,13 +58,15 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
     missing = [r for r in args.stages if not _finished(args.out, r, pl.EXPERTS)]
     if missing:
-        raise SystemExit(f"not finished stages (no stage.json under {args.out}) or unknown experts: {missing}")
+        raise SystemExit(f"not finished stages (no stage.json under {args.out}), unknown experts or missing policy "
+                         f"files: {missing}")
     pl.setup_jax()
     run = pl.Pipeline(args.preset, args.out, pl.EXPERTS)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
               "episodes": args.episodes, "eval_steps": run.p.eval_steps, "stages": {}}
     for ref in args.stages:
-        result["stages"][ref] = measure(run, ref, args.episodes)
+        name, _, path = ref.partition("=")
+        result["stages"][ref] = measure(run, name, args.episodes, Path(path) if path else None)
         print(ref, json.dumps(result["stages"][ref]), file=sys.stderr, flush=True)
     if args.json_out:
         args.json_out.write_text(json.dumps(result, indent=1) + "\n")

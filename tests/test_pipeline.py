@@ -249,11 +249,12 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
 
 
-def test_stage_report_refuses_unfinished_stages_unknown_experts_and_no_episodes():
+def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes():
     from experiments import stage_report
 
-    args = stage_report.Args(out=REPO / "docs" / "pipeline-gpu", stages=("B_rl", "C_mid", "expert:sideways"))
-    with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways'\]"):
+    args = stage_report.Args(out=REPO / "docs" / "pipeline-gpu",
+                             stages=("B_rl", "C_mid", "expert:sideways", "B_rl=no/such/policy.npz"))
+    with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways', 'B_rl=no/such/policy.npz'\]"):
         stage_report.main(args)
     with pytest.raises(SystemExit, match="--episodes"):
         stage_report.main(dataclasses.replace(args, stages=("B_rl",), episodes=0))
