@@ -260,6 +260,32 @@ def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_an
         stage_report.main(dataclasses.replace(args, stages=("B_rl",), episodes=0))
 
 
+def test_stage_report_measures_a_policy_file_as_the_named_stage(monkeypatch):
+    """B_rl=PATH measures the file at B_rl's speeds; plain B_rl the run's own policy (the measures
+    themselves are stubbed: only which policy, speeds and batch reach them is under test)."""
+    from experiments import stage_report
+
+    seen = []
+    monkeypatch.setattr(design, "episodes_at", lambda probe, policy, speeds, batch, steps:
+                        seen.append((policy, np.asarray(speeds), batch, steps)))
+    monkeypatch.setattr(design, "gait_measures", lambda episodes: {})
+    monkeypatch.setattr(design, "robustness_row", lambda probe, policy, episodes, steps, speeds:
+                        {"speeds": list(speeds), "episodes": episodes})
+    other = REPO / "docs" / "pipeline-gpu" / "cpu-checks" / "B_rl-w1" / "policy.npz"
+    result = stage_report.main(stage_report.Args(out=REPO / "docs" / "pipeline-gpu",
+                                                 stages=("B_rl", f"B_rl={other}"), episodes=2))
+    assert list(result["stages"]) == ["B_rl", f"B_rl={other}"]
+    assert all(r["robustness"] == {"speeds": [0.0], "episodes": 2} for r in result["stages"].values())
+    pad = PRESETS["gpu"].pad_hidden
+    for (policy, speeds, batch, steps), path in zip(seen, (REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz", other)):
+        expected = networks.pad_policy(networks.load_policy(path)[0], pad)
+        for got, want in zip(jax.tree.leaves(policy), jax.tree.leaves(expected)):
+            np.testing.assert_array_equal(got, want)
+        assert (batch, steps) == (8, PRESETS["gpu"].eval_steps) and np.all(speeds == 0.0) and speeds.shape == (8,)
+    first, second = (jax.tree.leaves(p[0].actor)[0] for p in seen)
+    assert not np.array_equal(first, second)  # two different policies were measured
+
+
 def test_training_log_of_a_resumed_stage_reads_as_one_run():
     """B_rl's log spans two sittings: the second's clock restarts, and iterations in which no
     episode ended log length 0. plot_training lays the sittings end to end and leaves those gaps."""
