@@ -34,21 +34,29 @@ class Args:
     json_out: Path | None = None
 
 
-def measure(run: pl.Pipeline, ref: str, episodes: int, path: Path | None = None) -> dict:
-    policy = run.padded(ref) if path is None else networks.pad_policy(networks.load_policy(path)[0], run.p.pad_hidden)
-    speeds = run.speeds_of(ref)
+def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None) -> dict:
+    """Stage or expert NAME at its speeds; its policy read from PATH when given."""
+    policy = run.padded(name) if path is None else networks.pad_policy(networks.load_policy(path)[0],
+                                                                        run.p.pad_hidden)
+    speeds = run.speeds_of(name)
     batch, steps = 4 * episodes, run.p.eval_steps
     gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
     return {"speeds": list(speeds), "gait": gait,
             "robustness": design.robustness_row(run.probe, policy, episodes, steps, speeds)}
 
 
-def _finished(out: Path, ref: str, experts: dict) -> bool:
-    if "=" in ref:
-        return Path(ref.split("=", 1)[1]).is_file()
-    if ref.startswith("expert:"):
-        return ref.split(":", 1)[1] in experts
-    return (out / ref / "stage.json").is_file()
+def _parse(ref: str) -> tuple[str, Path | None]:
+    """'NAME' or 'NAME=PATH'."""
+    name, _, path = ref.partition("=")
+    return name, Path(path) if path else None
+
+
+def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
+    if path is not None:
+        return path.is_file()
+    if name.startswith("expert:"):
+        return name.split(":", 1)[1] in experts
+    return (out / name / "stage.json").is_file()
 
 
 def main(args: Args) -> dict:
@@ -56,7 +64,8 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(pl.PRESETS)}")
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    missing = [r for r in args.stages if not _finished(args.out, r, pl.EXPERTS)]
+    refs = {ref: _parse(ref) for ref in args.stages}
+    missing = [ref for ref, (name, path) in refs.items() if not _finished(args.out, name, path, pl.EXPERTS)]
     if missing:
         raise SystemExit(f"not finished stages (no stage.json under {args.out}), unknown experts or missing policy "
                          f"files: {missing}")
@@ -64,9 +73,8 @@ def main(args: Args) -> dict:
     run = pl.Pipeline(args.preset, args.out, pl.EXPERTS)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
               "episodes": args.episodes, "eval_steps": run.p.eval_steps, "stages": {}}
-    for ref in args.stages:
-        name, _, path = ref.partition("=")
-        result["stages"][ref] = measure(run, name, args.episodes, Path(path) if path else None)
+    for ref, (name, path) in refs.items():
+        result["stages"][ref] = measure(run, name, args.episodes, path)
         print(ref, json.dumps(result["stages"][ref]), file=sys.stderr, flush=True)
     if args.json_out:
         args.json_out.write_text(json.dumps(result, indent=1) + "\n")

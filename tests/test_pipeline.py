@@ -277,7 +277,8 @@ def test_stage_report_measures_a_policy_file_as_the_named_stage(monkeypatch):
     assert list(result["stages"]) == ["B_rl", f"B_rl={other}"]
     assert all(r["robustness"] == {"speeds": [0.0], "episodes": 2} for r in result["stages"].values())
     pad = PRESETS["gpu"].pad_hidden
-    for (policy, speeds, batch, steps), path in zip(seen, (REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz", other)):
+    own = REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz"
+    for (policy, speeds, batch, steps), path in zip(seen, (own, other)):
         expected = networks.pad_policy(networks.load_policy(path)[0], pad)
         for got, want in zip(jax.tree.leaves(policy), jax.tree.leaves(expected)):
             np.testing.assert_array_equal(got, want)
