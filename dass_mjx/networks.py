@@ -115,7 +115,10 @@ def grouped_mean_action(policy: Policy, obs):
 
 
 def init_normalizer(obs_size: int):
-    return running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jp.float32))
+    state = running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jp.float32))
+    # Brax leaves std_eps a Python float, which a restored checkpoint turns into a float32 array: a
+    # different jit signature, so a resumed run would compile its training step again.
+    return state.replace(std_eps=jp.asarray(state.std_eps, jp.float32))
 
 
 def fitted_normalizer(observations) -> running_statistics.RunningStatisticsState:
@@ -180,7 +183,8 @@ def load_policy(path: str | Path) -> tuple[Policy, dict]:
                                 error=PolicyFileError, what="dass-mjx policy file")
     actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
     mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])
-    normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std)
+    normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std,
+                                                           std_eps=jp.zeros((), jp.float32))  # as init_normalizer
     policy = Policy(actor=actor, normalizer=normalizer, log_std=jp.asarray(flat["log_std"]), hidden=tuple(header["hidden"]))
     return policy, header
 

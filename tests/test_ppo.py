@@ -151,6 +151,10 @@ def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
     assert np.all(template.env_state.step_count == 0) and counts.min() >= 0 and counts.max() < cfg.env.max_steps
     assert len(set(counts.tolist())) > 1
     np.testing.assert_array_equal(np.asarray(resumed.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
+    # Same jit signature as a fresh state (dtypes, weak types): a resumed run reuses the compiled step.
+    def signature(tree):
+        return [(a.shape, a.dtype, a.weak_type) for a in map(jax.typeof, jax.tree.leaves(tree))]
+    assert signature(resumed) == signature(template)
 
 
 def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
