@@ -3,7 +3,7 @@
 control steps at speeds sampled over the forward range), one seed per fresh process.
 
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
-    python -m benchmarks.time_to_walk --quick              # smoke run: cpu-smoke preset, 2 iterations
+    python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
 construction and every compile are inside the time. Training is experiments.train_expert's
@@ -28,6 +28,7 @@ import time
 T_PROCESS = time.perf_counter()  # before jax is imported: the cold start is part of the time
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
@@ -38,6 +39,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 CASE_TAG = "TTW_RESULT "
+# The smoke run's learner: the smallest batch and nets that train, so its cold compiles stay short;
+# the env, evaluation and goal are the real ones.
+QUICK_PPO = dict(num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,))
+QUICK_EVAL_ENVS = 2
 
 
 def parse_args(argv=None):
@@ -50,7 +55,8 @@ def parse_args(argv=None):
                         help="give up on a seed after this long (its sittings together)")
     parser.add_argument("--resume", action="store_true",
                         help="continue each seed from its earlier sitting's checkpoint in --out (same machine)")
-    parser.add_argument("--quick", action="store_true", help="cpu-smoke preset, 2 iterations, one seed")
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: cpu-smoke preset with a tiny learner, 2 iterations, one seed")
     parser.add_argument("--out", type=Path, default=Path("runs/time-to-walk"), help="run folders (metrics.jsonl)")
     parser.add_argument("--seed-case", type=int, help=argparse.SUPPRESS)  # internal: one seed, here
     args = parser.parse_args(argv)
@@ -80,6 +86,8 @@ def run_seed(args) -> dict:
     cfg = train_expert.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
                                      eval_every=args.eval_every, checkpoint_every=10**9,
                                      time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
+    if args.quick:
+        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS)
     goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
 
     def goal_met(record) -> bool:
@@ -151,7 +159,8 @@ def main(argv=None) -> dict:
         env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
         cmd = [sys.executable, "-m", "benchmarks.time_to_walk", "--seed-case", str(seed), "--preset", args.preset,
                "--eval-every", str(args.eval_every), "--max-iterations", str(args.max_iterations),
-               "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)] + (["--resume"] if args.resume else [])
+               "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)] + (["--resume"] if args.resume else []) + (
+            ["--quick"] if args.quick else [])
         lines = []
         with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as proc:  # stderr passes through
             for line in proc.stdout:  # echoed as they come: a run cut short still shows its evaluations
@@ -167,7 +176,8 @@ def main(argv=None) -> dict:
         runs.append({**row, "preset": args.preset, "protocol": f"{parts}; evaluated every {args.eval_every} "
                      f"iterations; stopped {stopped}"})
         runs.sort(key=lambda r: r["seed"])
-        record = {"config": {"expert": "forward", "preset": args.preset, "eval_every": args.eval_every,
+        record = {"config": {"expert": "forward", "preset": args.preset, "quick": args.quick,
+                             "eval_every": args.eval_every,
                              "max_iterations": args.max_iterations, "max_wall_s": args.max_wall_s,
                              "goal": "<= 5 % falls, step tracking >= 0.75, speed error <= 0.1 m/s (issue 4)",
                              "cold_start": "fresh process, empty persistent compilation cache"},

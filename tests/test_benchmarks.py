@@ -169,7 +169,7 @@ def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
 
 
 def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
-    # Two sittings of the quick run (cpu-smoke preset): the second resumes the first's checkpoint
+    # Two sittings of the quick run (tiny learner): the second resumes the first's checkpoint
     # and cache, and the seed's row sums their wall times and keeps both sittings' evaluations.
     from benchmarks import time_to_walk
 
