@@ -49,6 +49,7 @@ class Args:
     tuples_per_speed: int | None = None  # default: the preset's (gpu 3000, the paper's; cpu-smoke 90)
     preset: str = "cpu-smoke"  # scale of PPO and collection (experiments.pipeline.PRESETS)
     iterations: int | None = None
+    num_envs: int | None = None  # default: the preset's; more envs mean bigger on-policy minibatches
     seed: int = 0
 
 
@@ -84,11 +85,12 @@ def main(args: Args) -> dict:
     it = Iteration(reward=parse_reward(args.reward), speed_range=tuple(args.speed_range), min_reward=args.min_reward,
                    dass_weight=0.0 if args.no_dass else args.dass_weight, fine_tune=args.no_dass)
     it.env_config().validate()  # bad reward names or speeds fail before anything compiles
+    ppo_cfg = preset.ppo if args.num_envs is None else dataclasses.replace(preset.ppo, num_envs=args.num_envs).validate()
     previous, header = networks.load_policy(args.previous)
     guide = None if args.no_dass else guide_dataset(args, previous, header, preset)
     if guide is not None:
         dass.save_dataset(args.out / "guide.npz", guide)
-    base = train.TrainConfig(ppo=preset.ppo, iterations=args.iterations or preset.iterations, eval_every=0,
+    base = train.TrainConfig(ppo=ppo_cfg, iterations=args.iterations or preset.iterations, eval_every=0,
                              checkpoint_every=max(1, (args.iterations or preset.iterations) // 5), seed=args.seed)
     command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
     _, history = design.design_iteration(it, base, args.out / "run", previous, guide, args.out / "policy.npz",
