@@ -302,3 +302,18 @@ def test_training_log_of_a_resumed_stage_reads_as_one_run():
     none_ended = [i for i, r in enumerate(rows) if r["episode_length"] == 0]
     assert none_ended and all(np.isnan(log["episode_length"][i]) for i in none_ended)
     assert log["episode_length"][0] == pytest.approx(rows[0]["episode_length"])
+
+
+@pytest.mark.parametrize("argv, named", [(["--num-envs", "0"], "num_envs"), (["--preset", "tpu"], "--preset"),
+                                         (["--reward", "height:x"], "--reward")])
+def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
+    import tyro
+
+    from experiments import iterate
+
+    args = tyro.cli(iterate.Args, args=["--previous", str(REPO / pipeline.EXPERTS["in_place"]), "--out",
+                                        str(tmp_path / "it"), "--preset", "cpu", *argv])
+    with pytest.raises((ppo.ConfigError, SystemExit), match=named):
+        iterate.main(args)
+    assert not (tmp_path / "it").exists()  # nothing collected or trained
+
