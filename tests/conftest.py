@@ -1,9 +1,17 @@
 """Shared test setup: MJX compiles dominate CPU test time, so compiled programs are cached on disk
-and reused across tests (and across CI runs of the same clone)."""
+and reused across tests (and across CI runs of the same clone), and are compiled with LLVM's
+optimization level 0: the tests run small batches for a few steps, so compile time dwarfs run
+time, and level 0 cuts an env step's compile by about a third (same HLO; XLA_FLAGS enter the
+cache key, so these programs never mix with optimized ones). Subprocesses (the benchmark smoke
+runs, the multi-device test) inherit the flag. Set before JAX starts its backends."""
 
 import os
 
-import jax
+_FAST_COMPILE = "--xla_backend_optimization_level=0"
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

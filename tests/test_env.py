@@ -121,18 +121,22 @@ def test_terminations(params, run):
     assert bool(jp.all(bad.done[bad.reward < 0.3]))
 
 
-def test_nan_is_contained_and_resets(params):
-    s = jax.vmap(E.reset, in_axes=(None, 0))(params, jax.random.split(jax.random.PRNGKey(6), 2))
+def test_nan_is_contained_and_resets(params, run):
+    reset, _ = run
+    s = reset(params, jax.random.split(jax.random.PRNGKey(6), 4))
     poisoned = s.replace(data=s.data.replace(qvel=s.data.qvel.at[0, 0].set(jp.nan)))
-    out = jax.jit(jax.vmap(E.step_autoreset, in_axes=(None, 0, 0)))(params, poisoned, jp.zeros((2, 10)))
-    assert bool(out.done[0]) and int(out.nan_resets[0]) == 1 and int(out.nan_resets[1]) == 0
+    out = jax.jit(jax.vmap(E.step_autoreset, in_axes=(None, 0, 0)))(params, poisoned, jp.zeros((4, 10)))
+    assert bool(out.done[0]) and int(out.nan_resets[0]) == 1 and np.all(np.asarray(out.nan_resets[1:]) == 0)
     assert np.all(np.isfinite(np.asarray(out.obs))) and np.all(np.isfinite(np.asarray(out.data.qpos)))
     assert int(out.step_count[0]) == 0  # env 0 restarted
+    assert np.all(np.asarray(out.step_count[1:]) == 1)  # the others stepped on
 
 
-def test_push_and_mass_perturbations(params):
+def test_push_and_mass_perturbations(params, run):
+    reset, _ = run
     task = E.default_task(params, 0.4).replace(push_force=jp.float32(50.0), push_period=jp.float32(3.0))
-    s = E.reset(params, jax.random.PRNGKey(7), task=task)
+    # One robot of the shared compiled reset, given the push task (an eager MJX reset takes minutes).
+    s = jax.tree.map(lambda x: x[0], reset(params, jax.random.split(jax.random.PRNGKey(7), 4))).replace(task=task)
     f_off = E._push_force(params, s, 1.0)
     f_on = E._push_force(params, s, 3.1)
     assert float(jp.abs(f_off).sum()) == 0.0
