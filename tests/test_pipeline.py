@@ -234,8 +234,9 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
 
 def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
     """docs/pipeline-gpu is a run in progress: each finished stage's recorded config is the one the
-    gpu preset builds, so the next sitting skips them all and starts at the first missing stage (the
-    spent time budget stops the test there) instead of redoing any."""
+    gpu preset builds, so the next sitting skips them all and goes on at the first unfinished stage
+    (the spent time budget stops the test there) instead of redoing any. That stage, C_mid, is
+    pending: its config is the gpu preset's too, so its shipped checkpoint is resumed, not discarded."""
     out = tmp_path / "pipeline-gpu"
     shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
     run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
@@ -247,6 +248,12 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
+    it_c = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.8), min_reward=0.3)
+    expected_c = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]),
+                  "inputs": run.checksums(["expert:forward", "expert:in_place"]),
+                  "stage": {"iteration": dataclasses.asdict(it_c), "guide_speeds": pipeline.grid(0.0, 0.8, 0.08)}}
+    assert design._jsonable(expected_c) == json.loads((out / "C_mid" / design.PENDING_FILE).read_text())
+    assert [p.name for p in (out / "C_mid" / "run" / "checkpoints").iterdir()] == ["90"]
 
 
 def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes():
