@@ -52,6 +52,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -220,15 +221,26 @@ class Pipeline:
         total = self.p.guide_total
         return dass.subset(data, total, seed) if total and len(data) > total else data
 
-    def iterate(self, stage_dir: Path, it: Iteration, guide: dass.Dataset | None, previous: str | None,
-                seed: int) -> dict:
+    @staticmethod
+    def stage_guide(stage_dir: Path, make_guide: Callable[[], dass.Dataset]) -> dass.Dataset:
+        """The guide set of a design iteration, kept in its stage folder: a resumed sitting trains on
+        the tuples the stage started with and skips their collection (a minute of GPU for 11
+        speeds). A guide.npz there is this config's: run_stage clears the folder of any other."""
+        path = stage_dir / "guide.npz"
+        if path.is_file():
+            return dass.load_dataset(path)
+        guide = make_guide()
+        dass.save_dataset(path, guide)
+        return guide
+
+    def iterate(self, stage_dir: Path, it: Iteration, make_guide: Callable[[], dass.Dataset] | None,
+                previous: str | None, seed: int) -> dict:
+        guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
         remaining = self.remaining_s()
         base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations,
                                  checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations), eval_every=0, seed=seed,
                                  checkpoint_env_state=not self.p.portable_checkpoints,
                                  time_budget_s=None if remaining is None else max(remaining, 0.0))
-        if guide is not None:
-            dass.save_dataset(stage_dir / "guide.npz", guide)
         prev = self.policy(previous) if it.fine_tune else None
         _, history = design.design_iteration(it, base, stage_dir / "run", prev, guide, stage_dir / "policy.npz",
                                              self.command)
@@ -255,7 +267,7 @@ class Pipeline:
                    lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
         it_b = guided(STABLE, 0.0, 0.0)
         self.stage("B_rl", ["expert:in_place"], {"iteration": dataclasses.asdict(it_b)},
-                   lambda d: self.iterate(d, it_b, self.guide_set(lambda s: "expert:in_place", zero, 2), None, 2))
+                   lambda d: self.iterate(d, it_b, lambda: self.guide_set(lambda s: "expert:in_place", zero, 2), None, 2))
         self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
@@ -267,7 +279,7 @@ class Pipeline:
             experts = sorted({self.tracking_experts(s) for s in speeds})
             self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
                        lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
-                           d, it_c, self.guide_set(self.tracking_experts, speeds, seed), None, seed))
+                           d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed))
         by_part = lambda s: "C_back" if s < 0 else "C_fast" if s > 0.8 else "C_mid"  # noqa: E731
         self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
                    lambda d: self.distill(d, by_part, full, seed=8))
@@ -277,12 +289,12 @@ class Pipeline:
                    lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
         it_e = guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None)
         self.stage("E_rl", ["D"], {"iteration": dataclasses.asdict(it_e), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_e, self.guide_set(lambda s: "D", full, 11), None, 11))
+                   lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11))
         self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
         it_f = guided(STABLE + (("foot_clearance", 5.0),), *SPEED_RANGE, min_reward=None)
         self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_f, self.guide_set(lambda s: "E", full, 13), None, 13))
+                   lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13))
         policies = ["expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
                     "D_sparse", "E_rl", "E", "F"]
         self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))

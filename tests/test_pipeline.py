@@ -162,7 +162,8 @@ def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
 
 def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp_path):
     """A spent budget stops the PPO stage at a checkpoint and leaves it pending (exit 75 from the
-    CLI); the next run resumes that training run and completes the stage, no iteration repeated."""
+    CLI); the next run resumes that training run on the guide set it started with (not collected
+    again) and completes the stage, no iteration repeated."""
     import time
 
     guide = _teacher_guide()
@@ -170,7 +171,10 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
 
     def spend_budget_then_iterate(d):
         pipe.deadline = time.perf_counter() - 1.0  # the budget runs out as the stage starts
-        return pipe.iterate(d, TINY_IT, guide, None, seed=2)
+        return pipe.iterate(d, TINY_IT, lambda: guide, None, seed=2)
+
+    def collected_again():
+        raise AssertionError("the resumed stage collected its guide set again")
 
     with pytest.raises(pipeline.SittingOver, match=f"iteration 1 of {SMOKE.iterations}"):
         pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
@@ -178,8 +182,10 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):  # a spent budget starts nothing
         pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
     pipe.deadline = None  # the next sitting: no budget
-    record = pipe.stage("B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, guide, None, seed=2))
+    record = pipe.stage("B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, collected_again, None, seed=2))
     assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
+    assert record["summary"]["dass_tuples"] == len(guide)
+    np.testing.assert_array_equal(dass.load_dataset(tmp_path / "B_rl" / "guide.npz").obs, guide.obs)
     logged = [json.loads(x)["iteration"] for x in (tmp_path / "B_rl" / "run" / "metrics.jsonl").read_text().splitlines()]
     assert logged == list(range(1, SMOKE.iterations + 1))
 
