@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
@@ -59,7 +60,11 @@ def simulate() -> dict:
     return {"pd_hold_in_air": hold, "drop": drop, "mjx_vs_c_100_steps": agree, "mass_kg": float(model.body_mass.sum())}
 
 
-def main():
+def main(argv=None):
+    # No options (the embedded default is the point), but --help answers and a stray argument is an
+    # error rather than the start of a 10-minute run.
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                            epilog="Options of the pipeline: python -m experiments.pipeline --help").parse_args(argv)
     pipeline.setup_jax()
     print(json.dumps({"simulation": simulate()}, indent=1))
     pipeline.main(pipeline.Args(preset="cpu-smoke"))

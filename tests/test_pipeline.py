@@ -330,3 +330,14 @@ def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
         iterate.main(args)
     assert not (tmp_path / "it").exists()  # nothing collected or trained
 
+
+
+def test_main_job_answers_help_and_refuses_arguments_before_running(capsys):
+    from experiments import main as main_job
+
+    with pytest.raises(SystemExit) as done:
+        main_job.main(["--help"])
+    assert done.value.code == 0 and "embedded default" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as refused:
+        main_job.main(["--preset", "gpu"])
+    assert refused.value.code == 2 and "--preset" in capsys.readouterr().err
