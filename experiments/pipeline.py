@@ -266,8 +266,9 @@ class Pipeline:
         self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
         it_b = guided(STABLE, 0.0, 0.0)
+        guide_b = lambda: self.guide_set(lambda s: "expert:in_place", zero, 2)  # noqa: E731
         self.stage("B_rl", ["expert:in_place"], {"iteration": dataclasses.asdict(it_b)},
-                   lambda d: self.iterate(d, it_b, lambda: self.guide_set(lambda s: "expert:in_place", zero, 2), None, 2))
+                   lambda d: self.iterate(d, it_b, guide_b, None, 2))
         self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)

@@ -1,9 +1,10 @@
 """Shared test setup: MJX compiles dominate CPU test time, so compiled programs are cached on disk
 and reused across tests (and across CI runs of the same clone), and are compiled with LLVM's
 optimization level 0: the tests run small batches for a few steps, so compile time dwarfs run
-time, and level 0 cuts an env step's compile by about a third (same HLO; XLA_FLAGS enter the
-cache key, so these programs never mix with optimized ones). Subprocesses (the benchmark smoke
-runs, the multi-device test) inherit the flag. Set before JAX starts its backends."""
+time, and level 0 cuts their compiles by about 30 % (an env-step test: 140 s -> 100 s cold).
+Same HLO; XLA_FLAGS enter the cache key, so these programs never mix with optimized ones.
+Subprocesses (the benchmark smoke runs, the multi-device test) inherit the flag. Set before JAX
+starts its backends."""
 
 import os
 

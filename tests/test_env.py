@@ -135,7 +135,7 @@ def test_nan_is_contained_and_resets(params, run):
 def test_push_and_mass_perturbations(params, run):
     reset, _ = run
     task = E.default_task(params, 0.4).replace(push_force=jp.float32(50.0), push_period=jp.float32(3.0))
-    # One robot of the shared compiled reset, given the push task (an eager MJX reset takes minutes).
+    # One robot of the shared compiled reset, given the push task (eager, an MJX reset took 2 minutes here).
     s = jax.tree.map(lambda x: x[0], reset(params, jax.random.split(jax.random.PRNGKey(7), 4))).replace(task=task)
     f_off = E._push_force(params, s, 1.0)
     f_on = E._push_force(params, s, 3.1)
