@@ -8,9 +8,9 @@ starts its backends."""
 
 import os
 
-_FAST_COMPILE = "--xla_backend_optimization_level=0"
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+import dass_mjx  # imports no JAX: the flag below is set before JAX starts its backends
+
+dass_mjx.set_default_xla_flag("xla_backend_optimization_level", "0")
 
 import jax  # noqa: E402
 

@@ -331,7 +331,6 @@ def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
     assert not (tmp_path / "it").exists()  # nothing collected or trained
 
 
-
 def test_main_job_answers_help_and_refuses_arguments_before_running(capsys):
     from experiments import main as main_job
 
