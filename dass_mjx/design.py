@@ -127,6 +127,11 @@ class Collection:
     survived_only: bool
 
 
+def speed_grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
+    """lo, lo + step, ..., hi (rounded to mm/s, so that speeds read back from JSON compare equal)."""
+    return tuple(round(lo + i * step, 3) for i in range(int(round((hi - lo) / step)) + 1))
+
+
 def collect_grid(env_params, policies: Callable[[float], networks.Policy], speeds, keep: int, c: Collection,
                  seed: int, action_std: float | None = None, source: dict | None = None) -> dass.Dataset:
     """`keep` DASS tuples per speed, one dass.collect call per speed (one compiled program).

@@ -32,6 +32,7 @@ from dass_mjx import dass
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx import networks, supervised
+from dass_mjx.design import speed_grid
 from experiments.compress import expert_gaits, load_expert, mean_std, preset_of, run_record, write_json
 
 UNION_GAITS = ("in_place", "backward", "forward")
@@ -51,10 +52,6 @@ class Preset:
     max_iterations: int
     window: int = 1000
     hidden: tuple[int, ...] = (64, 64)
-
-
-def _grid(lo: float, hi: float, step: float = 0.1) -> tuple[float, ...]:
-    return tuple(round(lo + i * step, 3) for i in range(int(round((hi - lo) / step)) + 1))
 
 
 PRESETS = {
@@ -85,7 +82,7 @@ PRESETS = {
     ),
     "full": Preset(
         seeds=3,
-        grids={"backward": _grid(-0.4, -0.1), "in_place": (0.0,), "forward": _grid(0.1, 0.8)},
+        grids={"backward": speed_grid(-0.4, -0.1, 0.1), "in_place": (0.0,), "forward": speed_grid(0.1, 0.8, 0.1)},
         tuples_per_speed=600,
         validation=300,
         envs_per_speed=16,

@@ -32,7 +32,7 @@ import tyro
 
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
-from experiments.pipeline import PRESETS, grid, setup_jax
+from experiments.pipeline import PRESETS, setup_jax
 
 
 @dataclasses.dataclass
@@ -68,7 +68,7 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
     if args.dataset is not None:
         return dass.load_dataset(args.dataset)
     lo, hi = args.speed_range
-    speeds = grid(lo, hi, args.grid_step) if hi > lo else (lo,)
+    speeds = design.speed_grid(lo, hi, args.grid_step) if hi > lo else (lo,)
     keep = args.tuples_per_speed or preset.guide_per_speed
     # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
     c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))

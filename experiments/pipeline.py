@@ -143,10 +143,6 @@ def check_preset(p: Preset) -> None:
             raise ValueError(f"{name} {step} must divide the {lo}..{hi} m/s range into whole steps")
 
 
-def grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
-    return tuple(round(lo + i * step, 3) for i in range(int(round((hi - lo) / step)) + 1))
-
-
 class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
@@ -155,8 +151,8 @@ class Pipeline:
         self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
-        self.full = grid(*SPEED_RANGE, self.p.grid_step)
-        self.sparse = grid(*SPEED_RANGE, self.p.sparse_step)
+        self.full = design.speed_grid(*SPEED_RANGE, self.p.grid_step)
+        self.sparse = design.speed_grid(*SPEED_RANGE, self.p.sparse_step)
         self.command = " ".join(["python -m experiments.pipeline", *sys.argv[1:]])
         self.records: dict[str, dict] = {}
 

@@ -257,7 +257,7 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
     it_c = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.8), min_reward=0.3)
     expected_c = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]),
                   "inputs": run.checksums(["expert:forward", "expert:in_place"]),
-                  "stage": {"iteration": dataclasses.asdict(it_c), "guide_speeds": pipeline.grid(0.0, 0.8, 0.08)}}
+                  "stage": {"iteration": dataclasses.asdict(it_c), "guide_speeds": design.speed_grid(0.0, 0.8, 0.08)}}
     assert design._jsonable(expected_c) == json.loads((out / "C_mid" / design.PENDING_FILE).read_text())
     assert [p.name for p in (out / "C_mid" / "run" / "checkpoints").iterdir()] == ["90"]
 
