@@ -69,7 +69,7 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
     """Run fn(stage_dir) -> {"outputs": [file names], "datasets": [file names] (optional), ...summary}
     unless the stage is current.
 
-    Returns the stage record (config, outputs, datasets, summary, wall_s, skipped)."""
+    Returns the stage record (config, outputs, datasets, summary, wall_s, device, skipped)."""
     stage_dir = Path(root) / name
     if stage_is_current(stage_dir, config):
         record = json.loads((stage_dir / STAGE_FILE).read_text())
@@ -87,7 +87,7 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
     result = fn(stage_dir)
     record = {"config": _jsonable(config), "outputs": list(result.pop("outputs")),
               "datasets": list(result.pop("datasets", ())), "summary": _jsonable(result),
-              "wall_s": time.perf_counter() - start}
+              "wall_s": time.perf_counter() - start, "device": provenance.device_description()}
     missing = [o for o in record["outputs"] + record["datasets"] if not (stage_dir / o).exists()]
     if missing:
         raise RuntimeError(f"stage {name} did not write the files it named: {missing}")

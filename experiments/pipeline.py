@@ -28,7 +28,9 @@ config holds the checksums of the files it reads, everything downstream of a cha
 
 Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
-continues from there. The gpu preset needs about an hour of H100 time (7 PPO stages of 100
+continues from there. With --stop-after STAGE it stops (also with code 75) once that stage is done,
+so the PPO stages can run on a GPU and the compressions, the distillation and the report on a CPU:
+a stage's record names the device it ran on. The gpu preset needs about an hour of H100 time (7 PPO stages of 100
 iterations of 8192 robots at ~78k steps/s, 210 s each, plus per stage 60-140 s of guide collection
 and compile, and the compressions and the report): sittings.
 A run moves between machines without its DASS datasets (dataset.npz, guide.npz: no later stage
@@ -54,6 +56,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import tyro
@@ -67,11 +70,21 @@ EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", 
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
-SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the time budget ended the sitting; rerun to continue
+SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
+STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
+          "report")  # in the order Pipeline.run runs them
 
 
 class SittingOver(Exception):
     """The time budget ran out; the stage in progress stays pending and resumes on the next run."""
+
+    hint = "run the same command again to continue"
+
+
+class StoppedAfter(SittingOver):
+    """The sitting reached its --stop-after stage."""
+
+    hint = "rerun with a later --stop-after, or without it, to go on"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,9 +160,12 @@ class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
     def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print,
-                 time_budget_s: float | None = None):
+                 time_budget_s: float | None = None, stop_after: str | None = None):
+        if stop_after is not None and stop_after not in STAGES:
+            raise ValueError(f"stop_after {stop_after!r}: expected one of {STAGES}")
         self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
+        self.stop_after = stop_after
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
         self.full = design.speed_grid(*SPEED_RANGE, self.p.grid_step)
         self.sparse = design.speed_grid(*SPEED_RANGE, self.p.sparse_step)
@@ -181,6 +197,8 @@ class Pipeline:
                                                                                                  config):
             raise SittingOver(f"time budget spent before stage {name}")
         self.records[name] = design.run_stage(self.out, name, config, fn, self.log)
+        if name == self.stop_after and name != STAGES[-1]:
+            raise StoppedAfter(f"stopped after stage {name} (--stop-after {name})")
         return self.records[name]
 
     # -- building blocks
@@ -390,6 +408,7 @@ class Args:
     backward: Path = EXPERTS["backward"]
     fast: Path = EXPERTS["fast"]
     time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
+    stop_after: Literal[STAGES] | None = None  # end this sitting once this stage is done (or found done)
 
 
 def setup_jax() -> None:
@@ -417,9 +436,10 @@ def main(args: Args) -> dict:
     if args.time_budget_s is not None and args.time_budget_s <= 0:
         raise SystemExit(f"--time-budget-s must be > 0, got {args.time_budget_s}")
     try:
-        summary = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s).run()
+        summary = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s,
+                           stop_after=args.stop_after).run()
     except SittingOver as stop:
-        print(f"{stop}; run the same command again to continue", flush=True)
+        print(f"{stop}; {stop.hint}", flush=True)
         raise SystemExit(SITTING_OVER_EXIT) from None
     print(json.dumps(summary, indent=1))
     print(f"wrote {args.out}/report/summary.md")

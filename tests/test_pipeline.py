@@ -37,6 +37,7 @@ def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
     fn = FakeStage()
     first = design.run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda m: None)
     assert (fn.calls, first["skipped"], first["summary"]["value"]) == (1, False, 1)
+    assert first["device"].startswith("CPU")  # the machine that ran it: sittings may move between them
     again = design.run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda m: None)
     assert (fn.calls, again["skipped"], again["summary"]["value"]) == (1, True, 1)  # summary read back
     design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)  # changed config
@@ -235,7 +236,14 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
     out = tmp_path / "pipeline-cpu"
     shutil.copytree(SHIPPED, out)
     summary = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
-    assert len(summary["stages"]) == 14 and all(s["skipped"] for s in summary["stages"].values())
+    assert list(summary["stages"]) == list(pipeline.STAGES) and all(s["skipped"] for s in summary["stages"].values())
+    # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
+    run = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
+    with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
+        run.run()
+    assert list(run.records) == list(pipeline.STAGES[:pipeline.STAGES.index("D_sparse") + 1])
+    with pytest.raises(ValueError, match="'Dsparse'"):
+        pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, stop_after="Dsparse")
 
 
 def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
