@@ -190,6 +190,19 @@ def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: 
     return {name: {"mean": v["mean"], "std": v["std"], "fall_rate": v["fall_rate"]} for name, v in r.items()}
 
 
+def nearest_distance(states: np.ndarray, to: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """Per row of states: the Euclidean distance to the nearest row of `to` (both (N, D), already
+    in common units, e.g. normalized observations). Chunked: N x M distances need not fit at once."""
+    to = np.asarray(to, np.float64)
+    to_sq = (to**2).sum(axis=1)
+    out = []
+    for i in range(0, len(states), chunk):
+        x = np.asarray(states[i : i + chunk], np.float64)
+        d2 = (x**2).sum(axis=1)[:, None] - 2.0 * x @ to.T + to_sq[None, :]
+        out.append(np.sqrt(np.maximum(d2.min(axis=1), 0.0)))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
 def unmirrored_motors(ds: dass.Dataset) -> tuple[np.ndarray, np.ndarray]:
     """Motor positions and velocities (N, 10) in the robot's own frame: the observation is
     mirrored in the second half cycle, so those rows are mirrored back."""

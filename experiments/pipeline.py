@@ -235,6 +235,11 @@ class Pipeline:
         total = self.p.guide_total
         return dass.subset(data, total, seed) if total and len(data) > total else data
 
+    def b_rl_guide(self) -> dass.Dataset:
+        """B_rl's guide set: DASS tuples of the in-place expert at 0 m/s (experiments.guide_gap
+        collects it again to measure how far B_rl strays from it)."""
+        return self.guide_set(lambda s: "expert:in_place", (0.0,), 2)
+
     @staticmethod
     def stage_guide(stage_dir: Path, make_guide: Callable[[], dass.Dataset]) -> dass.Dataset:
         """The guide set of a design iteration, kept in its stage folder: a resumed sitting trains on
@@ -280,9 +285,8 @@ class Pipeline:
         self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
         it_b = guided(STABLE, 0.0, 0.0)
-        guide_b = lambda: self.guide_set(lambda s: "expert:in_place", zero, 2)  # noqa: E731
         self.stage("B_rl", ["expert:in_place"], {"iteration": dataclasses.asdict(it_b)},
-                   lambda d: self.iterate(d, it_b, guide_b, None, 2))
+                   lambda d: self.iterate(d, it_b, self.b_rl_guide, None, 2))
         self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)

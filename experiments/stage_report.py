@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +37,31 @@ class Args:
 
 def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None) -> dict:
     """Stage or expert NAME at its speeds; its policy read from PATH when given."""
-    policy = run.padded(name) if path is None else networks.pad_policy(networks.load_policy(path)[0],
-                                                                        run.p.pad_hidden)
+    policy = policy_of(run, name, path)
     speeds = run.speeds_of(name)
     batch, steps = 4 * episodes, run.p.eval_steps
     gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
     return {"speeds": list(speeds), "gait": gait,
             "robustness": design.robustness_row(run.probe, policy, episodes, steps, speeds)}
+
+
+def policy_of(run: pl.Pipeline, name: str, path: Path | None) -> networks.Policy:
+    """Stage or expert NAME's policy (padded to the run's evaluation size), or the file PATH's."""
+    return run.padded(name) if path is None else networks.pad_policy(networks.load_policy(path)[0], run.p.pad_hidden)
+
+
+def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
+    """The run's Pipeline and the parsed refs, once every ref names a finished stage, a shipped
+    expert or an existing file (checked before JAX starts)."""
+    if preset not in pl.PRESETS:
+        raise SystemExit(f"--preset {preset!r}: expected one of {sorted(pl.PRESETS)}")
+    refs = {ref: _parse(ref) for ref in stages}
+    missing = [ref for ref, (name, path) in refs.items() if not _finished(out, name, path, pl.EXPERTS)]
+    if missing:
+        raise SystemExit(f"not finished stages (no stage.json under {out}), unknown experts or missing policy "
+                         f"files: {missing}")
+    pl.setup_jax()
+    return pl.Pipeline(preset, out, pl.EXPERTS), refs
 
 
 def _parse(ref: str) -> tuple[str, Path | None]:
@@ -60,24 +79,24 @@ def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
 
 
 def main(args: Args) -> dict:
-    if args.preset not in pl.PRESETS:
-        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(pl.PRESETS)}")
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    refs = {ref: _parse(ref) for ref in args.stages}
-    missing = [ref for ref, (name, path) in refs.items() if not _finished(args.out, name, path, pl.EXPERTS)]
-    if missing:
-        raise SystemExit(f"not finished stages (no stage.json under {args.out}), unknown experts or missing policy "
-                         f"files: {missing}")
-    pl.setup_jax()
-    run = pl.Pipeline(args.preset, args.out, pl.EXPERTS)
+    run, refs = open_run(args.out, args.stages, args.preset)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
-              "episodes": args.episodes, "eval_steps": run.p.eval_steps, "stages": {}}
+              "episodes": args.episodes, "eval_steps": run.p.eval_steps}
+    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path), args.json_out)
+
+
+def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | None], dict],
+                 json_out: Path | None) -> dict:
+    """result["stages"][ref] = measure_one(name, path) for each ref, printed as it comes (a long run
+    shows its progress); then the whole result printed as JSON and written to json_out."""
+    result["stages"] = {}
     for ref, (name, path) in refs.items():
-        result["stages"][ref] = measure(run, name, args.episodes, path)
+        result["stages"][ref] = measure_one(name, path)
         print(ref, json.dumps(result["stages"][ref]), file=sys.stderr, flush=True)
-    if args.json_out:
-        args.json_out.write_text(json.dumps(result, indent=1) + "\n")
+    if json_out:
+        json_out.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
     return result
 

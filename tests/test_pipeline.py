@@ -348,3 +348,39 @@ def test_main_job_answers_help_and_refuses_arguments_before_running(capsys):
     with pytest.raises(SystemExit) as refused:
         main_job.main(["--preset", "gpu"])
     assert refused.value.code == 2 and "--preset" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# How far a policy strays from a guide set (experiments.guide_gap)
+
+
+def test_nearest_distance_agrees_with_brute_force_in_chunks():
+    rng = np.random.default_rng(0)
+    states, to = rng.normal(size=(50, 7)), rng.normal(size=(30, 7))
+    brute = np.sqrt(((states[:, None] - to[None]) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(design.nearest_distance(states, to, chunk=8), brute, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(design.nearest_distance(to, to), 0.0, atol=1e-6)  # every state is in the set
+    np.testing.assert_allclose(design.nearest_distance(np.zeros((1, 2)), np.array([[3.0, 4.0]])), [5.0])
+
+
+def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_path):
+    """The expert's own row is the reference: its actions are the guide's, on the guide's states and
+    on its own. A compressed copy of it (the shipped cpu run's A) walks near the guide yet differs;
+    relabelled, its own states carry the expert's actions, so the expert's gap on them is 0."""
+    from experiments import guide_gap
+
+    run = pipeline.Pipeline("cpu-smoke", tmp_path, SHIPPED_EXPERTS, log=lambda m: None)
+    expert = run.padded("expert:in_place")
+    guide = run.collect(lambda s: "expert:in_place", (0.0,), SMOKE.guide_per_speed, seed=2)
+    own = guide_gap.gap(guide, expert, expert, guide_gap.walk(run, expert, seed=100))
+    assert own["guide_loss"] < 1e-10 and own["own_gap"] < 1e-10 and own["own_tuples"] == SMOKE.guide_per_speed
+    assert 0 < own["distance_median"] <= own["distance_p90"]  # noise-free states near the noisy guide's
+    compressed = networks.pad_policy(networks.load_policy(SHIPPED / "A" / "policy.npz")[0], SMOKE.pad_hidden)
+    walked = guide_gap.walk(run, compressed, seed=100)
+    other = guide_gap.gap(guide, expert, compressed, walked)
+    assert other["guide_loss"] > 1e-4 and other["own_gap"] > 1e-4
+    labelled = guide_gap.relabelled(walked, expert, "A")
+    np.testing.assert_array_equal(labelled.obs, walked.obs)
+    assert guide_gap.gap(guide, expert, expert, labelled)["own_gap"] < 1e-10
+    assert labelled.sources[0]["states_of"] == "A" and guide_gap.squared_gap(labelled.action, walked.action) > 1e-4
+    assert guide_gap.squared_gap(np.ones((4, 10)), np.zeros((4, 10))) == 10.0
