@@ -17,7 +17,8 @@ states collected like DASS tuples, and three numbers are measured:
 The expert's own row is the reference: its guide_loss is 0 by construction (the guide's actions are
 its mean actions) and its distance is that of noise-free states to the noisy guide's.
 Prints JSON; --json-out also writes it, with the command. --relabel-out writes the guide together
-with one policy's own states labelled by the expert: a guide set that covers where it went.
+with one policy's own states labelled by the expert: a guide set that covers where it went; with
+--guide GUIDE.npz (such a file) the next round aggregates onto it, as DAgger does.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ class Args:
     # Write the guide plus the one policy's own states labelled by the expert (DAgger aggregation),
     # a DASS set for `experiments.iterate --dataset`.
     relabel_out: Path | None = None
+    guide: Path | None = None  # a guide set file (an earlier --relabel-out) instead of B_rl's, collected again
 
 
 def squared_gap(a: np.ndarray, b: np.ndarray) -> float:
@@ -78,10 +80,13 @@ def relabelled(own: dass.Dataset, expert: networks.Policy, policy_ref: str) -> d
 
 
 def main(args: Args) -> dict:
+    if args.guide is not None and not args.guide.is_file():
+        raise SystemExit(f"--guide {args.guide}: no such file")
     if args.relabel_out is not None and len(args.stages) != 1:
         raise SystemExit(f"--relabel-out takes the states of one policy, got --stages {list(args.stages)}")
     run, refs = open_run(args.out, args.stages, args.preset)
-    guide, expert = run.b_rl_guide(), run.padded(EXPERT)
+    guide = run.b_rl_guide() if args.guide is None else dass.load_dataset(args.guide)
+    expert = run.padded(EXPERT)
     result = {"command": " ".join(["python -m experiments.guide_gap", *sys.argv[1:]]), "preset": args.preset,
               "device": provenance.device_description(), "guide_tuples": len(guide)}
 

@@ -384,3 +384,15 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
     assert guide_gap.gap(guide, expert, expert, labelled)["own_gap"] < 1e-10
     assert labelled.sources[0]["states_of"] == "A" and guide_gap.squared_gap(labelled.action, walked.action) > 1e-4
     assert guide_gap.squared_gap(np.ones((4, 10)), np.zeros((4, 10))) == 10.0
+
+
+def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
+    from experiments import guide_gap
+
+    args = guide_gap.Args(out=REPO / "docs" / "pipeline-gpu", stages=("B_rl",))
+    with pytest.raises(SystemExit, match="no/such/guide.npz"):
+        guide_gap.main(dataclasses.replace(args, guide=Path("no/such/guide.npz")))
+    with pytest.raises(SystemExit, match="one policy"):
+        guide_gap.main(dataclasses.replace(args, stages=("B_rl", "B"), relabel_out=tmp_path / "g.npz"))
+    with pytest.raises(SystemExit, match="C_mid"):  # pending, not finished
+        guide_gap.main(dataclasses.replace(args, stages=("C_mid",)))
