@@ -48,7 +48,7 @@ class Args:
     # Write the guide plus the one policy's own states labelled by the expert (DAgger aggregation),
     # a DASS set for `experiments.iterate --dataset`.
     relabel_out: Path | None = None
-    guide: Path | None = None  # a guide set file (an earlier --relabel-out) instead of B_rl's, collected again
+    guide: Path | None = None  # a guide set file (an earlier --relabel-out) instead of B_rl's, re-collected
 
 
 def squared_gap(a: np.ndarray, b: np.ndarray) -> float:
@@ -58,8 +58,8 @@ def squared_gap(a: np.ndarray, b: np.ndarray) -> float:
 
 def walk(run: pl.Pipeline, policy: networks.Policy, seed: int) -> dass.Dataset:
     """The policy's own states at 0 m/s without action noise, as many as the guide has, with its actions."""
-    return design.collect_grid(run.probe, lambda s: policy, (0.0,), run.p.guide_per_speed, run.p.collection, seed,
-                               action_std=0.0)
+    return design.collect_grid(run.probe, lambda s: policy, (0.0,), run.p.guide_per_speed, run.p.collection,
+                               seed, action_std=0.0)
 
 
 def gap(guide: dass.Dataset, expert: networks.Policy, policy: networks.Policy, own: dass.Dataset) -> dict:
@@ -74,7 +74,8 @@ def gap(guide: dass.Dataset, expert: networks.Policy, policy: networks.Policy, o
 
 def relabelled(own: dass.Dataset, expert: networks.Policy, policy_ref: str) -> dass.Dataset:
     """The policy's own states with the expert's actions (DAgger's labels), marked as such."""
-    sources = [{**src, "mode": "relabelled", "states_of": policy_ref, "labels_of": EXPERT} for src in own.sources]
+    marks = {"mode": "relabelled", "states_of": policy_ref, "labels_of": EXPERT}
+    sources = [{**src, **marks} for src in own.sources]
     return dataclasses.replace(own, action=np.asarray(jax.jit(expert.mean_action)(own.obs)),
                                sources=tuple(sources)).validate()
 

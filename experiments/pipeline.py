@@ -29,10 +29,10 @@ config holds the checksums of the files it reads, everything downstream of a cha
 Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
 continues from there. With --stop-after STAGE it stops (also with code 75) once that stage is done,
-so the PPO stages can run on a GPU and the compressions, the distillation and the report on a CPU:
-a stage's record names the device it ran on. The gpu preset needs about an hour of H100 time (7 PPO stages of 100
-iterations of 8192 robots at ~78k steps/s, 210 s each, plus per stage 60-140 s of guide collection
-and compile, and the compressions and the report): sittings.
+so the PPO stages can run on a GPU and the distillation and compressions on a CPU (a stage's
+record names the device it ran on). The gpu preset needs about an hour of H100 time (7 PPO stages
+of 100 iterations of 8192 robots at ~78k steps/s, 210 s each, plus per stage 60-140 s of guide
+collection and compile, and the compressions and the report): sittings.
 A run moves between machines without its DASS datasets (dataset.npz, guide.npz: no later stage
 reads them and a rerun of their stage rebuilds them): the stage folders' stage.json and policy.npz
 mark the finished stages, and the pending stage's run/ (portable checkpoints in the gpu preset)

@@ -47,7 +47,9 @@ def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None
 
 def policy_of(run: pl.Pipeline, name: str, path: Path | None) -> networks.Policy:
     """Stage or expert NAME's policy (padded to the run's evaluation size), or the file PATH's."""
-    return run.padded(name) if path is None else networks.pad_policy(networks.load_policy(path)[0], run.p.pad_hidden)
+    if path is None:
+        return run.padded(name)
+    return networks.pad_policy(networks.load_policy(path)[0], run.p.pad_hidden)
 
 
 def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
@@ -58,8 +60,8 @@ def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
     refs = {ref: _parse(ref) for ref in stages}
     missing = [ref for ref, (name, path) in refs.items() if not _finished(out, name, path, pl.EXPERTS)]
     if missing:
-        raise SystemExit(f"not finished stages (no stage.json under {out}), unknown experts or missing policy "
-                         f"files: {missing}")
+        raise SystemExit(f"not finished stages (no stage.json under {out}), unknown experts or missing "
+                         f"policy files: {missing}")
     pl.setup_jax()
     return pl.Pipeline(preset, out, pl.EXPERTS), refs
 
@@ -84,7 +86,8 @@ def main(args: Args) -> dict:
     run, refs = open_run(args.out, args.stages, args.preset)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
               "episodes": args.episodes, "eval_steps": run.p.eval_steps}
-    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path), args.json_out)
+    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path),
+                        args.json_out)
 
 
 def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | None], dict],

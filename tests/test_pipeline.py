@@ -236,7 +236,8 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
     out = tmp_path / "pipeline-cpu"
     shutil.copytree(SHIPPED, out)
     summary = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
-    assert list(summary["stages"]) == list(pipeline.STAGES) and all(s["skipped"] for s in summary["stages"].values())
+    assert list(summary["stages"]) == list(pipeline.STAGES)
+    assert all(s["skipped"] for s in summary["stages"].values())
     # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
     run = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
     with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
@@ -382,7 +383,8 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
     labelled = guide_gap.relabelled(walked, expert, "A")
     np.testing.assert_array_equal(labelled.obs, walked.obs)
     assert guide_gap.gap(guide, expert, expert, labelled)["own_gap"] < 1e-10
-    assert labelled.sources[0]["states_of"] == "A" and guide_gap.squared_gap(labelled.action, walked.action) > 1e-4
+    assert labelled.sources[0]["states_of"] == "A"
+    assert guide_gap.squared_gap(labelled.action, walked.action) > 1e-4
     assert guide_gap.squared_gap(np.ones((4, 10)), np.zeros((4, 10))) == 10.0
 
 
