@@ -95,6 +95,11 @@ def _chunk(hidden, learning_rate, batch_size, steps, actor, opt_state, normalize
 _full_loss = jax.jit(regression_loss, static_argnums=0)
 
 
+def policy_loss(policy: networks.Policy, obs, action) -> float:
+    """The regression (DASS) loss of a policy on tuples: mean ||mu(s) - a||^2."""
+    return float(_full_loss(policy.hidden, policy.actor, policy.normalizer, obs, action))
+
+
 def train_policy(
     obs, action, cfg: SupervisedConfig, validation: tuple | None = None, log_std=None
 ) -> tuple[networks.Policy, SupervisedResult]:

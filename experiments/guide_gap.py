@@ -27,11 +27,10 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 import tyro
 
-from dass_mjx import dass, design, networks, provenance
+from dass_mjx import dass, design, networks, provenance, supervised
 from experiments import pipeline as pl
 from experiments.stage_report import measure_each, open_run, policy_of
 
@@ -51,11 +50,6 @@ class Args:
     guide: Path | None = None  # a guide set file (an earlier --relabel-out) instead of B_rl's, re-collected
 
 
-def squared_gap(a: np.ndarray, b: np.ndarray) -> float:
-    """The DASS loss between two action arrays (N, 10): mean over rows of the squared distance."""
-    return float(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, axis=-1)))
-
-
 def walk(run: pl.Pipeline, policy: networks.Policy, seed: int) -> dass.Dataset:
     """The policy's own states at 0 m/s without action noise, as many as the guide has, with its actions."""
     return design.collect_grid(run.probe, lambda s: policy, (0.0,), run.p.guide_per_speed, run.p.collection,
@@ -63,11 +57,11 @@ def walk(run: pl.Pipeline, policy: networks.Policy, seed: int) -> dass.Dataset:
 
 
 def gap(guide: dass.Dataset, expert: networks.Policy, policy: networks.Policy, own: dass.Dataset) -> dict:
-    act = jax.jit(lambda p, obs: p.mean_action(obs))
-    unit = jax.jit(lambda obs: networks.normalize(obs, expert.normalizer))
-    dist = design.nearest_distance(np.asarray(unit(own.obs)), np.asarray(unit(guide.obs)))
-    return {"guide_loss": squared_gap(act(policy, guide.obs), guide.action),
-            "own_gap": squared_gap(own.action, act(expert, own.obs)),
+    """own: the policy's walk, its actions recorded; the expert's loss on it is the policy's own_gap."""
+    unit = lambda obs: np.asarray(networks.normalize(obs, expert.normalizer))  # noqa: E731
+    dist = design.nearest_distance(unit(own.obs), unit(guide.obs))
+    return {"guide_loss": supervised.policy_loss(policy, guide.obs, guide.action),
+            "own_gap": supervised.policy_loss(expert, own.obs, own.action),
             "distance_median": float(np.median(dist)), "distance_p90": float(np.percentile(dist, 90)),
             "own_tuples": len(own)}
 
@@ -76,7 +70,7 @@ def relabelled(own: dass.Dataset, expert: networks.Policy, policy_ref: str) -> d
     """The policy's own states with the expert's actions (DAgger's labels), marked as such."""
     marks = {"mode": "relabelled", "states_of": policy_ref, "labels_of": EXPERT}
     sources = [{**src, **marks} for src in own.sources]
-    return dataclasses.replace(own, action=np.asarray(jax.jit(expert.mean_action)(own.obs)),
+    return dataclasses.replace(own, action=np.asarray(expert.mean_action(own.obs)),
                                sources=tuple(sources)).validate()
 
 

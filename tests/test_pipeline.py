@@ -10,7 +10,7 @@ import jax.numpy as jp
 import numpy as np
 import pytest
 
-from dass_mjx import dass, design, networks, ppo, train
+from dass_mjx import dass, design, networks, ppo, supervised, train
 from dass_mjx import env as env_lib
 from experiments import pipeline
 from experiments.pipeline import PRESETS
@@ -384,8 +384,9 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
     np.testing.assert_array_equal(labelled.obs, walked.obs)
     assert guide_gap.gap(guide, expert, expert, labelled)["own_gap"] < 1e-10
     assert labelled.sources[0]["states_of"] == "A"
-    assert guide_gap.squared_gap(labelled.action, walked.action) > 1e-4
-    assert guide_gap.squared_gap(np.ones((4, 10)), np.zeros((4, 10))) == 10.0
+    assert np.mean(np.sum((labelled.action - walked.action) ** 2, axis=-1)) > 1e-4
+    # The loss both columns use: each of the 10 motors 1 off gives 10.
+    assert supervised.policy_loss(expert, labelled.obs, labelled.action + 1.0) == pytest.approx(10.0, rel=1e-5)
 
 
 def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
