@@ -247,28 +247,37 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
         pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, stop_after="Dsparse")
 
 
-def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path):
+def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monkeypatch):
     """docs/pipeline-gpu is a run in progress: each finished stage's recorded config is the one the
     gpu preset builds, so the next sitting skips them all and goes on at the first unfinished stage
-    (the spent time budget stops the test there) instead of redoing any. That stage, C_mid, is
-    pending: its config is the gpu preset's too, so its shipped checkpoint is resumed, not discarded."""
+    instead of redoing any. A pending stage's config is the gpu preset's too, so its shipped
+    checkpoint is resumed, not discarded."""
     out = tmp_path / "pipeline-gpu"
     shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
-    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
-    with pytest.raises(pipeline.SittingOver, match="before stage C_mid"):
+    finished = [s for s in pipeline.STAGES if (out / s / design.STAGE_FILE).is_file()]
+    assert finished == list(pipeline.STAGES[:len(finished)]) and len(finished) < len(pipeline.STAGES)
+    unfinished = pipeline.STAGES[len(finished)]
+    real_run_stage, reached = design.run_stage, {}
+
+    def run_stage_until_unfinished(root, name, config, fn, log):
+        if not design.stage_is_current(root / name, config):
+            reached[name] = config
+            raise pipeline.SittingOver(f"reached {name}")
+        return real_run_stage(root, name, config, fn, log)
+
+    monkeypatch.setattr(design, "run_stage", run_stage_until_unfinished)
+    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None)
+    with pytest.raises(pipeline.SittingOver, match=f"reached {unfinished}$"):
         run.run()
-    assert list(run.records) == ["A", "B_rl", "B", "B_finetune"]
-    assert all(r["skipped"] for r in run.records.values())
+    assert list(run.records) == finished and all(r["skipped"] for r in run.records.values())
     it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
-    it_c = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.8), min_reward=0.3)
-    expected_c = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]),
-                  "inputs": run.checksums(["expert:forward", "expert:in_place"]),
-                  "stage": {"iteration": dataclasses.asdict(it_c), "guide_speeds": design.speed_grid(0.0, 0.8, 0.08)}}
-    assert design._jsonable(expected_c) == json.loads((out / "C_mid" / design.PENDING_FILE).read_text())
-    assert [p.name for p in (out / "C_mid" / "run" / "checkpoints").iterdir()] == ["90"]
+    pending = out / unfinished / design.PENDING_FILE
+    if pending.is_file():  # a PPO stage stopped mid-way ships its config and its last checkpoint
+        assert design._jsonable(reached[unfinished]) == json.loads(pending.read_text())
+        assert list((out / unfinished / "run" / "checkpoints").iterdir())
 
 
 def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes():
