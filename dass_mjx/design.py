@@ -252,10 +252,10 @@ def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, prev
         raise ValueError("a DASS-guided iteration needs DASS tuples of the previous policy")
     cfg = iteration_train_config(it, base, previous.hidden if previous is not None else None)
     data = dass.to_dass_data(dass_set) if (dass_set is not None and not it.fine_tune) else None
-    ts, history = train.train(cfg, out_dir, resume=resume, dass=data, progress=progress,
-                              init_policy=previous if it.fine_tune else None)
-    if not history:  # the run had already finished (a resumed stage): its log holds the history
-        history = [json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line]
+    ts, _ = train.train(cfg, out_dir, resume=resume, dass=data, progress=progress,
+                        init_policy=previous if it.fine_tune else None)
+    # The log holds every sitting's iterations; a resumed run returns only its own.
+    history = [json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line]
     policy = ts.policy(cfg.ppo.actor_hidden)
     extra = {"iteration": dataclasses.asdict(it),
              "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None}

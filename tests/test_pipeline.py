@@ -187,8 +187,10 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
     assert record["summary"]["dass_tuples"] == len(guide)
     np.testing.assert_array_equal(dass.load_dataset(tmp_path / "B_rl" / "guide.npz").obs, guide.obs)
-    logged = [json.loads(x)["iteration"] for x in (tmp_path / "B_rl" / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert logged == list(range(1, SMOKE.iterations + 1))
+    logged = [json.loads(x) for x in (tmp_path / "B_rl" / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [row["iteration"] for row in logged] == list(range(1, SMOKE.iterations + 1))
+    # the record's first iteration is the run's (logged by the first sitting), not the last sitting's
+    assert record["summary"]["first"]["reward"] == logged[0]["reward"]
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -280,10 +282,18 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monk
         assert list((out / unfinished / "run" / "checkpoints").iterdir())
 
 
-def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes():
+def _run_in_progress(tmp_path) -> Path:
+    """A gpu run with B_rl finished (the shipped one) and C_mid pending."""
+    shutil.copytree(REPO / "docs" / "pipeline-gpu" / "B_rl", tmp_path / "run" / "B_rl")
+    (tmp_path / "run" / "C_mid").mkdir()
+    (tmp_path / "run" / "C_mid" / design.PENDING_FILE).write_text("{}")
+    return tmp_path / "run"
+
+
+def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes(tmp_path):
     from experiments import stage_report
 
-    args = stage_report.Args(out=REPO / "docs" / "pipeline-gpu",
+    args = stage_report.Args(out=_run_in_progress(tmp_path),
                              stages=("B_rl", "C_mid", "expert:sideways", "B_rl=no/such/policy.npz"))
     with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways', 'B_rl=no/such/policy.npz'\]"):
         stage_report.main(args)
@@ -401,7 +411,7 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
 def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
     from experiments import guide_gap
 
-    args = guide_gap.Args(out=REPO / "docs" / "pipeline-gpu", stages=("B_rl",))
+    args = guide_gap.Args(out=_run_in_progress(tmp_path), stages=("B_rl",))
     with pytest.raises(SystemExit, match="no/such/guide.npz"):
         guide_gap.main(dataclasses.replace(args, guide=Path("no/such/guide.npz")))
     with pytest.raises(SystemExit, match="one policy"):
