@@ -335,28 +335,53 @@ class Pipeline:
         parts = {"C_mid": lambda s: 0 <= s <= 0.8, "C_back": lambda s: s < 0, "C_fast": lambda s: s > 0.8}
         return tuple(s for s in self.full if parts.get(ref, lambda s: True)(s))
 
+    def kept(self, d: Path, name: str, compute: Callable, save: Callable, load: Callable):
+        """One part of a long stage, kept as d/parts/NAME: a sitting whose budget ends mid-stage stops
+        after the part it finished, and the next one resumes after it. A fresh part is read back
+        from its file too, so a resumed stage and an uninterrupted one see the same values."""
+        path = d / "parts" / name
+        if not path.is_file():
+            path.parent.mkdir(exist_ok=True)
+            save(path, compute())
+            if self.deadline is not None and self.remaining_s() <= 0:
+                raise SittingOver(f"time budget reached in {d.name} after its part {name}")
+        return load(path)
+
+    def measured(self, d: Path, name: str, measure: Callable[[], dict]) -> dict:
+        return self.kept(d, f"{name.replace(':', '-')}.json", measure,
+                         lambda path, v: path.write_text(json.dumps(v, default=_plain)),
+                         lambda path: json.loads(path.read_text()))
+
     def report(self, d: Path, policies: list[str]) -> dict:
+        """Every policy's evaluations (at the gpu preset, longer than one device call may run: each
+        measure is kept as it finishes, see kept)."""
         p = self.p
         batch = 4 * p.eval_episodes  # robustness runs 4 conditions x episodes robots: one program for all
         pol = {r: self.padded(r) for r in policies}
-        rows = {r: design.robustness_row(self.probe, pol[r], p.eval_episodes, p.eval_steps, self.speeds_of(r))
-                for r in policies}
+        rows = {r: self.measured(d, f"robustness-{r}", lambda r=r: design.robustness_row(
+                    self.probe, pol[r], p.eval_episodes, p.eval_steps, self.speeds_of(r))) for r in policies}
         at = lambda r, speeds: design.episodes_at(self.probe, pol[r], speeds, batch, p.eval_steps)  # noqa: E731
         # Stepping at 0 m/s: does B keep stepping where the fine-tuned baseline forgets it?
         step_refs = ("expert:in_place", "B_rl", "B", "B_finetune")
-        stepping = {r: design.gait_measures(at(r, np.zeros(batch))) for r in step_refs}
+        gait = lambda r, speeds: design.gait_measures(at(r, speeds))  # noqa: E731
+        stepping = {r: self.measured(d, f"stepping-{r}", lambda r=r: gait(r, np.zeros(batch))) for r in step_refs}
         design.plot_bars({r.replace("expert:", ""): stepping[r]["foot_lift_per_cycle_m"] for r in step_refs},
                          "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
         # Speed tracking of C, D, D_sparse over the grid.
         speeds = np.repeat(np.asarray(self.full, np.float32), p.eval_episodes)
-        tracking = {r: eval_lib.per_speed(at(r, speeds)) for r in ("C", "D", "D_sparse")}
+        tracking = {r: self.measured(d, f"tracking-{r}", lambda r=r: eval_lib.per_speed(at(r, speeds)))
+                    for r in ("C", "D", "D_sparse")}
         design.plot_speed_tracking(tracking, d / "speed_tracking.png")
         # Foot apex before (E) and after (F), over the grid.
-        apex = {r: design.gait_measures(at(r, speeds))["foot_lift_per_cycle_m"] for r in ("E", "F")}
+        apex = {r: self.measured(d, f"apex-{r}", lambda r=r: gait(r, speeds))["foot_lift_per_cycle_m"]
+                for r in ("E", "F")}
         design.plot_bars(apex, "swing apex per cycle (m)", d / "foot_apex.png", line=0.20)
         # States of the deterministic policies at 0 m/s (behaviour-cloning collection): Figs. 5 and 6.
-        states = {r: self.collect(lambda s, r=r: r, (0.0,), p.collection.per_call, 99, action_std=0.0)
-                  for r in ("expert:in_place", "B", "D", "E")}
+        state_refs = ("expert:in_place", "B", "D", "E")
+        state_files = {r: f"states-{r.replace(':', '-')}.npz" for r in state_refs}
+        deterministic = lambda r: self.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
+        states = {r: self.kept(d, state_files[r], lambda r=r: deterministic(r), dass.save_dataset, dass.load_dataset)
+                  for r in state_refs}
         angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
                   for r in ("expert:in_place", "B")}
         design.plot_pelvis_angvel(angvel, d / "pelvis_angvel.png", dt=self.probe.cfg.control_dt)
@@ -367,7 +392,8 @@ class Pipeline:
         (d / "summary.md").write_text(self.summary_markdown(summary))
         (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
         return {"outputs": ["summary.md", "results.json", "stepping.png", "speed_tracking.png", "foot_apex.png",
-                            "pelvis_angvel.png", "phase_portraits.png"], **summary}
+                            "pelvis_angvel.png", "phase_portraits.png"],
+                "datasets": [f"parts/{f}" for f in state_files.values()], **summary}
 
     def summary_markdown(self, s: dict) -> str:
         p = self.p
@@ -391,6 +417,11 @@ class Pipeline:
         lines += ["\nFigures: stepping.png, pelvis_angvel.png (Fig. 5), phase_portraits.png (Fig. 6), "
                   "foot_apex.png, speed_tracking.png.\n"]
         return "\n".join(lines) + "\n"
+
+
+def _plain(x):
+    """numpy scalars and arrays as JSON numbers and lists."""
+    return x.tolist() if hasattr(x, "tolist") else str(x)
 
 
 def _k(table: dict, v: float):

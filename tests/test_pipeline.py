@@ -193,6 +193,28 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     assert record["summary"]["first"]["reward"] == logged[0]["reward"]
 
 
+def test_a_long_stage_keeps_its_parts_and_a_spent_budget_stops_after_the_part_it_finished(tmp_path):
+    """The report (longer than one device call at the gpu preset) keeps each measure as it
+    finishes; a sitting whose budget is spent stops after that part, and the next reads it back."""
+    import time
+
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None, time_budget_s=3600.0)
+    calls = []
+
+    def measure():
+        calls.append(1)
+        return {"mean": np.float32(0.25), "per_speed": {0.4: np.arange(2)}}
+
+    pipe.deadline = time.perf_counter() - 1.0  # spent
+    with pytest.raises(pipeline.SittingOver, match="after its part robustness-expert-in_place.json"):
+        pipe.measured(tmp_path, "robustness-expert:in_place", measure)
+    pipe.deadline = None  # the next sitting
+    got = pipe.measured(tmp_path, "robustness-expert:in_place", measure)
+    assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and len(calls) == 1  # kept, not measured again
+    fresh = pipe.measured(tmp_path, "other", measure)
+    assert fresh == got and len(calls) == 2  # a fresh part reads back as a kept one does
+
+
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_every_preset_passes_its_check(name):
     pipeline.check_preset(PRESETS[name])
