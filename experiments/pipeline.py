@@ -191,10 +191,12 @@ class Pipeline:
     def remaining_s(self) -> float | None:
         return None if self.deadline is None else self.deadline - time.perf_counter()
 
+    def budget_spent(self) -> bool:
+        return self.deadline is not None and self.remaining_s() <= 0
+
     def stage(self, name: str, inputs: list[str], spec: dict, fn):
         config = {"preset": dataclasses.asdict(self.p), "inputs": self.checksums(inputs), "stage": spec}
-        if self.deadline is not None and self.remaining_s() <= 0 and not design.stage_is_current(self.out / name,
-                                                                                                 config):
+        if self.budget_spent() and not design.stage_is_current(self.out / name, config):
             raise SittingOver(f"time budget spent before stage {name}")
         self.records[name] = design.run_stage(self.out, name, config, fn, self.log)
         if name == self.stop_after and name != STAGES[-1]:
@@ -343,7 +345,7 @@ class Pipeline:
         if not path.is_file():
             path.parent.mkdir(exist_ok=True)
             save(path, compute())
-            if self.deadline is not None and self.remaining_s() <= 0:
+            if self.budget_spent():
                 raise SittingOver(f"time budget reached in {d.name} after its part {name}")
         return load(path)
 
