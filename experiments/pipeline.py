@@ -24,7 +24,9 @@ config holds the checksums of the files it reads, everything downstream of a cha
               touchdowns and would reward standing; the stable-pelvis term keeps it walking at the
               command), guided by DASS tuples of E
   report      robustness rows (Table I's four conditions) of every policy, stepping measure,
-              figures, summary.md
+              figures, summary.md; each policy's measures are kept in --out/measures/ (keyed by
+              the policy file and the evaluation settings), and --measure-finished measures every
+              finished policy ahead of the report, e.g. on a CPU while a GPU trains the next stage
 
 Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
@@ -50,6 +52,7 @@ iterations and a 0.2 m/s grid (hours on 2 cores, in sittings: the same --time-bu
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import sys
@@ -61,7 +64,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from dass_mjx import dass, design, networks, ppo, supervised, train
+from dass_mjx import dass, design, networks, ppo, provenance, supervised, train
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
 
@@ -70,6 +73,12 @@ EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", 
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
+REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
+                   "D_sparse", "E_rl", "E", "F")
+STEPPING_REFS = ("expert:in_place", "B_rl", "B", "B_finetune")  # does B keep stepping where fine-tuning forgets?
+TRACKING_REFS, APEX_REFS = ("C", "D", "D_sparse"), ("E", "F")
+STATE_REFS = ("expert:in_place", "B", "D", "E")  # deterministic states at 0 m/s: Figs. 5 and 6
+MEASURES = "measures"  # the folder of --out that keeps each policy's measures (see Pipeline.kept)
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
 STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
           "report")  # in the order Pipeline.run runs them
@@ -171,6 +180,7 @@ class Pipeline:
         self.sparse = design.speed_grid(*SPEED_RANGE, self.p.sparse_step)
         self.command = " ".join(["python -m experiments.pipeline", *sys.argv[1:]])
         self.records: dict[str, dict] = {}
+        self.measured_on: set[str] = set()  # the devices of the measures the report read
 
     # -- files and policies
     def path(self, stage: str, name: str = "policy.npz") -> Path:
@@ -316,8 +326,7 @@ class Pipeline:
         it_f = guided(STABLE + (("foot_clearance", 5.0),), *SPEED_RANGE, min_reward=None)
         self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
                    lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13))
-        policies = ["expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
-                    "D_sparse", "E_rl", "E", "F"]
+        policies = list(REPORT_POLICIES)
         self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))
         summary = {"wall_s": time.perf_counter() - start,
                    "stages": {k: {"skipped": v["skipped"], "wall_s": v["wall_s"]} for k, v in self.records.items()}}
@@ -337,65 +346,93 @@ class Pipeline:
         parts = {"C_mid": lambda s: 0 <= s <= 0.8, "C_back": lambda s: s < 0, "C_fast": lambda s: s > 0.8}
         return tuple(s for s in self.full if parts.get(ref, lambda s: True)(s))
 
-    def kept(self, d: Path, name: str, compute: Callable, save: Callable, load: Callable):
-        """One part of a long stage, kept as d/parts/NAME: a sitting whose budget ends mid-stage stops
-        after the part it finished, and the next one resumes after it. A fresh part is read back
-        from its file too, so a resumed stage and an uninterrupted one see the same values."""
-        path = d / "parts" / name
+    # -- measures: each policy's evaluations, kept as they finish
+    def measure_key(self, ref: str, kind: str) -> str:
+        """What a measure depends on: the policy file and the preset's evaluation settings. A
+        measure stays valid while these do, whichever stage config around it changes."""
+        p = self.p
+        spec = {"kind": kind, "policy": self.checksums([ref])[ref], "speeds": self.speeds_of(ref), "grid": self.full,
+                "episodes": p.eval_episodes, "steps": p.eval_steps, "pad_hidden": p.pad_hidden,
+                "collection": dataclasses.asdict(p.collection)}
+        return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+
+    def kept(self, kind: str, ref: str, suffix: str, compute: Callable, save: Callable, load: Callable):
+        """One measure of one policy, kept as --out/measures/KIND-REF-KEY.SUFFIX (KEY: measure_key).
+        The report (longer than one device call at the gpu preset) stops after the measure in which
+        its time budget ran out and the next sitting goes on from there; --measure-finished fills
+        the store ahead, on whichever machine is free, as each policy's stage finishes. A fresh
+        measure is read back from its file too, so every sitting sees the same values."""
+        path = self.out / MEASURES / f"{kind}-{ref.replace(':', '-')}-{self.measure_key(ref, kind)}{suffix}"
         if not path.is_file():
-            path.parent.mkdir(exist_ok=True)
-            save(path, compute())
+            path.parent.mkdir(parents=True, exist_ok=True)
+            value = compute()
+            save(path.with_suffix(".tmp" + suffix), value)  # a sitting killed mid-write leaves no part
+            path.with_suffix(".tmp" + suffix).rename(path)
+            self.log(f"[measures] {path.name} ({provenance.device_description()})")
             if self.budget_spent():
-                raise SittingOver(f"time budget reached in {d.name} after its part {name}")
+                raise SittingOver(f"time budget reached after the measure {path.name}")
         return load(path)
 
-    def measured(self, d: Path, name: str, measure: Callable[[], dict]) -> dict:
-        return self.kept(d, f"{name.replace(':', '-')}.json", measure,
-                         lambda path, v: path.write_text(json.dumps(v, default=_plain)),
-                         lambda path: json.loads(path.read_text()))
+    def measured(self, kind: str, ref: str, measure: Callable[[], dict]) -> dict:
+        """A JSON measure, stored with the device that measured it."""
+        save = lambda path, v: path.write_text(json.dumps(  # noqa: E731
+            {"device": provenance.device_description(), "value": v}, default=_plain))
+        kept = self.kept(kind, ref, ".json", measure, save, lambda path: json.loads(path.read_text()))
+        self.measured_on.add(kept["device"])
+        return kept["value"]
 
-    def report(self, d: Path, policies: list[str]) -> dict:
-        """Every policy's evaluations (at the gpu preset, longer than one device call may run: each
-        measure is kept as it finishes, see kept)."""
+    def measure(self, refs) -> dict:
+        """The report's measures of each policy in refs (those not kept yet are measured now): the
+        robustness row of every policy; stepping at 0 m/s of the in-place expert, B_rl, B and the
+        fine-tuned baseline; speed tracking of C, D, D_sparse and the swing apex of E and F over the
+        grid; states of the deterministic expert, B, D and E at 0 m/s (Figs. 5 and 6)."""
         p = self.p
         batch = 4 * p.eval_episodes  # robustness runs 4 conditions x episodes robots: one program for all
-        pol = {r: self.padded(r) for r in policies}
-        rows = {r: self.measured(d, f"robustness-{r}", lambda r=r: design.robustness_row(
-                    self.probe, pol[r], p.eval_episodes, p.eval_steps, self.speeds_of(r))) for r in policies}
-        at = lambda r, speeds: design.episodes_at(self.probe, pol[r], speeds, batch, p.eval_steps)  # noqa: E731
-        # Stepping at 0 m/s: does B keep stepping where the fine-tuned baseline forgets it?
-        step_refs = ("expert:in_place", "B_rl", "B", "B_finetune")
+        grid = np.repeat(np.asarray(self.full, np.float32), p.eval_episodes)
+        at = lambda r, speeds: design.episodes_at(self.probe, self.padded(r), speeds, batch, p.eval_steps)  # noqa: E731
         gait = lambda r, speeds: design.gait_measures(at(r, speeds))  # noqa: E731
-        stepping = {r: self.measured(d, f"stepping-{r}", lambda r=r: gait(r, np.zeros(batch))) for r in step_refs}
-        design.plot_bars({r.replace("expert:", ""): stepping[r]["foot_lift_per_cycle_m"] for r in step_refs},
-                         "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
-        # Speed tracking of C, D, D_sparse over the grid.
-        speeds = np.repeat(np.asarray(self.full, np.float32), p.eval_episodes)
-        tracking = {r: self.measured(d, f"tracking-{r}", lambda r=r: eval_lib.per_speed(at(r, speeds)))
-                    for r in ("C", "D", "D_sparse")}
-        design.plot_speed_tracking(tracking, d / "speed_tracking.png")
-        # Foot apex before (E) and after (F), over the grid.
-        apex = {r: self.measured(d, f"apex-{r}", lambda r=r: gait(r, speeds))["foot_lift_per_cycle_m"]
-                for r in ("E", "F")}
-        design.plot_bars(apex, "swing apex per cycle (m)", d / "foot_apex.png", line=0.20)
-        # States of the deterministic policies at 0 m/s (behaviour-cloning collection): Figs. 5 and 6.
-        state_refs = ("expert:in_place", "B", "D", "E")
-        state_files = {r: f"states-{r.replace(':', '-')}.npz" for r in state_refs}
         deterministic = lambda r: self.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
-        states = {r: self.kept(d, state_files[r], lambda r=r: deterministic(r), dass.save_dataset, dass.load_dataset)
-                  for r in state_refs}
+        m = {"robustness": {}, "stepping": {}, "tracking": {}, "apex": {}, "states": {}}
+        for r in refs:
+            m["robustness"][r] = self.measured("robustness", r, lambda: design.robustness_row(
+                self.probe, self.padded(r), p.eval_episodes, p.eval_steps, self.speeds_of(r)))
+            if r in STEPPING_REFS:
+                m["stepping"][r] = self.measured("stepping", r, lambda: gait(r, np.zeros(batch)))
+            if r in TRACKING_REFS:
+                m["tracking"][r] = self.measured("tracking", r, lambda: eval_lib.per_speed(at(r, grid)))
+            if r in APEX_REFS:
+                m["apex"][r] = self.measured("apex", r, lambda: gait(r, grid))["foot_lift_per_cycle_m"]
+            if r in STATE_REFS:
+                m["states"][r] = self.kept("states", r, ".npz", lambda: deterministic(r), dass.save_dataset,
+                                           dass.load_dataset)
+        return m
+
+    def measure_finished(self) -> list[str]:
+        """--measure-finished: the measures of every policy whose stage has finished (no training)."""
+        refs = [r for r in REPORT_POLICIES if r.startswith("expert:") or (self.path(r, design.STAGE_FILE)).is_file()]
+        self.measure(refs)
+        return refs
+
+    def report(self, d: Path, policies: list[str]) -> dict:
+        """Every policy's measures (kept ones read back), the figures and summary.md."""
+        m = self.measure(policies)
+        stepping, tracking, apex, states = m["stepping"], m["tracking"], m["apex"], m["states"]
+        design.plot_bars({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
+                         "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
+        design.plot_speed_tracking(tracking, d / "speed_tracking.png")
+        design.plot_bars(apex, "swing apex per cycle (m)", d / "foot_apex.png", line=0.20)
         angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
                   for r in ("expert:in_place", "B")}
         design.plot_pelvis_angvel(angvel, d / "pelvis_angvel.png", dt=self.probe.cfg.control_dt)
         design.plot_phase_portraits({f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
                                      for r in ("D", "E")}, d / "phase_portraits.png")
-        summary = {"robustness": rows, "stepping_0ms": stepping, "speed_tracking": tracking, "foot_apex_m": apex,
-                   "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()}}
+        summary = {"robustness": m["robustness"], "stepping_0ms": stepping, "speed_tracking": tracking,
+                   "foot_apex_m": apex, "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()},
+                   "measured_on": sorted(self.measured_on)}
         (d / "summary.md").write_text(self.summary_markdown(summary))
         (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
         return {"outputs": ["summary.md", "results.json", "stepping.png", "speed_tracking.png", "foot_apex.png",
-                            "pelvis_angvel.png", "phase_portraits.png"],
-                "datasets": [f"parts/{f}" for f in state_files.values()], **summary}
+                            "pelvis_angvel.png", "phase_portraits.png"], **summary}
 
     def summary_markdown(self, s: dict) -> str:
         p = self.p
@@ -416,6 +453,7 @@ class Pipeline:
         lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]
         lines += ["\n## Stage runs\n"] + [f"- {k}: {json.dumps(v.get('summary', {}).get('last', {}))}"
                                            for k, v in self.records.items() if "last" in v.get("summary", {})]
+        lines += [f"\nMeasured on: {', '.join(s['measured_on'])} (each measure's device: {MEASURES}/*.json)."]
         lines += ["\nFigures: stepping.png, pelvis_angvel.png (Fig. 5), phase_portraits.png (Fig. 6), "
                   "foot_apex.png, speed_tracking.png.\n"]
         return "\n".join(lines) + "\n"
@@ -446,6 +484,7 @@ class Args:
     fast: Path = EXPERTS["fast"]
     time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
     stop_after: Literal[STAGES] | None = None  # end this sitting once this stage is done (or found done)
+    measure_finished: bool = False  # only measure the finished policies for the report (no training), then stop
 
 
 def setup_jax() -> None:
@@ -473,8 +512,12 @@ def main(args: Args) -> dict:
     if args.time_budget_s is not None and args.time_budget_s <= 0:
         raise SystemExit(f"--time-budget-s must be > 0, got {args.time_budget_s}")
     try:
-        summary = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s,
-                           stop_after=args.stop_after).run()
+        run = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s, stop_after=args.stop_after)
+        if args.measure_finished:
+            refs = run.measure_finished()
+            print(f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}")
+            return {"measured": refs}
+        summary = run.run()
     except SittingOver as stop:
         print(f"{stop}; {stop.hint}", flush=True)
         raise SystemExit(SITTING_OVER_EXIT) from None

@@ -193,26 +193,43 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     assert record["summary"]["first"]["reward"] == logged[0]["reward"]
 
 
-def test_a_long_stage_keeps_its_parts_and_a_spent_budget_stops_after_the_part_it_finished(tmp_path):
+def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_one_it_finished(tmp_path):
     """The report (longer than one device call at the gpu preset) keeps each measure as it
-    finishes; a sitting whose budget is spent stops after that part, and the next reads it back."""
+    finishes; a sitting whose budget is spent stops after that measure, and the next reads it
+    back. A measure belongs to its policy file: a changed policy is measured again."""
     import time
 
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None, time_budget_s=3600.0)
+    (tmp_path / "A").mkdir()
+    (tmp_path / "A" / "policy.npz").write_bytes(b"policy one")
     calls = []
 
     def measure():
         calls.append(1)
-        return {"mean": np.float32(0.25), "per_speed": {0.4: np.arange(2)}}
+        return {"mean": np.float32(0.25 * len(calls)), "per_speed": {0.4: np.arange(2)}}
 
     pipe.deadline = time.perf_counter() - 1.0  # spent
-    with pytest.raises(pipeline.SittingOver, match="after its part robustness-expert-in_place.json"):
-        pipe.measured(tmp_path, "robustness-expert:in_place", measure)
+    with pytest.raises(pipeline.SittingOver, match="after the measure robustness-A-"):
+        pipe.measured("robustness", "A", measure)
     pipe.deadline = None  # the next sitting
-    got = pipe.measured(tmp_path, "robustness-expert:in_place", measure)
+    got = pipe.measured("robustness", "A", measure)
     assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and len(calls) == 1  # kept, not measured again
-    fresh = pipe.measured(tmp_path, "other", measure)
-    assert fresh == got and len(calls) == 2  # a fresh part reads back as a kept one does
+    stored = json.loads(next((tmp_path / "measures").glob("robustness-A-*.json")).read_text())
+    assert stored["value"] == got and stored["device"].startswith("CPU") and pipe.measured_on == {stored["device"]}
+    assert pipe.measured("stepping", "A", measure) == {"mean": 0.5, "per_speed": {"0.4": [0, 1]}}  # another kind
+    (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again
+    assert pipe.measured("robustness", "A", measure)["mean"] == 0.75 and len(calls) == 3
+    assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list((tmp_path / "measures").glob("*.tmp*"))
+
+
+def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_path, monkeypatch):
+    for name, done in (("A", True), ("B_rl", True), ("B", False), ("F", True)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / ("stage.json" if done else "pending.json")).write_text("{}")
+    asked = []
+    monkeypatch.setattr(pipeline.Pipeline, "measure", lambda self, refs: asked.append(refs))
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
+    assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [["expert:in_place", "A", "B_rl", "F"]]
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
