@@ -356,13 +356,16 @@ class Pipeline:
                 "collection": dataclasses.asdict(p.collection)}
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
+    def measure_path(self, kind: str, ref: str, suffix: str = ".json") -> Path:
+        return self.out / MEASURES / f"{kind}-{ref.replace(':', '-')}-{self.measure_key(ref, kind)}{suffix}"
+
     def kept(self, kind: str, ref: str, suffix: str, compute: Callable, save: Callable, load: Callable):
         """One measure of one policy, kept as --out/measures/KIND-REF-KEY.SUFFIX (KEY: measure_key).
         The report (longer than one device call at the gpu preset) stops after the measure in which
         its time budget ran out and the next sitting goes on from there; --measure-finished fills
         the store ahead, on whichever machine is free, as each policy's stage finishes. A fresh
         measure is read back from its file too, so every sitting sees the same values."""
-        path = self.out / MEASURES / f"{kind}-{ref.replace(':', '-')}-{self.measure_key(ref, kind)}{suffix}"
+        path = self.measure_path(kind, ref, suffix)
         if not path.is_file():
             path.parent.mkdir(parents=True, exist_ok=True)
             value = compute()
