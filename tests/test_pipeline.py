@@ -222,6 +222,33 @@ def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_on
     assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list((tmp_path / "measures").glob("*.tmp*"))
 
 
+def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simulating(tmp_path, monkeypatch):
+    """The report's measures of the in-place expert at the cpu-smoke size: robustness row, stepping
+    and deterministic states are measured once, kept, and a second pass reads the same values."""
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, SHIPPED_EXPERTS, log=lambda *_: None)
+    first = pipe.measure(["expert:in_place"])
+    row, stepping, states = (first[k]["expert:in_place"] for k in ("robustness", "stepping", "states"))
+    assert set(row) == {"no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N"}
+    steps = pipe.p.eval_steps
+    assert all(0 < c["mean"] <= steps and 0 <= c["fall_rate"] <= 1 for c in row.values())  # reward per step <= 1
+    assert row["no_noise"]["mean"] > 0.9 * steps and row["no_noise"]["fall_rate"] == 0  # the expert tracks its gait
+    assert stepping["fall_rate"] == 0 and stepping["foot_lift_per_cycle_m"] > 0.005  # the expert steps in place
+    assert len(states) == pipe.p.collection.per_call and np.all(np.isfinite(states.obs))
+    assert not first["tracking"] and not first["apex"]  # only C, D, D_sparse and E, F have those
+    kept = sorted(f.name.split("-")[0] for f in (tmp_path / pipeline.MEASURES).iterdir())
+    assert kept == ["robustness", "states", "stepping"]
+
+    def no_simulation(*_, **__):
+        raise AssertionError("a kept measure was simulated again")
+
+    monkeypatch.setattr(design, "robustness_row", no_simulation)
+    monkeypatch.setattr(design, "episodes_at", no_simulation)
+    monkeypatch.setattr(design, "collect_grid", no_simulation)
+    again = pipe.measure(["expert:in_place"])
+    assert again["robustness"] == first["robustness"] and again["stepping"] == first["stepping"]
+    assert np.array_equal(again["states"]["expert:in_place"].obs, states.obs)
+
+
 def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_path, monkeypatch):
     for name, done in (("A", True), ("B_rl", True), ("B", False), ("F", True)):
         (tmp_path / name).mkdir()
