@@ -368,9 +368,9 @@ class Pipeline:
         path = self.measure_path(kind, ref, suffix)
         if not path.is_file():
             path.parent.mkdir(parents=True, exist_ok=True)
-            value = compute()
-            save(path.with_suffix(".tmp" + suffix), value)  # a sitting killed mid-write leaves no part
-            path.with_suffix(".tmp" + suffix).rename(path)
+            value, partial = compute(), path.with_suffix(".tmp" + suffix)
+            save(partial, value)  # a sitting killed mid-write leaves no measure under the final name
+            partial.rename(path)
             self.log(f"[measures] {path.name} ({provenance.device_description()})")
             if self.budget_spent():
                 raise SittingOver(f"time budget reached after the measure {path.name}")
