@@ -78,6 +78,7 @@ REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "
 STEPPING_REFS = ("expert:in_place", "B_rl", "B", "B_finetune")  # does B keep stepping where fine-tuning forgets?
 TRACKING_REFS, APEX_REFS = ("C", "D", "D_sparse"), ("E", "F")
 STATE_REFS = ("expert:in_place", "B", "D", "E")  # deterministic states at 0 m/s: Figs. 5 and 6
+MEASURED_REFS = {"stepping": STEPPING_REFS, "tracking": TRACKING_REFS, "apex": APEX_REFS, "states": STATE_REFS}
 MEASURES = "measures"  # the folder of --out that keeps each policy's measures (see Pipeline.kept)
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
 STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
@@ -163,6 +164,11 @@ def check_preset(p: Preset) -> None:
         n = (hi - lo) / step
         if step <= 0 or abs(n - round(n)) > 1e-6:
             raise ValueError(f"{name} {step} must divide the {lo}..{hi} m/s range into whole steps")
+
+
+def measure_kinds(ref: str) -> tuple[str, ...]:
+    """The report's measures of policy REF: its robustness row, and those MEASURED_REFS names it in."""
+    return ("robustness", *(kind for kind, refs in MEASURED_REFS.items() if ref in refs))
 
 
 class Pipeline:
@@ -395,19 +401,19 @@ class Pipeline:
         at = lambda r, speeds: design.episodes_at(self.probe, self.padded(r), speeds, batch, p.eval_steps)  # noqa: E731
         gait = lambda r, speeds: design.gait_measures(at(r, speeds))  # noqa: E731
         deterministic = lambda r: self.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
-        m = {"robustness": {}, "stepping": {}, "tracking": {}, "apex": {}, "states": {}}
+        by_kind = {
+            "robustness": lambda r: self.measured("robustness", r, lambda: design.robustness_row(
+                self.probe, self.padded(r), p.eval_episodes, p.eval_steps, self.speeds_of(r))),
+            "stepping": lambda r: self.measured("stepping", r, lambda: gait(r, np.zeros(batch))),
+            "tracking": lambda r: self.measured("tracking", r, lambda: eval_lib.per_speed(at(r, grid))),
+            "apex": lambda r: self.measured("apex", r, lambda: gait(r, grid))["foot_lift_per_cycle_m"],
+            "states": lambda r: self.kept("states", r, ".npz", lambda: deterministic(r), dass.save_dataset,
+                                          dass.load_dataset),
+        }
+        m = {kind: {} for kind in by_kind}
         for r in refs:
-            m["robustness"][r] = self.measured("robustness", r, lambda: design.robustness_row(
-                self.probe, self.padded(r), p.eval_episodes, p.eval_steps, self.speeds_of(r)))
-            if r in STEPPING_REFS:
-                m["stepping"][r] = self.measured("stepping", r, lambda: gait(r, np.zeros(batch)))
-            if r in TRACKING_REFS:
-                m["tracking"][r] = self.measured("tracking", r, lambda: eval_lib.per_speed(at(r, grid)))
-            if r in APEX_REFS:
-                m["apex"][r] = self.measured("apex", r, lambda: gait(r, grid))["foot_lift_per_cycle_m"]
-            if r in STATE_REFS:
-                m["states"][r] = self.kept("states", r, ".npz", lambda: deterministic(r), dass.save_dataset,
-                                           dass.load_dataset)
+            for kind in measure_kinds(r):
+                m[kind][r] = by_kind[kind](r)
         return m
 
     def measure_finished(self) -> list[str]:

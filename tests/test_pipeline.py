@@ -343,10 +343,9 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monk
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
     # the measures made ahead (--measure-finished) are the ones the report will read, not redo
-    kinds = {"stepping": pipeline.STEPPING_REFS, "tracking": pipeline.TRACKING_REFS, "apex": pipeline.APEX_REFS}
     finished_refs = [r for r in pipeline.REPORT_POLICIES if r.startswith("expert:") or r in finished]
-    expected = {run.measure_path(kind, r).name for r in finished_refs for kind in ("robustness", *kinds)
-                if kind == "robustness" or r in kinds[kind]}
+    expected = {run.measure_path(kind, r).name for r in finished_refs for kind in pipeline.measure_kinds(r)
+                if kind != "states"}  # the state sets are datasets: not shipped
     shipped = {f.name for f in (out / pipeline.MEASURES).glob("*.json")}
     assert shipped and shipped <= expected
     pending = out / unfinished / design.PENDING_FILE
