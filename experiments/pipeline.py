@@ -75,10 +75,12 @@ SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everythin
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
 REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
                    "D_sparse", "E_rl", "E", "F")
-STEPPING_REFS = ("expert:in_place", "B_rl", "B", "B_finetune")  # does B keep stepping where fine-tuning forgets?
-TRACKING_REFS, APEX_REFS = ("C", "D", "D_sparse"), ("E", "F")
-STATE_REFS = ("expert:in_place", "B", "D", "E")  # deterministic states at 0 m/s: Figs. 5 and 6
-MEASURED_REFS = {"stepping": STEPPING_REFS, "tracking": TRACKING_REFS, "apex": APEX_REFS, "states": STATE_REFS}
+MEASURED_REFS = {  # the report's measures besides every policy's robustness row, and whose
+    "stepping": ("expert:in_place", "B_rl", "B", "B_finetune"),  # does B keep stepping where fine-tuning forgets?
+    "tracking": ("C", "D", "D_sparse"),  # speed per command over the grid
+    "apex": ("E", "F"),  # swing-foot apex over the grid
+    "states": ("expert:in_place", "B", "D", "E"),  # deterministic states at 0 m/s: Figs. 5 and 6
+}
 MEASURES = "measures"  # the folder of --out that keeps each policy's measures (see Pipeline.kept)
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
 STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
@@ -228,7 +230,8 @@ class Pipeline:
 
         def policy_at(s):
             ref = refs_by_speed(s)
-            cache.setdefault(ref, self.padded(ref))
+            if ref not in cache:  # each policy file read once per grid
+                cache[ref] = self.padded(ref)
             return cache[ref]
 
         return design.collect_grid(self.probe, policy_at, speeds, keep, self.p.collection, seed, action_std)
