@@ -173,6 +173,18 @@ def measure_kinds(ref: str) -> tuple[str, ...]:
     return ("robustness", *(kind for kind, refs in MEASURED_REFS.items() if ref in refs))
 
 
+def policy_file(out: Path, ref: str, experts: dict[str, Path]) -> Path:
+    """REF's policy file: 'expert:NAME' is a shipped expert, any other REF a stage folder under OUT."""
+    return experts[ref.split(":", 1)[1]] if ref.startswith("expert:") else Path(out) / ref / "policy.npz"
+
+
+def is_finished(out: Path, ref: str, experts: dict[str, Path]) -> bool:
+    """REF names a shipped expert, or a stage under OUT whose record is written (it ran to its end)."""
+    if ref.startswith("expert:"):
+        return ref.split(":", 1)[1] in experts
+    return (Path(out) / ref / design.STAGE_FILE).is_file()
+
+
 class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
@@ -191,20 +203,15 @@ class Pipeline:
         self.measured_on: set[str] = set()  # the devices of the measures the report read
 
     # -- files and policies
-    def path(self, stage: str, name: str = "policy.npz") -> Path:
-        return self.out / stage / name
-
     def policy(self, ref: str) -> networks.Policy:
         """'expert:forward' or a stage name."""
-        path = self.experts[ref.split(":")[1]] if ref.startswith("expert:") else self.path(ref)
-        return networks.load_policy(path)[0]
+        return networks.load_policy(policy_file(self.out, ref, self.experts))[0]
 
     def padded(self, ref: str) -> networks.Policy:
         return networks.pad_policy(self.policy(ref), self.p.pad_hidden)
 
     def checksums(self, refs) -> dict:
-        return {r: design.file_checksum(self.experts[r.split(":")[1]] if r.startswith("expert:") else self.path(r))
-                for r in refs}
+        return {r: design.file_checksum(policy_file(self.out, r, self.experts)) for r in refs}
 
     def remaining_s(self) -> float | None:
         return None if self.deadline is None else self.deadline - time.perf_counter()
@@ -421,7 +428,7 @@ class Pipeline:
 
     def measure_finished(self) -> list[str]:
         """--measure-finished: the measures of every policy whose stage has finished (no training)."""
-        refs = [r for r in REPORT_POLICIES if r.startswith("expert:") or (self.path(r, design.STAGE_FILE)).is_file()]
+        refs = [r for r in REPORT_POLICIES if is_finished(self.out, r, self.experts)]
         self.measure(refs)
         return refs
 

@@ -73,11 +73,7 @@ def _parse(ref: str) -> tuple[str, Path | None]:
 
 
 def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
-    if path is not None:
-        return path.is_file()
-    if name.startswith("expert:"):
-        return name.split(":", 1)[1] in experts
-    return (out / name / "stage.json").is_file()
+    return path.is_file() if path is not None else pl.is_finished(out, name, experts)
 
 
 def main(args: Args) -> dict:

@@ -255,7 +255,7 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
         (tmp_path / name / ("stage.json" if done else "pending.json")).write_text("{}")
     asked = []
     monkeypatch.setattr(pipeline.Pipeline, "measure", lambda self, refs: asked.append(refs))
-    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
     assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [["expert:in_place", "A", "B_rl", "F"]]
 
 
