@@ -257,6 +257,8 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
     monkeypatch.setattr(pipeline.Pipeline, "measure", lambda self, refs: asked.append(refs))
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
     assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [["expert:in_place", "A", "B_rl", "F"]]
+    no_experts = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
+    assert no_experts.measure_finished() == ["A", "B_rl", "F"]  # an expert with no shipped file is not a finished policy
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
