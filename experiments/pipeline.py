@@ -357,7 +357,10 @@ class Pipeline:
 
     # -- the report
     def speeds_of(self, ref: str) -> tuple[float, ...]:
-        if ref in ("expert:in_place", "A", "B_rl", "B", "B_finetune"):
+        """The speeds REF was trained on: an expert's are those it tracks in the guide sets."""
+        if ref.startswith("expert:"):
+            return tuple(s for s in self.full if self.tracking_experts(s) == ref)
+        if ref in ("A", "B_rl", "B", "B_finetune"):
             return (0.0,)
         parts = {"C_mid": lambda s: 0 <= s <= 0.8, "C_back": lambda s: s < 0, "C_fast": lambda s: s > 0.8}
         return tuple(s for s in self.full if parts.get(ref, lambda s: True)(s))

@@ -340,6 +340,12 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monk
     with pytest.raises(pipeline.SittingOver, match=f"reached {unfinished}$"):
         run.run()
     assert list(run.records) == finished and all(r["skipped"] for r in run.records.values())
+    # each policy is measured at the speeds it was trained on, an expert at those it guides
+    full = tuple(run.full)
+    assert run.speeds_of("expert:in_place") == run.speeds_of("B") == (0.0,)
+    assert run.speeds_of("expert:backward") == run.speeds_of("C_back") == tuple(s for s in full if s < 0)
+    assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= 0.8)
+    assert run.speeds_of("expert:fast") == run.speeds_of("C_fast") and tuple(run.speeds_of("D")) == full
     it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
