@@ -232,6 +232,11 @@ class Pipeline:
     def tracking_experts(self, s: float) -> str:
         return "expert:" + ("in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= 0.8 else "fast")
 
+    @staticmethod
+    def c_part(s: float) -> str:
+        """Which of the three stable-pelvis policies that C distils covers speed s."""
+        return "C_back" if s < 0 else "C_fast" if s > 0.8 else "C_mid"
+
     def collect(self, refs_by_speed, speeds, keep: int, seed: int, action_std=None) -> dass.Dataset:
         cache = {}
 
@@ -304,9 +309,7 @@ class Pipeline:
     def run(self) -> dict:
         start = time.perf_counter()
         zero, full = (0.0,), self.full
-        mid = tuple(s for s in full if 0 <= s <= 0.8)
-        back = tuple(s for s in full if s < 0)
-        fast = tuple(s for s in full if s > 0.8)
+        mid, back, fast = (tuple(s for s in full if self.c_part(s) == part) for part in ("C_mid", "C_back", "C_fast"))
         guided = lambda reward, lo, hi, min_reward=0.3: Iteration(reward=reward, speed_range=(lo, hi),  # noqa: E731
                                                                   min_reward=min_reward)
 
@@ -327,9 +330,8 @@ class Pipeline:
             self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
                        lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
                            d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed))
-        by_part = lambda s: "C_back" if s < 0 else "C_fast" if s > 0.8 else "C_mid"  # noqa: E731
         self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
-                   lambda d: self.distill(d, by_part, full, seed=8))
+                   lambda d: self.distill(d, self.c_part, full, seed=8))
         self.stage("D", ["C"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "C", full, (64, 64), seed=9))
         self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
@@ -362,8 +364,9 @@ class Pipeline:
             return tuple(s for s in self.full if self.tracking_experts(s) == ref)
         if ref in ("A", "B_rl", "B", "B_finetune"):
             return (0.0,)
-        parts = {"C_mid": lambda s: 0 <= s <= 0.8, "C_back": lambda s: s < 0, "C_fast": lambda s: s > 0.8}
-        return tuple(s for s in self.full if parts.get(ref, lambda s: True)(s))
+        if ref in ("C_mid", "C_back", "C_fast"):
+            return tuple(s for s in self.full if self.c_part(s) == ref)
+        return tuple(self.full)
 
     # -- measures: each policy's evaluations, kept as they finish
     def measure_key(self, ref: str, kind: str) -> str:
