@@ -64,7 +64,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from dass_mjx import dass, design, networks, ppo, provenance, supervised, train
+from dass_mjx import dass, design, networks, ppo, provenance, reference, supervised, train
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
 
@@ -72,6 +72,7 @@ EXPERT_DIR = Path("dass_mjx/data/experts")
 EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}  # shipped
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
+FAST_ABOVE = reference.GAITS["fast"].speed_range[0]  # m/s: the fast gait (and so C_fast) serves the speeds above it
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
 REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
                    "D_sparse", "E_rl", "E", "F")
@@ -230,12 +231,12 @@ class Pipeline:
 
     # -- building blocks
     def tracking_experts(self, s: float) -> str:
-        return "expert:" + ("in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= 0.8 else "fast")
+        return "expert:" + ("in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= FAST_ABOVE else "fast")
 
     @staticmethod
     def c_part(s: float) -> str:
         """Which of the three stable-pelvis policies that C distils covers speed s."""
-        return "C_back" if s < 0 else "C_fast" if s > 0.8 else "C_mid"
+        return "C_back" if s < 0 else "C_fast" if s > FAST_ABOVE else "C_mid"
 
     def collect(self, refs_by_speed, speeds, keep: int, seed: int, action_std=None) -> dass.Dataset:
         cache = {}
@@ -323,8 +324,9 @@ class Pipeline:
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
         self.stage("B_finetune", ["expert:in_place"], {"iteration": dataclasses.asdict(it_ft)},
                    lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4))
-        for name, speeds, (lo, hi), seed in (("C_mid", mid, (0.0, 0.8), 5), ("C_back", back, (-0.4, 0.0), 6),
-                                             ("C_fast", fast, (0.8, 1.2), 7)):
+        low, high = SPEED_RANGE
+        for name, speeds, (lo, hi), seed in (("C_mid", mid, (0.0, FAST_ABOVE), 5), ("C_back", back, (low, 0.0), 6),
+                                             ("C_fast", fast, (FAST_ABOVE, high), 7)):
             it_c = guided(STABLE, lo, hi)
             experts = sorted({self.tracking_experts(s) for s in speeds})
             self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
