@@ -26,7 +26,8 @@ config holds the checksums of the files it reads, everything downstream of a cha
   report      robustness rows (Table I's four conditions) of every policy, stepping measure,
               figures, summary.md; each policy's measures are kept in --out/measures/ (keyed by
               the policy file and the evaluation settings), and --measure-finished measures every
-              finished policy ahead of the report, e.g. on a CPU while a GPU trains the next stage
+              finished policy ahead of the report, e.g. on a CPU while a GPU trains the next stage,
+              and writes their report into --out/report-finished
 
 Sittings: with --time-budget-s the run stops once that much wall-clock has passed, at the training
 checkpoint of the stage it is in (every 20 PPO iterations), and exits with code 75; the same command
@@ -83,6 +84,8 @@ MEASURED_REFS = {  # the report's measures besides every policy's robustness row
     "states": ("expert:in_place", "B", "D", "E"),  # deterministic states at 0 m/s: Figs. 5 and 6
 }
 MEASURES = "measures"  # the folder of --out that keeps each policy's measures (see Pipeline.kept)
+INTERIM = "report-finished"  # the folder of --out where --measure-finished reports the finished policies
+FIGURE_OF = {"pelvis_angvel.png": "Fig. 5", "phase_portraits.png": "Fig. 6"}  # the paper's figures redrawn
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
 STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
           "report")  # in the order Pipeline.run runs them
@@ -435,54 +438,76 @@ class Pipeline:
         return m
 
     def measure_finished(self) -> list[str]:
-        """--measure-finished: the measures of every policy whose stage has finished (no training)."""
+        """--measure-finished: the measures of every policy whose stage has finished (no training),
+        and the report of those policies in --out/report-finished (what the report stage will
+        write, less what the unfinished policies would add)."""
         refs = [r for r in REPORT_POLICIES if is_finished(self.out, r, self.experts)]
-        self.measure(refs)
+        self.write_report(self.out / INTERIM, self.measure(refs), missing=[r for r in REPORT_POLICIES if r not in refs])
         return refs
 
     def report(self, d: Path, policies: list[str]) -> dict:
         """Every policy's measures (kept ones read back), the figures and summary.md."""
-        m = self.measure(policies)
+        return self.write_report(d, self.measure(policies))
+
+    def write_report(self, d: Path, m: dict, missing=()) -> dict:
+        """summary.md, results.json and the figures of the measures m; a figure is drawn when
+        its policies are measured (all of them, in the report stage)."""
+        d.mkdir(parents=True, exist_ok=True)
         stepping, tracking, apex, states = m["stepping"], m["tracking"], m["apex"], m["states"]
-        design.plot_bars({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
-                         "foot lift per gait cycle (m), 0 m/s", d / "stepping.png")
-        design.plot_speed_tracking(tracking, d / "speed_tracking.png")
-        design.plot_bars(apex, "swing apex per cycle (m)", d / "foot_apex.png", line=0.20)
         angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
-                  for r in ("expert:in_place", "B")}
-        design.plot_pelvis_angvel(angvel, d / "pelvis_angvel.png", dt=self.probe.cfg.control_dt)
-        design.plot_phase_portraits({f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
-                                     for r in ("D", "E")}, d / "phase_portraits.png")
+                  for r in ("expert:in_place", "B") if r in states}
+        portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
+                     for r in ("D", "E") if r in states}
+        dt = self.probe.cfg.control_dt
+        figures = {
+            "stepping.png": ({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
+                             lambda v, path: design.plot_bars(v, "foot lift per gait cycle (m), 0 m/s", path)),
+            "pelvis_angvel.png": (angvel, lambda v, path: design.plot_pelvis_angvel(v, path, dt=dt)),
+            "phase_portraits.png": (portraits, design.plot_phase_portraits),
+            "foot_apex.png": (apex, lambda v, path: design.plot_bars(v, "swing apex per cycle (m)", path, line=0.20)),
+            "speed_tracking.png": (tracking, design.plot_speed_tracking),
+        }
+        drawn = []
+        for name, (data, draw) in figures.items():
+            if data:
+                draw(data, d / name)
+                drawn.append(name)
         summary = {"robustness": m["robustness"], "stepping_0ms": stepping, "speed_tracking": tracking,
                    "foot_apex_m": apex, "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()},
-                   "measured_on": sorted(self.measured_on)}
-        (d / "summary.md").write_text(self.summary_markdown(summary))
+                   "measured_on": sorted(self.measured_on), "not_finished": list(missing)}
+        (d / "summary.md").write_text(self.summary_markdown(summary, drawn))
         (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
-        return {"outputs": ["summary.md", "results.json", "stepping.png", "speed_tracking.png", "foot_apex.png",
-                            "pelvis_angvel.png", "phase_portraits.png"], **summary}
+        return {"outputs": ["summary.md", "results.json", *drawn], **summary}
 
-    def summary_markdown(self, s: dict) -> str:
+    def summary_markdown(self, s: dict, figures: list[str]) -> str:
         p = self.p
-        lines = [f"# Design process A to F ({self.name})\n",
-                 f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
-                 f"{p.eval_episodes} episodes per condition at the policy's speeds; episodes end only by falls.\n",
-                 design.robustness_markdown({k.replace('expert:', 'expert '): v for k, v in s["robustness"].items()}),
-                 "\n## Stepping at 0 m/s (B vs the fine-tuning baseline)\n",
-                 "| policy | foot lift per cycle (m) | pelvis angular velocity (rad/s) | falls |", "|---|---|---|---|"]
-        for r, m in s["stepping_0ms"].items():
-            lines.append(f"| {r} | {m['foot_lift_per_cycle_m']:.3f} | {m['pelvis_angvel']:.3f} | {m['fall_rate']:.2f} |")
-        lines += ["\n## Speed tracking (mean speed per command)\n", "| command | " + " | ".join(s["speed_tracking"]) + " |",
-                  "|---" * (1 + len(s["speed_tracking"])) + "|"]
-        for v in self.full:
-            cells = [f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})" for t in s["speed_tracking"].values()]
-            lines.append(f"| {v:+.2f} | " + " | ".join(cells) + " |")
-        lines += ["\n## Foot apex (E before, F after; F asks for 0.20 m)\n"]
-        lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]
-        lines += ["\n## Stage runs\n"] + [f"- {k}: {json.dumps(v.get('summary', {}).get('last', {}))}"
-                                           for k, v in self.records.items() if "last" in v.get("summary", {})]
+        lines = [f"# Design process A to F ({self.name})\n"]
+        if s["not_finished"]:
+            lines.append(f"Not finished yet, so not in this report: {', '.join(s['not_finished'])}.\n")
+        lines += [f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
+                  f"{p.eval_episodes} episodes per condition at the policy's speeds; episodes end only by falls.\n",
+                  design.robustness_markdown({k.replace('expert:', 'expert '): v for k, v in s["robustness"].items()})]
+        if s["stepping_0ms"]:
+            lines += ["\n## Stepping at 0 m/s (B vs the fine-tuning baseline)\n",
+                      "| policy | foot lift per cycle (m) | pelvis angular velocity (rad/s) | falls |", "|---|---|---|---|"]
+            for r, m in s["stepping_0ms"].items():
+                lines.append(f"| {r} | {m['foot_lift_per_cycle_m']:.3f} | {m['pelvis_angvel']:.3f} | {m['fall_rate']:.2f} |")
+        if s["speed_tracking"]:
+            lines += ["\n## Speed tracking (mean speed per command)\n",
+                      "| command | " + " | ".join(s["speed_tracking"]) + " |", "|---" * (1 + len(s["speed_tracking"])) + "|"]
+            for v in self.full:
+                cells = [f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})"
+                         for t in s["speed_tracking"].values()]
+                lines.append(f"| {v:+.2f} | " + " | ".join(cells) + " |")
+        if s["foot_apex_m"]:
+            lines += ["\n## Foot apex (E before, F after; F asks for 0.20 m)\n"]
+            lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]
+        runs = [f"- {k}: {json.dumps(v['summary']['last'])}" for k, v in self.records.items()
+                if "last" in v.get("summary", {})]
+        if runs:
+            lines += ["\n## Stage runs\n", *runs]
         lines += [f"\nMeasured on: {', '.join(s['measured_on'])} (each measure's device: {MEASURES}/*.json)."]
-        lines += ["\nFigures: stepping.png, pelvis_angvel.png (Fig. 5), phase_portraits.png (Fig. 6), "
-                  "foot_apex.png, speed_tracking.png.\n"]
+        lines += ["\nFigures: " + ", ".join(f"{f} ({FIGURE_OF[f]})" if f in FIGURE_OF else f for f in figures) + ".\n"]
         return "\n".join(lines) + "\n"
 
 
@@ -511,7 +536,7 @@ class Args:
     fast: Path = EXPERTS["fast"]
     time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
     stop_after: Literal[STAGES] | None = None  # end this sitting once this stage is done (or found done)
-    measure_finished: bool = False  # only measure the finished policies for the report (no training), then stop
+    measure_finished: bool = False  # only measure (and report) the finished policies (no training), then stop
 
 
 def setup_jax() -> None:
@@ -542,7 +567,8 @@ def main(args: Args) -> dict:
         run = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s, stop_after=args.stop_after)
         if args.measure_finished:
             refs = run.measure_finished()
-            print(f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}")
+            print(f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}; "
+                  f"their report: {args.out / INTERIM}/summary.md")
             return {"measured": refs}
         summary = run.run()
     except SittingOver as stop:

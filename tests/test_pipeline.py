@@ -12,6 +12,7 @@ import pytest
 
 from dass_mjx import dass, design, networks, ppo, supervised, train
 from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
 from experiments import pipeline
 from experiments.pipeline import PRESETS
 
@@ -253,10 +254,23 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
     for name, done in (("A", True), ("B_rl", True), ("B", False), ("F", True)):
         (tmp_path / name).mkdir()
         (tmp_path / name / ("stage.json" if done else "pending.json")).write_text("{}")
-    asked = []
-    monkeypatch.setattr(pipeline.Pipeline, "measure", lambda self, refs: asked.append(refs))
+    asked, row = [], {c: {"mean": 300.0, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+
+    def measure(self, refs):  # what the report reads, without simulating: a robustness row and F's apex
+        asked.append(refs)
+        return {"robustness": {r: row for r in refs}, "stepping": {}, "tracking": {}, "apex": {"F": 0.21}, "states": {}}
+
+    monkeypatch.setattr(pipeline.Pipeline, "measure", measure)
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
     assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [["expert:in_place", "A", "B_rl", "F"]]
+    # and reports them: the measured policies' rows and figures, the unfinished ones named as missing
+    report = tmp_path / pipeline.INTERIM
+    summary = (report / "summary.md").read_text()
+    assert sorted(f.name for f in report.glob("*.png")) == ["foot_apex.png"]
+    assert "| B_rl | 300.0 +- 1.0" in summary and "- F: 0.210 m" in summary and "## Speed tracking" not in summary
+    missing = [r for r in pipeline.REPORT_POLICIES if r not in ("expert:in_place", "A", "B_rl", "F")]
+    assert f"Not finished yet, so not in this report: {', '.join(missing)}." in summary
+    assert json.loads((report / "results.json").read_text())["not_finished"] == missing
     no_experts = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
     assert no_experts.measure_finished() == ["A", "B_rl", "F"]  # an expert with no shipped file is not a finished policy
 
@@ -356,6 +370,10 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monk
                 if kind != "states"}  # the state sets are datasets: not shipped
     shipped = {f.name for f in (out / pipeline.MEASURES).glob("*.json")}
     assert shipped and shipped <= expected
+    # their report (written by --measure-finished) names the others as not finished yet
+    interim = json.loads((out / pipeline.INTERIM / "results.json").read_text())
+    assert interim["not_finished"] == [r for r in pipeline.REPORT_POLICIES if r not in finished_refs]
+    assert sorted(interim["robustness"]) == sorted(finished_refs)
     pending = out / unfinished / design.PENDING_FILE
     if pending.is_file():  # a PPO stage stopped mid-way ships its config and its last checkpoint
         assert design._jsonable(reached[unfinished]) == json.loads(pending.read_text())
