@@ -275,6 +275,31 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
     assert no_experts.measure_finished() == ["A", "B_rl", "F"]  # an expert with no shipped file is not a finished policy
 
 
+def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
+    """The report stage's write-up from given measures: every section and figure, the values in them."""
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
+    row = {c: {"mean": 350.0, "std": 2.0, "fall_rate": 0.25} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+    gait = {"foot_lift_per_cycle_m": 0.05, "pelvis_angvel": 0.3, "fall_rate": 0.0}
+    per_speed = {round(float(v), 3): {"speed": 0.9 * v, "tracking": 0.8, "fall_rate": 0.0} for v in pipe.full}
+    n = 4 * design.CYCLE
+    states = dass.Dataset(obs=np.random.default_rng(0).normal(size=(n, 85)).astype(np.float32),
+                          action=np.zeros((n, 10), np.float32), speed=np.zeros(n, np.float32),
+                          phase=np.arange(n) % design.CYCLE, episode=np.zeros(n, np.int32), step=np.arange(n),
+                          episode_fell=np.zeros(n, bool), source=np.zeros(n, np.int32), sources=({},))
+    m = {"robustness": {r: row for r in pipeline.REPORT_POLICIES},
+         **{kind: {r: {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}[kind] for r in refs}
+            for kind, refs in pipeline.MEASURED_REFS.items()}}
+    out = pipe.write_report(tmp_path / "report", m)
+    drawn = {"stepping.png", "pelvis_angvel.png", "phase_portraits.png", "foot_apex.png", "speed_tracking.png"}
+    assert set(out["outputs"]) == {"summary.md", "results.json", *drawn} and out["not_finished"] == []
+    assert {f.name for f in (tmp_path / "report").glob("*.png")} == drawn
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "Not finished" not in summary and "| expert in_place | 350.0 +- 2.0 (falls 0.25) |" in summary
+    assert "| B_finetune | 0.050 | 0.300 | 0.00 |" in summary and "- F: 0.200 m" in summary
+    assert f"| {pipe.full[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.full[-1]:+.2f} (falls 0.00)"] * 3) in summary
+    assert "pelvis_angvel.png (Fig. 5)" in summary and "phase_portraits.png (Fig. 6)" in summary
+
+
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_every_preset_passes_its_check(name):
     pipeline.check_preset(PRESETS[name])
