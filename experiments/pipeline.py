@@ -327,10 +327,10 @@ class Pipeline:
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
         self.stage("B_finetune", ["expert:in_place"], {"iteration": dataclasses.asdict(it_ft)},
                    lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4))
-        low, high = SPEED_RANGE
-        for name, speeds, (lo, hi), seed in (("C_mid", mid, (0.0, FAST_ABOVE), 5), ("C_back", back, (low, 0.0), 6),
-                                             ("C_fast", fast, (FAST_ABOVE, high), 7)):
-            it_c = guided(STABLE, lo, hi)
+        # each part's command range is that of the gait whose expert guides it
+        for name, speeds, gait, seed in (("C_mid", mid, "forward", 5), ("C_back", back, "backward", 6),
+                                         ("C_fast", fast, "fast", 7)):
+            it_c = guided(STABLE, *reference.GAITS[gait].speed_range)
             experts = sorted({self.tracking_experts(s) for s in speeds})
             self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
                        lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
