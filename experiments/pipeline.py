@@ -459,6 +459,7 @@ class Pipeline:
         portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
                      for r in ("D", "E") if r in states}
         dt = self.probe.cfg.control_dt
+        accel = {r: design.motor_accel_rms(states[r], dt) for r in ("D", "E") if r in states}  # what E rewards
         figures = {
             "stepping.png": ({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
                              lambda v, path: design.plot_bars(v, "foot lift per gait cycle (m), 0 m/s", path)),
@@ -474,6 +475,7 @@ class Pipeline:
                 drawn.append(name)
         summary = {"robustness": m["robustness"], "stepping_0ms": stepping, "speed_tracking": tracking,
                    "foot_apex_m": apex, "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()},
+                   "motor_accel_rms_0ms": accel,
                    "measured_on": sorted(self.measured_on), "not_finished": list(missing)}
         (d / "summary.md").write_text(self.summary_markdown(summary, drawn))
         (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
@@ -499,6 +501,11 @@ class Pipeline:
                 cells = [f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})"
                          for t in s["speed_tracking"].values()]
                 lines.append(f"| {v:+.2f} | " + " | ".join(cells) + " |")
+        if s["motor_accel_rms_0ms"]:
+            lines += ["\n## Motor acceleration at 0 m/s (D before, E after; E rewards low joint accelerations)\n",
+                      "RMS over the 10 motors of the velocity change between consecutive control steps of the "
+                      "deterministic state sets (those of the phase portraits).\n"]
+            lines += [f"- {k}: {v:.1f} rad/s^2" for k, v in s["motor_accel_rms_0ms"].items()]
         if s["foot_apex_m"]:
             lines += ["\n## Foot apex (E before, F after; F asks for 0.20 m)\n"]
             lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]

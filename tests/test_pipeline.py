@@ -127,6 +127,29 @@ def test_foot_lift_per_cycle_tells_stepping_from_standing():
     assert lift[0] == pytest.approx(0.1, abs=0.005) and lift[1] == 0.0
 
 
+def _state_set(obs, episode, step, phase) -> dass.Dataset:
+    n = len(obs)
+    return dass.Dataset(obs=np.asarray(obs, np.float32), action=np.zeros((n, 10), np.float32),
+                        speed=np.zeros(n, np.float32), phase=np.asarray(phase), episode=np.asarray(episode, np.int32),
+                        step=np.asarray(step, np.int32), episode_fell=np.zeros(n, bool),
+                        source=np.zeros(n, np.int32), sources=({},))
+
+
+def test_motor_accel_rms_differences_consecutive_steps_of_one_episode_only():
+    """Motor velocities rising 2 rad/s^2 in each of two episodes, the second far above the first and
+    numbered on where the first stops, with steps dropped and rows shuffled as a collection keeps
+    them: 2 rad/s^2, from same-episode neighbours alone (a cross-episode pair would add ~1e4)."""
+    dt, steps = 0.03, np.arange(20)
+    episode = (steps >= 10).astype(int)
+    obs = np.zeros((20, 85))
+    obs[:, 21:31] = (2.0 * steps * dt + 300.0 * episode)[:, None]
+    keep = np.random.default_rng(0).permutation(np.setdiff1d(steps, [3, 4, 15]))  # pairs survive around gaps
+    ds = _state_set(obs[keep], episode[keep], steps[keep], np.zeros(len(keep), int))  # first half: not mirrored
+    assert design.motor_accel_rms(ds, dt) == pytest.approx(2.0, rel=1e-4)
+    with pytest.raises(ValueError, match="no two consecutive steps"):
+        design.motor_accel_rms(_state_set(obs[::2], episode[::2], steps[::2], np.zeros(10, int)), dt)
+
+
 # ---------------------------------------------------------------------------------------------
 # Training (one tiny env shared by both tests)
 
@@ -298,6 +321,8 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     assert "| B_finetune | 0.050 | 0.300 | 0.00 |" in summary and "- F: 0.200 m" in summary
     assert f"| {pipe.full[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.full[-1]:+.2f} (falls 0.00)"] * 3) in summary
     assert "pelvis_angvel.png (Fig. 5)" in summary and "phase_portraits.png (Fig. 6)" in summary
+    accel = design.motor_accel_rms(states, pipe.probe.cfg.control_dt)  # one state set for both: equal
+    assert out["motor_accel_rms_0ms"] == {"D": accel, "E": accel} and f"- E: {accel:.1f} rad/s^2" in summary
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
