@@ -305,10 +305,7 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     gait = {"foot_lift_per_cycle_m": 0.05, "pelvis_angvel": 0.3, "fall_rate": 0.0}
     per_speed = {round(float(v), 3): {"speed": 0.9 * v, "tracking": 0.8, "fall_rate": 0.0} for v in pipe.full}
     n = 4 * design.CYCLE
-    states = dass.Dataset(obs=np.random.default_rng(0).normal(size=(n, 85)).astype(np.float32),
-                          action=np.zeros((n, 10), np.float32), speed=np.zeros(n, np.float32),
-                          phase=np.arange(n) % design.CYCLE, episode=np.zeros(n, np.int32), step=np.arange(n),
-                          episode_fell=np.zeros(n, bool), source=np.zeros(n, np.int32), sources=({},))
+    states = _state_set(np.random.default_rng(0).normal(size=(n, 85)), np.zeros(n), np.arange(n), np.arange(n) % design.CYCLE)
     m = {"robustness": {r: row for r in pipeline.REPORT_POLICIES},
          **{kind: {r: {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}[kind] for r in refs}
             for kind, refs in pipeline.MEASURED_REFS.items()}}
