@@ -155,6 +155,7 @@ class EnvState:
     task: Task
     prev_motor_vel: jax.Array
     swing_apex: jax.Array  # (2,) highest foot height since each foot last touched the ground
+    cycle_lift: jax.Array  # (2,) highest foot height in this gait cycle; inf in the cycle a reset enters mid-way
     rng: jax.Array
     # Logging: the return/length of the last finished episode of this robot, and counters.
     episode_return: jax.Array
@@ -310,7 +311,8 @@ def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
     return EnvState(
         data=data, obs=observe(params, robot_obs, phase, cycle, yaw, origin, task.speed), reward=zero,
         done=jp.bool_(False), truncated=jp.bool_(False), step_count=jp.int32(0), phase=phase, cycle=cycle, yaw=yaw,
-        origin=origin, task=task, prev_motor_vel=data.qvel[_L.motor_qvel], swing_apex=jp.zeros(2), rng=k_next,
+        origin=origin, task=task, prev_motor_vel=data.qvel[_L.motor_qvel], swing_apex=jp.zeros(2),
+        cycle_lift=jp.full(2, jp.inf), rng=k_next,
         episode_return=zero, episode_length=jp.int32(0), last_return=zero, last_length=jp.int32(0),
         episodes_done=jp.int32(0), nan_resets=jp.int32(0),
         info={"speed_forward": zero, "foot_lift": jp.zeros(2), "tracking": zero},
@@ -371,10 +373,12 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     motor_vel = data.qvel[_L.motor_qvel]
     on_ground = heights.max(axis=0) < 0.01  # feet that touched down during this control step
     apex_now = jp.maximum(state.swing_apex, heights.max(axis=0))
+    lift_now = jp.maximum(state.cycle_lift, heights.max(axis=0))
+    cycle_end = cycle != state.cycle
     inputs = rewards_lib.RewardInputs(
         qpos=data.qpos, qvel=data.qvel, ref_qpos=ref_q, ref_qvel=ref_v, yaw=state.yaw, speed=state.task.speed,
         motor_accel=(motor_vel - state.prev_motor_vel) / cfg.control_dt, touchdown=on_ground & (state.swing_apex > 0.03),
-        swing_apex=apex_now, clearance_height=cfg.clearance_height,
+        swing_apex=apex_now, cycle_end=cycle_end, cycle_lift=lift_now, clearance_height=cfg.clearance_height,
     )
     terms = rewards_lib.evaluate(cfg.reward, inputs)
     reward = jp.where(finite, sum(w * terms[name] for name, w in cfg.reward), 0.0)
@@ -388,7 +392,8 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     return state.replace(
         data=data, obs=observe(params, robot_obs, phase, cycle, state.yaw, state.origin, state.task.speed),
         reward=reward, done=done, truncated=truncated & ~(fell | low_reward | ~finite), step_count=step_count,
-        phase=phase, cycle=cycle, prev_motor_vel=motor_vel, swing_apex=jp.where(on_ground, 0.0, apex_now), rng=rng,
+        phase=phase, cycle=cycle, prev_motor_vel=motor_vel, swing_apex=jp.where(on_ground, 0.0, apex_now),
+        cycle_lift=jp.where(cycle_end, 0.0, lift_now), rng=rng,
         episode_return=episode_return, episode_length=state.episode_length + 1,
         nan_resets=state.nan_resets + (~finite).astype(jp.int32),
         info={"speed_forward": rotate_z(data.qvel[0:3], -state.yaw)[0], "foot_lift": apex_now,

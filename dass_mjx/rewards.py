@@ -33,6 +33,8 @@ class RewardInputs:
     motor_accel: jax.Array  # (10,) over the last control step
     touchdown: jax.Array  # (2,) feet that landed in this control step after a swing
     swing_apex: jax.Array  # (2,) highest foot height of the current/last swing
+    cycle_end: jax.Array  # a gait cycle ended with this control step
+    cycle_lift: jax.Array  # (2,) highest foot height over the gait cycle so far (inf: not judged)
     clearance_height: float = struct.field(pytree_node=False, default=0.2)
 
 
@@ -89,6 +91,14 @@ def foot_clearance(x: RewardInputs):
     return -jp.sum(jp.where(x.touchdown, shortfall, 0.0))
 
 
+def foot_lift(x: RewardInputs):
+    """Penalty at the end of each gait cycle for each foot whose highest point over the cycle is
+    below the asked height (m short of it). Each foot swings once per cycle, so this judges every
+    step; unlike foot_clearance, shuffling low or standing still pays it in full."""
+    shortfall = jp.maximum(x.clearance_height - x.cycle_lift, 0.0)
+    return -jp.where(x.cycle_end, jp.sum(shortfall), 0.0)
+
+
 def zero(x: RewardInputs):
     """Pure imitation: no reward at all."""
     return jp.float32(0.0)
@@ -101,6 +111,7 @@ TERMS = {
     "speed": speed,
     "joint_accel": joint_accel,
     "foot_clearance": foot_clearance,
+    "foot_lift": foot_lift,
     "zero": zero,
 }
 

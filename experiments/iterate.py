@@ -17,7 +17,7 @@ normalizer; the critic starts fresh) on the new reward without DASS: the paper's
 baseline, which tends to forget the previous motion.
 
 Reward terms (dass_mjx.rewards.TERMS): tracking, stable_pelvis, velocity, joint_accel,
-foot_clearance, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the step reward
+foot_clearance, foot_lift, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the step reward
 falls below it (the paper's 0.3 for rewards in [0, 1]; pass --min-reward None for penalties).
 """
 

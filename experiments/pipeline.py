@@ -20,8 +20,8 @@ config holds the checksums of the files it reads, everything downstream of a cha
   D_sparse    the same from speeds 0.4 m/s apart
   E_rl        low joint accelerations only (joint_accel), guided by DASS tuples of D
   E           E_rl compressed to (64, 64)
-  F           foot clearance: stable pelvis + 5 x foot_clearance (the penalty alone is 0 between
-              touchdowns and would reward standing; the stable-pelvis term keeps it walking at the
+  F           higher steps: stable pelvis + 20 x foot_lift (per gait cycle and foot, the metres its
+              highest point falls short of 20 cm; the stable-pelvis term keeps it walking at the
               command), guided by DASS tuples of E
   report      robustness rows (Table I's four conditions) of every policy, stepping measure,
               figures, summary.md; each policy's measures are kept in --out/measures/ (keyed by
@@ -74,6 +74,10 @@ EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", 
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 FAST_ABOVE = reference.GAITS["fast"].speed_range[0]  # m/s: the fast gait (and so C_fast) serves the speeds above it
+# F's weight: at E's 5 cm lift, 20 x 0.3 m short per 28-step cycle is about 0.2 per step against
+# the stable-pelvis term's 0.75. (5 x foot_clearance, about 0.05 per step, and blind to lifts below
+# 3 cm, left the gpu run's apex where E had it: docs/pipeline-gpu/F-touchdown.)
+F_LIFT_WEIGHT = 20.0
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
 REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
                    "D_sparse", "E_rl", "E", "F")
@@ -346,7 +350,7 @@ class Pipeline:
                    lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11))
         self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
-        it_f = guided(STABLE + (("foot_clearance", 5.0),), *SPEED_RANGE, min_reward=None)
+        it_f = guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None)
         self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
                    lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13))
         policies = list(REPORT_POLICIES)

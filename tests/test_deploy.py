@@ -119,7 +119,8 @@ def test_tracking_reward_matches_rewards_tracking(deployed):
         yaw = rng.uniform(-np.pi, np.pi)
         inputs = rewards.RewardInputs(qpos=jp.asarray(qpos), qvel=jp.asarray(qvel), ref_qpos=jp.asarray(ref_qpos),
                                       ref_qvel=jp.zeros(L.nv), yaw=jp.asarray(yaw), speed=jp.asarray(0.4),
-                                      motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2))
+                                      motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2),
+                                      cycle_end=jp.bool_(False), cycle_lift=jp.zeros(2))
         expected = float(rewards.tracking(inputs))
         assert deployed.tracking_reward(qpos, qvel, ref_qpos, yaw) == pytest.approx(expected, abs=1e-5)
 

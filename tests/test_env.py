@@ -59,7 +59,8 @@ def _inputs_from_reference(params, phase, joint_error=0.0):
     q, v = E.reference_state(params, jp.float32(0.4), phase, 0, jp.float32(0.3), jp.zeros(2))
     noisy = q.at[L.motor_qpos].add(joint_error)
     return rewards.RewardInputs(qpos=noisy, qvel=v, ref_qpos=q, ref_qvel=v, yaw=jp.float32(0.3), speed=jp.float32(0.4),
-                                motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2))
+                                motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2),
+                                cycle_end=jp.bool_(False), cycle_lift=jp.zeros(2))
 
 
 def test_tracking_reward_maximal_on_reference_and_falls_with_error(params):
@@ -177,3 +178,33 @@ def test_brax_adapter_steps_like_the_functional_env(params):
     assert brax_env.observation_size == E.OBS_SIZE and brax_env.action_size == 10
     s2 = jax.jit(brax_env.step)(s, jp.zeros(10))
     assert s2.obs.shape == (E.OBS_SIZE,) and np.isfinite(float(s2.reward)) and "truncation" in s2.info
+
+
+def test_foot_lift_penalizes_each_foot_short_of_the_height_once_per_cycle(params):
+    x = _inputs_from_reference(params, 5).replace(cycle_lift=jp.array([0.05, 0.25]))
+    assert float(rewards.foot_lift(x)) == 0.0  # mid-cycle: nothing
+    end = x.replace(cycle_end=jp.bool_(True))
+    assert float(rewards.foot_lift(end)) == pytest.approx(-0.15)  # only the low foot, by its shortfall
+    assert float(rewards.foot_lift(end.replace(cycle_lift=jp.zeros(2)))) == pytest.approx(-0.4)  # standing pays in full
+    assert float(rewards.foot_lift(end.replace(cycle_lift=jp.full(2, jp.inf)))) == 0.0  # a cycle entered mid-way
+
+
+def test_cycle_lift_is_the_highest_foot_height_of_the_cycle(params, run):
+    """Unjudged (inf) in the cycle a reset enters, 0 after each cycle's last step, then rising
+    with the feet: never below their height at the end of a control step."""
+    reset, step = run
+    s = reset(params, jax.random.split(jax.random.PRNGKey(9), 4))
+    assert np.all(np.isinf(np.asarray(s.cycle_lift)))
+    judged, prev = np.zeros(4, bool), np.asarray(s.cycle_lift)
+    for _ in range(E.PHASES + 6):
+        cycle = np.asarray(s.cycle)
+        s = step(params, s, jp.zeros((4, 10)))
+        lift, ended = np.asarray(s.cycle_lift), np.asarray(s.cycle) != cycle
+        heights = np.asarray(jax.vmap(E.foot_heights)(s.data))
+        np.testing.assert_array_equal(lift[ended], 0.0)
+        going = ~ended & judged
+        assert np.all(lift[going] >= prev[going]) and np.all(lift[going] >= heights[going] - 1e-6)
+        assert np.all(np.isinf(lift[~ended & ~judged]))
+        judged |= ended
+        prev = lift
+    assert judged.all()
