@@ -16,9 +16,10 @@ from the fixed DASS set), so both counts are equal per update, as in the paper; 
 normalizer; the critic starts fresh) on the new reward without DASS: the paper's fine-tuning
 baseline, which tends to forget the previous motion.
 
-Reward terms (dass_mjx.rewards.TERMS): tracking, stable_pelvis, velocity, joint_accel,
-foot_clearance, foot_lift, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the step reward
-falls below it (the paper's 0.3 for rewards in [0, 1]; pass --min-reward None for penalties).
+Reward terms (dass_mjx.rewards.TERMS): tracking, stable_pelvis, velocity, speed, joint_accel,
+foot_clearance, foot_lift, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the
+step reward falls below it (the paper's 0.3 for rewards in [0, 1]; pass --min-reward None for
+penalties).
 """
 
 from __future__ import annotations

@@ -189,22 +189,29 @@ def test_foot_lift_penalizes_each_foot_short_of_the_height_once_per_cycle(params
     assert float(rewards.foot_lift(end.replace(cycle_lift=jp.full(2, jp.inf)))) == 0.0  # a cycle entered mid-way
 
 
-def test_cycle_lift_is_the_highest_foot_height_of_the_cycle(params, run):
-    """Unjudged (inf) in the cycle a reset enters, 0 after each cycle's last step, then rising
-    with the feet: never below their height at the end of a control step."""
+def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_point(params, run):
+    """Stepped with foot_lift as the whole reward: cycle_lift is unjudged (inf) in the cycle a reset
+    enters, 0 after each cycle's last step, and rises with the feet in between (never below their
+    height at the end of a control step); the reward is 0 except at the end of a judged cycle,
+    where it is minus the feet's shortfall from 20 cm, at most that of the cycle's last state."""
     reset, step = run
-    s = reset(params, jax.random.split(jax.random.PRNGKey(9), 4))
+    lift_params = E.make_params(dataclasses.replace(params.cfg, reward=(("foot_lift", 1.0),), min_reward=None))
+    s = reset(lift_params, jax.random.split(jax.random.PRNGKey(9), 4))
     assert np.all(np.isinf(np.asarray(s.cycle_lift)))
-    judged, prev = np.zeros(4, bool), np.asarray(s.cycle_lift)
-    for _ in range(E.PHASES + 6):
+    judged, prev, paid = np.zeros(4, bool), np.asarray(s.cycle_lift), 0
+    for _ in range(2 * E.PHASES + 1):  # two cycle ends each: the first unjudged, the second paid
         cycle = np.asarray(s.cycle)
-        s = step(params, s, jp.zeros((4, 10)))
-        lift, ended = np.asarray(s.cycle_lift), np.asarray(s.cycle) != cycle
+        s = step(lift_params, s, jp.zeros((4, 10)))
+        lift, reward, ended = np.asarray(s.cycle_lift), np.asarray(s.reward), np.asarray(s.cycle) != cycle
         heights = np.asarray(jax.vmap(E.foot_heights)(s.data))
         np.testing.assert_array_equal(lift[ended], 0.0)
+        np.testing.assert_array_equal(reward[~(ended & judged)], 0.0)
+        bound = np.maximum(0.2 - np.maximum(prev, heights), 0.0).sum(axis=1)  # the cycle's max is no lower
+        paid += int(np.sum(ended & judged))
+        assert np.all(reward[ended & judged] < 0) and np.all(-reward[ended & judged] <= bound[ended & judged] + 1e-6)
         going = ~ended & judged
         assert np.all(lift[going] >= prev[going]) and np.all(lift[going] >= heights[going] - 1e-6)
         assert np.all(np.isinf(lift[~ended & ~judged]))
         judged |= ended
         prev = lift
-    assert judged.all()
+    assert judged.all() and paid >= 4
