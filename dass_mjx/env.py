@@ -371,9 +371,10 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     robot_obs = jp.where(finite, robot_obs, 0.0)
 
     motor_vel = data.qvel[_L.motor_qvel]
-    on_ground = heights.max(axis=0) < 0.01  # feet that touched down during this control step
-    apex_now = jp.maximum(state.swing_apex, heights.max(axis=0))
-    lift_now = jp.maximum(state.cycle_lift, heights.max(axis=0))
+    step_high = heights.max(axis=0)  # (2,) each foot's highest point over this control step's substeps
+    on_ground = step_high < 0.01  # feet that stayed on the ground through this control step
+    apex_now = jp.maximum(state.swing_apex, step_high)
+    lift_now = jp.maximum(state.cycle_lift, step_high)
     cycle_end = cycle != state.cycle
     inputs = rewards_lib.RewardInputs(
         qpos=data.qpos, qvel=data.qvel, ref_qpos=ref_q, ref_qvel=ref_v, yaw=state.yaw, speed=state.task.speed,

@@ -206,7 +206,8 @@ def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_poin
         heights = np.asarray(jax.vmap(E.foot_heights)(s.data))
         np.testing.assert_array_equal(lift[ended], 0.0)
         np.testing.assert_array_equal(reward[~(ended & judged)], 0.0)
-        bound = np.maximum(0.2 - np.maximum(prev, heights), 0.0).sum(axis=1)  # the cycle's max is no lower
+        short = lift_params.cfg.clearance_height - np.maximum(prev, heights)  # the cycle's max is no lower
+        bound = np.maximum(short, 0.0).sum(axis=1)
         paid += int(np.sum(ended & judged))
         assert np.all(reward[ended & judged] < 0) and np.all(-reward[ended & judged] <= bound[ended & judged] + 1e-6)
         going = ~ended & judged
