@@ -213,12 +213,11 @@ def unmirrored_motors(ds: dass.Dataset) -> tuple[np.ndarray, np.ndarray]:
     return np.where(second, mq, q), np.where(second, mv, v)
 
 
-def motor_accel_rms(ds: dass.Dataset, dt: float, velocities: np.ndarray | None = None) -> float:
+def motor_accel_rms(ds: dass.Dataset, dt: float) -> float:
     """RMS motor acceleration (rad/s^2) over the consecutive control steps a state set holds: the
     finite difference of the unmirrored motor velocities between steps t and t + 1 of one episode
-    (a collection keeps a subset of the visited steps, so only the pairs that survived count).
-    velocities: unmirrored_motors(ds)[1] when the caller has it already."""
-    v = unmirrored_motors(ds)[1] if velocities is None else velocities
+    (a collection keeps a subset of the visited steps, so only the pairs that survived count)."""
+    _, v = unmirrored_motors(ds)
     index = {(int(s), int(e), int(t)): i for i, (s, e, t) in enumerate(zip(ds.source, ds.episode, ds.step))}
     pairs = [(i, index[(s, e, t + 1)]) for (s, e, t), i in index.items() if (s, e, t + 1) in index]
     if not pairs:

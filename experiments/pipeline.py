@@ -460,10 +460,10 @@ class Pipeline:
         stepping, tracking, apex, states = m["stepping"], m["tracking"], m["apex"], m["states"]
         angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
                   for r in ("expert:in_place", "B") if r in states}
-        motors = {r: design.unmirrored_motors(states[r]) for r in ("D", "E") if r in states}
-        portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": qv for r, qv in motors.items()}
+        portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
+                     for r in ("D", "E") if r in states}
         dt = self.probe.cfg.control_dt
-        accel = {r: design.motor_accel_rms(states[r], dt, v) for r, (_, v) in motors.items()}  # what E rewards
+        accel = {r: design.motor_accel_rms(states[r], dt) for r in ("D", "E") if r in states}  # what E rewards
         figures = {
             "stepping.png": ({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
                              lambda v, path: design.plot_bars(v, "foot lift per gait cycle (m), 0 m/s", path)),
