@@ -378,29 +378,16 @@ def test_shipped_cpu_run_resumes_as_done(tmp_path):
         pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, stop_after="Dsparse")
 
 
-def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monkeypatch):
-    """docs/pipeline-gpu is a run in progress: each finished stage's recorded config is the one the
-    gpu preset builds, so the next sitting skips them all and goes on at the first unfinished stage
-    instead of redoing any. A pending stage's config is the gpu preset's too, so its shipped
-    checkpoint is resumed, not discarded."""
+def test_shipped_gpu_run_is_complete(tmp_path):
+    """docs/pipeline-gpu, made over several sittings on H100s, H200s and the CPU, is one run of the
+    gpu preset: every stage's recorded config is the one the preset builds, so the same command
+    skips them all (the time budget is spent at once: a stage that would rerun stops the test)."""
     out = tmp_path / "pipeline-gpu"
     shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
-    finished = [s for s in pipeline.STAGES if (out / s / design.STAGE_FILE).is_file()]
-    assert finished == list(pipeline.STAGES[:len(finished)]) and len(finished) < len(pipeline.STAGES)
-    unfinished = pipeline.STAGES[len(finished)]
-    real_run_stage, reached = design.run_stage, {}
-
-    def run_stage_until_unfinished(root, name, config, fn, log):
-        if not design.stage_is_current(root / name, config):
-            reached[name] = config
-            raise pipeline.SittingOver(f"reached {name}")
-        return real_run_stage(root, name, config, fn, log)
-
-    monkeypatch.setattr(design, "run_stage", run_stage_until_unfinished)
-    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None)
-    with pytest.raises(pipeline.SittingOver, match=f"reached {unfinished}$"):
-        run.run()
-    assert list(run.records) == finished and all(r["skipped"] for r in run.records.values())
+    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
+    summary = run.run()
+    assert list(summary["stages"]) == list(pipeline.STAGES)
+    assert all(s["skipped"] for s in summary["stages"].values())
     # each policy is measured at the speeds it was trained on, an expert at those it guides
     full = tuple(run.full)
     assert run.speeds_of("expert:in_place") == run.speeds_of("B") == (0.0,)
@@ -411,20 +398,11 @@ def test_shipped_gpu_run_continues_where_its_last_sitting_stopped(tmp_path, monk
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
                 "stage": {"iteration": dataclasses.asdict(it_b)}}
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
-    # the measures made ahead (--measure-finished) are the ones the report will read, not redo
-    finished_refs = [r for r in pipeline.REPORT_POLICIES if r.startswith("expert:") or r in finished]
-    expected = {run.measure_path(kind, r).name for r in finished_refs for kind in pipeline.measure_kinds(r)
+    # the report read every policy's measures, and they are shipped beside it
+    expected = {run.measure_path(kind, r).name for r in pipeline.REPORT_POLICIES for kind in pipeline.measure_kinds(r)
                 if kind != "states"}  # the state sets are datasets: not shipped
-    shipped = {f.name for f in (out / pipeline.MEASURES).glob("*.json")}
-    assert shipped and shipped <= expected
-    # their report (written by --measure-finished) names the others as not finished yet
-    interim = json.loads((out / pipeline.INTERIM / "results.json").read_text())
-    assert interim["not_finished"] == [r for r in pipeline.REPORT_POLICIES if r not in finished_refs]
-    assert sorted(interim["robustness"]) == sorted(finished_refs)
-    pending = out / unfinished / design.PENDING_FILE
-    if pending.is_file():  # a PPO stage stopped mid-way ships its config and its last checkpoint
-        assert design._jsonable(reached[unfinished]) == json.loads(pending.read_text())
-        assert list((out / unfinished / "run" / "checkpoints").iterdir())
+    assert {f.name for f in (out / pipeline.MEASURES).glob("*.json")} == expected
+    assert (out / "report" / "summary.md").read_text().startswith("# Design process A to F (gpu)")
 
 
 def _run_in_progress(tmp_path) -> Path:
