@@ -93,6 +93,7 @@ FIGURE_OF = {"pelvis_angvel.png": "Fig. 5", "phase_portraits.png": "Fig. 6"}  # 
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
 STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
           "report")  # in the order Pipeline.run runs them
+POLICY_STAGES = STAGES[:-1]  # those that make a policy.npz
 
 
 class SittingOver(Exception):
@@ -375,7 +376,10 @@ class Pipeline:
             return (0.0,)
         if ref in ("C_mid", "C_back", "C_fast"):
             return tuple(s for s in self.full if self.c_part(s) == ref)
-        return tuple(self.full)
+        if ref in POLICY_STAGES:
+            return tuple(self.full)
+        # a silent fallback measured a 0 m/s policy over the whole grid once: name what is known
+        raise ValueError(f"{ref!r} is neither a stage with a policy ({', '.join(POLICY_STAGES)}) nor 'expert:NAME'")
 
     # -- measures: each policy's evaluations, kept as they finish
     def measure_key(self, ref: str, kind: str) -> str:

@@ -3,7 +3,8 @@ python -m experiments.stage_report --out docs/pipeline-gpu --stages expert:in_pl
 python -m experiments.stage_report --out docs/pipeline-gpu --stages B_rl=runs/B_rl-w1/policy.npz
 
 A stage given as NAME=PATH measures the policy file PATH as stage NAME would be measured (at its
-speeds): a policy trained outside the pipeline, compared on equal terms.
+speeds): a policy trained outside the pipeline, compared on equal terms. NAME must be one of the
+pipeline's stages or an expert, since it decides the speeds.
 
 For each stage (or 'expert:NAME'), at the speeds it was trained on, the report's two measures: the
 gait (foot lift per gait cycle, pelvis angular velocity, falls, speed, tracking; 4 x episodes robots
@@ -79,6 +80,11 @@ def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
 def main(args: Args) -> dict:
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
+    names = {ref: _parse(ref)[0] for ref in args.stages}
+    unknown = [ref for ref, name in names.items() if name not in pl.POLICY_STAGES and not name.startswith("expert:")]
+    if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
+        raise SystemExit(f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
+                         f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz")
     run, refs = open_run(args.out, args.stages, args.preset)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
               "episodes": args.episodes, "eval_steps": run.p.eval_steps}

@@ -422,6 +422,12 @@ def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_an
         stage_report.main(args)
     with pytest.raises(SystemExit, match="--episodes"):
         stage_report.main(dataclasses.replace(args, stages=("B_rl",), episodes=0))
+    # a name that is no stage would say nothing of the speeds to measure at
+    policy = REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz"
+    with pytest.raises(SystemExit, match=r"expert:NAME: \['B_rl_r1=.*policy.npz'\]"):
+        stage_report.main(dataclasses.replace(args, stages=("B_rl", f"B_rl_r1={policy}")))
+    with pytest.raises(ValueError, match="'B_rl_r1' is neither a stage"):
+        pipeline.Pipeline("gpu", args.out, SHIPPED_EXPERTS).speeds_of("B_rl_r1")
 
 
 def test_stage_report_measures_a_policy_file_as_the_named_stage(monkeypatch):
