@@ -187,6 +187,11 @@ def policy_file(out: Path, ref: str, experts: dict[str, Path]) -> Path:
     return experts[ref.split(":", 1)[1]] if ref.startswith("expert:") else Path(out) / ref / "policy.npz"
 
 
+def is_policy_ref(ref: str) -> bool:
+    """REF names a policy: 'expert:NAME' or a stage that writes one."""
+    return ref.startswith("expert:") or ref in POLICY_STAGES
+
+
 def is_finished(out: Path, ref: str, experts: dict[str, Path]) -> bool:
     """REF names a shipped expert, or a stage under OUT whose record is written (it ran to its end)."""
     if ref.startswith("expert:"):
@@ -370,16 +375,15 @@ class Pipeline:
     # -- the report
     def speeds_of(self, ref: str) -> tuple[float, ...]:
         """The speeds REF was trained on: an expert's are those it tracks in the guide sets."""
+        if not is_policy_ref(ref):  # an unknown name must not fall back to the whole grid
+            raise ValueError(f"{ref!r} is neither a stage with a policy ({', '.join(POLICY_STAGES)}) nor 'expert:NAME'")
         if ref.startswith("expert:"):
             return tuple(s for s in self.full if self.tracking_experts(s) == ref)
         if ref in ("A", "B_rl", "B", "B_finetune"):
             return (0.0,)
         if ref in ("C_mid", "C_back", "C_fast"):
             return tuple(s for s in self.full if self.c_part(s) == ref)
-        if ref in POLICY_STAGES:
-            return tuple(self.full)
-        # a silent fallback measured a 0 m/s policy over the whole grid once: name what is known
-        raise ValueError(f"{ref!r} is neither a stage with a policy ({', '.join(POLICY_STAGES)}) nor 'expert:NAME'")
+        return tuple(self.full)
 
     # -- measures: each policy's evaluations, kept as they finish
     def measure_key(self, ref: str, kind: str) -> str:

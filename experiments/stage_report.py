@@ -80,8 +80,7 @@ def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
 def main(args: Args) -> dict:
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
-    names = {ref: _parse(ref)[0] for ref in args.stages}
-    unknown = [ref for ref, name in names.items() if name not in pl.POLICY_STAGES and not name.startswith("expert:")]
+    unknown = [ref for ref in args.stages if not pl.is_policy_ref(_parse(ref)[0])]
     if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
         raise SystemExit(f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
                          f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz")
