@@ -2,8 +2,8 @@
 
     python -m benchmarks                    # full sizes for this backend (GPU: hours of compile-free
                                             # work are minutes; CPU: tens of minutes)
-    python -m benchmarks --quick            # smoke run, tiny sizes (what CI runs)
-    python -m benchmarks --quick --results-dir /tmp/bench   # results elsewhere (CI does this)
+    python -m benchmarks --quick            # smoke run, tiny sizes, into a new temporary folder
+    python -m benchmarks --quick --results-dir /tmp/bench   # smoke results there (CI does this)
     python -m benchmarks --only physics training            # a subset
 
 physics, env_overhead and training run here (each writes its JSON); DASS collection and
@@ -11,6 +11,11 @@ compression run through benchmarks.dass.main; the numpy policy latency runs as a
 since it pins its process to one core. The timestep study is not part of the suite (it is a model
 study, not a throughput figure): run `python -m benchmarks.timestep_study` on its own. Nor is time
 to walk (minutes of GPU training per seed): `python -m benchmarks.time_to_walk --seeds 0 1 2`.
+
+A smoke run never writes into benchmarks/results: its numbers are not results, and some of its
+benchmarks (dass, policy_latency) and the summary (SUMMARY.md, scaling.png) write under the names
+of the committed files. Without --results-dir it writes into a new temporary folder (printed);
+--results-dir benchmarks/results with --quick is refused.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -92,9 +98,23 @@ def parse_args(argv=None):
     return parser.parse_args(argv)
 
 
+def smoke_results_dir(results_dir: Path | None) -> Path:
+    """Where a --quick run writes: the folder asked for, else a new temporary one; never the
+    committed benchmarks/results."""
+    if results_dir is None:
+        return Path(tempfile.mkdtemp(prefix="dass-mjx-bench-quick-"))
+    if results_dir.resolve() == common.RESULTS_DIR.resolve():
+        raise SystemExit(f"--results-dir {results_dir} with --quick: a smoke run would overwrite the committed "
+                         "results there; give another folder or leave --results-dir out (a temporary folder)")
+    return results_dir
+
+
 def main(argv=None) -> dict:
     """Runs the chosen benchmarks in order, then the summary; returns {benchmark: wall seconds}."""
     args = parse_args(argv)
+    if args.quick:
+        args.results_dir = smoke_results_dir(args.results_dir)
+        print(f"smoke run: results go to {args.results_dir}", flush=True)
     if args.results_dir is not None:
         os.environ[common.RESULTS_DIR_ENV] = str(args.results_dir)  # write_result and subprocesses read it
     common.configure_xla()

@@ -156,8 +156,9 @@ def write_result(name: str, payload: dict) -> Path:
         **payload,
     }
     path = result_path(name, info=info)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=2, default=_to_json) + "\n")
+    from dass_mjx.provenance import write_text_atomic  # a crash must not leave half a committed result
+
+    write_text_atomic(path, json.dumps(record, indent=2, default=_to_json) + "\n")
     print(f"wrote {path}", flush=True)
     return path
 

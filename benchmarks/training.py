@@ -136,14 +136,15 @@ def run_ours(case: Case) -> dict:
     ts = jax.block_until_ready(ppo.init(cfg, env_params, jax.random.PRNGKey(case.seed)))
     init_s = time.perf_counter() - t0
     dass = ppo.DassData.empty()
+    hp = ppo.HParams.of(cfg)
     t0 = time.perf_counter()
-    # As dass_mjx.train: env_params first, the train state donated.
-    compiled = jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(1,)).lower(env_params, ts, dass).compile()
+    # As dass_mjx.train: env params and hyperparameters first, the train state donated.
+    compiled = jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,)).lower(env_params, hp, ts, dass).compile()
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(case.iterations + 1):  # the first run pays one-off transfers; not timed
         t0 = time.perf_counter()
-        ts, metrics = compiled(env_params, ts, dass)
+        ts, metrics = compiled(env_params, hp, ts, dass)
         loss = float(jax.device_get(metrics["loss"]))
         times.append(time.perf_counter() - t0)
     iteration_s = float(np.median(times[1:]))

@@ -5,6 +5,8 @@
     both = union([forward, backward])            # distillation = union, provenance kept per tuple
     train, val = split(both, num_validation=300, seed=0)
     dass = to_dass_data(train)                   # what ppo's fused PPO+DASS update consumes
+    more = relabel(env_params, learner, expert, cfg, round_index=1, states_of=..., labels_of=...)
+    guide = union([guide, more])                 # one DAgger-style round of on-policy relabelling
 
 Collection runs the expert with Gaussian action noise in many auto-resetting envs (one jitted
 lax.scan) and stores, at every visited state, the raw observation and the expert's noise-free mean
@@ -15,6 +17,16 @@ the episode ended by the time limit (env max_steps) or was still running when th
 horizon ended; an episode that ended by a fall, low reward or NaN loses all its tuples.
 From the kept tuples of each speed, exactly `tuples_per_speed` are drawn at random without
 replacement (deterministic by seed), so every visited step of every episode is equally likely.
+
+Perturbed collection (conditions): each speed's robots are split evenly across named robustness
+conditions (evaluate.ROBUSTNESS_CONDITIONS: action noise, heavier pelvis, pushes), set in each
+robot's env task; the collector's own action noise comes on top.
+
+On-policy relabelling (relabel, not in the paper): a guided learner fits the guide's tuples yet can
+drift to states the guide never visited, where nothing holds it. A round rolls out the learner with
+its own action noise, keeps the states it visits and labels them with the guide's deterministic
+action, DAgger-style: ordinary DASS tuples, so a round's set joins the guide by union() and feeds
+the same fused update.
 """
 
 from __future__ import annotations
@@ -31,6 +43,7 @@ import jax.numpy as jp
 import numpy as np
 
 from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
 from dass_mjx import networks, npzfile
 
 DATASET_SCHEMA = "dass-mjx-dataset/1"
@@ -68,6 +81,9 @@ class CollectConfig:
     action_std: float | None = None  # None: the expert's own exp(log_std); 0: behaviour cloning
     survived_only: bool = True
     seed: int = 0
+    # Robustness conditions (evaluate.ROBUSTNESS_CONDITIONS) the robots of each speed are split
+    # evenly across; () : the env config's own settings for every robot.
+    conditions: tuple[str, ...] = ()
 
     def validate(self, env_params: env_lib.EnvParams | None = None) -> "CollectConfig":
         if not self.speeds:
@@ -84,6 +100,13 @@ class CollectConfig:
             )
         if self.action_std is not None and self.action_std < 0:
             raise CollectionError(f"action_std must be >= 0 or None, got {self.action_std}")
+        unknown = [c for c in self.conditions if c not in eval_lib.ROBUSTNESS_CONDITIONS]
+        if unknown or len(set(self.conditions)) != len(self.conditions):
+            raise CollectionError(f"conditions must be distinct names of {list(eval_lib.ROBUSTNESS_CONDITIONS)}, "
+                                  f"got {list(self.conditions)}")
+        if self.conditions and self.envs_per_speed % len(self.conditions):
+            raise CollectionError(f"envs_per_speed {self.envs_per_speed} does not split evenly across the "
+                                  f"{len(self.conditions)} conditions {list(self.conditions)}")
         if env_params is not None:
             if env_params.cfg.action_noise != 0:
                 raise CollectionError(
@@ -178,6 +201,17 @@ def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
     return np.broadcast_to(np.asarray(std, np.float32), (ACTION_SIZE,)).copy()
 
 
+def collection_tasks(env_params: env_lib.EnvParams, cfg: CollectConfig) -> env_lib.Task:
+    """Per-robot tasks (robots grouped by speed): each speed's robots split evenly across cfg.conditions,
+    in their order; without conditions every robot has the env config's settings."""
+    robot_speed = jp.repeat(jp.asarray(cfg.speeds, jp.float32), cfg.envs_per_speed)
+    conditions = cfg.conditions or ("no_noise",)  # no_noise: the env config's own settings
+    per_condition = cfg.envs_per_speed // len(conditions)
+    which = jp.tile(jp.repeat(jp.arange(len(conditions)), per_condition), len(cfg.speeds))
+    tasks = [eval_lib.condition_tasks(env_params, c, robot_speed) for c in conditions]
+    return jax.tree.map(lambda *xs: jp.stack(xs)[which, jp.arange(which.shape[0])], *tasks)
+
+
 def collect(
     env_params: env_lib.EnvParams,
     policy: networks.Policy,
@@ -196,6 +230,7 @@ def collect(
     if max_rollouts < 1:
         raise CollectionError(f"max_rollouts must be >= 1, got {max_rollouts}")
     std = action_std_of(policy, cfg)
+    tasks = collection_tasks(env_params, cfg)
     n, robots = cfg.tuples_per_speed, len(cfg.speeds) * cfg.envs_per_speed
     rollouts, kept, key = [], np.zeros(len(cfg.speeds), np.int64), jax.random.PRNGKey(cfg.seed)
     # Without survived_only every state is kept, and validate() ensured one rollout visits n.
@@ -204,7 +239,7 @@ def collect(
             _collect(
                 env_params,
                 policy,
-                jp.asarray(cfg.speeds, jp.float32),
+                tasks,
                 jp.asarray(std),
                 jp.bool_(cfg.survived_only),
                 jax.random.fold_in(key, len(rollouts)) if rollouts else key,  # the first: as before pooling
@@ -239,6 +274,8 @@ def collect(
         "kept_per_speed": kept.tolist(),
         "rollouts": len(rollouts),
         "env": dataclasses.asdict(env_params.cfg),
+        # Only when set: the headers of unperturbed collections stay as they were.
+        **({"conditions": list(cfg.conditions)} if cfg.conditions else {}),
     }
     meta = json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
     flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in out.items()}
@@ -258,32 +295,35 @@ def _pool_survivors(rollouts: list[dict], n: int, seed: int) -> dict:
 
 
 def _speed_set_axes(env_params: env_lib.EnvParams):
-    # vmap axes for EnvParams with only speed_set batched: each robot gets a one-speed set, so every
+    # vmap axes for EnvParams with only the speed set batched: each robot gets a one-speed set, so every
     # reset (including step_autoreset's) draws that robot's own speed again.
-    return jax.tree.map(lambda _: None, env_params).replace(speed_set=0)
+    return jax.tree.map(lambda _: None, env_params).replace(speed_set=0, speed_count=0)
 
 
 @functools.partial(jax.jit, static_argnums=(6, 7, 8))
 def _collect(
-    env_params, policy, speeds, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed
+    env_params, policy, tasks, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed
 ):
-    rollout = _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps)
+    rollout = _rollout(env_params, policy, tasks, action_std, key, steps)
     fell = _episode_fell(rollout.pop("done"), rollout.pop("fell"))
     keep = ~fell | ~survived_only  # traced, so both settings share one compile
     rollout["episode_fell"] = fell
+    num_speeds = tasks.speed.shape[0] // envs_per_speed
     return _select_per_speed(
-        rollout, keep, jax.random.fold_in(key, 1), len(speeds), envs_per_speed, tuples_per_speed
+        rollout, keep, jax.random.fold_in(key, 1), num_speeds, envs_per_speed, tuples_per_speed
     )
 
 
-def _rollout(env_params, policy, speeds, action_std, key, envs_per_speed, steps):
-    """(steps, robots) records of the noisy expert in auto-resetting envs, robots grouped by speed."""
-    robot_speed = jp.repeat(speeds, envs_per_speed)
+def _rollout(env_params, policy, tasks, action_std, key, steps):
+    """(steps, robots) records of the noisy expert in auto-resetting envs, one task per robot (tasks
+    are traced: perturbed and unperturbed collections share one compile)."""
+    robot_speed = tasks.speed
     robots = robot_speed.shape[0]
-    per_robot = env_params.replace(speed_set=robot_speed[:, None])
+    per_robot = env_params.replace(speed_set=robot_speed[:, None], speed_count=jp.ones(robots, jp.int32))
     axes = _speed_set_axes(env_params)
     k_reset, k_noise = jax.random.split(key)
-    state = jax.vmap(env_lib.reset, in_axes=(axes, 0))(per_robot, jax.random.split(k_reset, robots))
+    reset = jax.vmap(env_lib.reset, in_axes=(axes, 0, 0))
+    state = reset(per_robot, jax.random.split(k_reset, robots), tasks)
     env_step = jax.vmap(env_lib.step_autoreset, in_axes=(axes, 0, 0))
 
     def one(state, k):
@@ -337,6 +377,68 @@ def _select_per_speed(records, keep, key, num_speeds, envs_per_speed, n):
 
 
 # ---------------------------------------------------------------------------------------------
+# On-policy relabelling (DAgger-style)
+
+
+@dataclasses.dataclass(frozen=True)
+class Relabelling:
+    """Rounds of on-policy relabelling; 0 rounds is the paper's method."""
+
+    rounds: int = 0
+    tuples_per_speed: int = 600  # per round, at each speed of the grid
+    perturbed: bool = False  # the learner visits its states under the four robustness conditions
+
+    def validate(self) -> "Relabelling":
+        if int(self.rounds) < 0:
+            raise CollectionError(f"relabelling rounds must be >= 0, got {self.rounds}")
+        if int(self.tuples_per_speed) < 1:
+            raise CollectionError(f"relabelling tuples_per_speed must be >= 1, got {self.tuples_per_speed}")
+        return self
+
+    @property
+    def conditions(self) -> tuple[str, ...]:
+        return tuple(eval_lib.ROBUSTNESS_CONDITIONS) if self.perturbed else ()
+
+    def round_config(self, visit: CollectConfig, round_index: int) -> CollectConfig:
+        """Round k's collection: visit's speeds, robots and horizon, this config's tuples and
+        conditions, the learner's own action std, a seed of its own. Every visited state counts,
+        falls included: the states before a fall are where the learner needs the guide most."""
+        return dataclasses.replace(visit, tuples_per_speed=self.tuples_per_speed, conditions=self.conditions,
+                                   action_std=None, survived_only=False, seed=visit.seed + 1000 * round_index)
+
+
+def relabel(
+    env_params: env_lib.EnvParams,
+    learner: networks.Policy,
+    guide: networks.Policy,
+    cfg: CollectConfig,
+    round_index: int,
+    states_of: dict | str,
+    labels_of: dict | str,
+    max_rollouts: int = 1,
+) -> Dataset:
+    """One relabelling round: the learner's states (collect's rollout, with the learner's action std
+    unless cfg.action_std says otherwise, under cfg.conditions), labelled with the guide's mean
+    action. Its sources say whose states, whose labels, and the round."""
+    visited = collect(env_params, learner, cfg, max_rollouts=max_rollouts)
+    marks = {"mode": "relabelled", "visit_mode": cfg.mode, "states_of": states_of, "labels_of": labels_of,
+             "round": int(round_index)}
+    return relabelled(visited, guide, marks)
+
+
+def relabelled(states: Dataset, guide: networks.Policy, marks: dict) -> Dataset:
+    """The same states with the guide's deterministic actions; marks join every source's metadata."""
+    sources = json.loads(json.dumps([{**src, **marks} for src in states.sources]))
+    action = np.asarray(_mean_action(guide, jp.asarray(states.obs)), np.float32)
+    return dataclasses.replace(states, action=action, sources=tuple(sources)).validate()
+
+
+@jax.jit
+def _mean_action(policy, obs):
+    return policy.mean_action(obs)
+
+
+# ---------------------------------------------------------------------------------------------
 # Combining, splitting, and handing to PPO
 
 
@@ -370,10 +472,11 @@ def subset(dataset: Dataset, n: int, seed: int = 0) -> Dataset:
     return dataset.take(np.sort(np.random.default_rng(seed).permutation(len(dataset))[:n]))
 
 
-def to_dass_data(dataset: Dataset):
+def to_dass_data(dataset: Dataset, capacity: int | None = None):
+    """The tuples in PPO's fixed-capacity guide buffer (default: ppo's power-of-two capacity)."""
     from dass_mjx import ppo
 
-    return ppo.DassData(obs=jp.asarray(dataset.obs), action=jp.asarray(dataset.action))
+    return ppo.DassData.padded(dataset.obs, dataset.action, capacity)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,6 +17,15 @@ samples per iteration. Our fused update sees, in every minibatch, `minibatch_siz
 samples and `dass_batch` DASS tuples (drawn with replacement from the fixed DASS set); with
 dass_batch = minibatch_size each epoch sees as many DASS tuples as on-policy samples, the
 paper's 1:1 balance, and the two mean losses are weighted 1 : w (w = 10).
+
+Relabelling rounds (Iteration.relabelling, not in the paper; 0 rounds is the paper's method): a
+guided learner can fit the guide's tuples yet stand on states far from them (B_rl at the gpu
+scale). The iteration's PPO iterations are split evenly into rounds + 1 parts; at each boundary
+the learner walks at the guide's speeds with its action noise, the guiding policy labels the
+states it visited (dass.relabel), and those tuples join the guide from the next PPO iteration on.
+The guide lives in a fixed-capacity buffer (ppo.DassData.padded), so the compiled iteration stays
+the same. Each round's tuples are saved in the run folder (relabel/round-K.npz): a resumed run
+rebuilds the guide it had at its checkpoint instead of relabelling again.
 """
 
 from __future__ import annotations
@@ -37,7 +46,7 @@ import cassie_model as cm
 from dass_mjx import dass
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, provenance, train
+from dass_mjx import networks, ppo, provenance, train
 
 ALL_GAITS = ("in_place", "backward", "forward", "fast")  # env.gait_index: first gait whose range holds the speed
 STAGE_FILE = "stage.json"
@@ -239,10 +248,133 @@ class Iteration:
     min_reward: float | None = 0.3
     dass_weight: float = 10.0  # the paper's w; 0 with fine_tune: the baseline without DASS
     fine_tune: bool = False  # start from the previous policy instead of from scratch
+    # Rounds of on-policy relabelling of the guide (tuples per round at each guide speed); 0 rounds
+    # is the paper's method.
+    relabelling: dass.Relabelling = dass.Relabelling()
 
     def env_config(self) -> env_lib.EnvConfig:
         return env_lib.EnvConfig(gaits=ALL_GAITS, speed_range=tuple(self.speed_range), reward=tuple(self.reward),
                                  min_reward=self.min_reward)
+
+    def spec(self) -> dict:
+        """The iteration as a stage config: without relabelling rounds it is the dict it was before
+        relabelling existed, so finished stages of the paper's method stay current."""
+        out = dataclasses.asdict(self)
+        return out if self.relabelling.rounds else {k: v for k, v in out.items() if k != "relabelling"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Relabeller:
+    """Where a design iteration's relabelling rounds walk the learner and who labels its states."""
+
+    env_params: env_lib.EnvParams  # e.g. probe_env(collection.steps): every gait, no low-reward cut
+    guides: Callable[[float], networks.Policy]  # speed -> the guiding policy there
+    names: Callable[[float], str]  # speed -> that policy's name, for the tuples' provenance
+    collection: Collection  # the guide's collection shape (one compiled rollout for guide and rounds)
+
+
+def round_boundaries(iterations: int, rounds: int) -> tuple[int, ...]:
+    """The PPO iterations after which rounds 1..rounds run: the run split evenly into rounds + 1 parts."""
+    return tuple(k * iterations // (rounds + 1) for k in range(1, rounds + 1))
+
+
+def guide_speeds(dataset: dass.Dataset) -> tuple[float, ...]:
+    """The speeds a guide set holds (rounded to mm/s, as speed_grid makes them)."""
+    return tuple(sorted({round(float(s), 3) for s in np.unique(dataset.speed)}))
+
+
+def relabel_grid(r: Relabeller, learner: networks.Policy, speeds, keep: int, round_index: int, seed: int,
+                 states_of: str, conditions: tuple[str, ...] = ()) -> dass.Dataset:
+    """One round: `keep` of the learner's states per speed, labelled by that speed's guide (one
+    dass.relabel per speed at the collection's shape, so guide collection and rounds share a program)."""
+    c, sets = r.collection, []
+    for i, s in enumerate(speeds):
+        cfg = dass.CollectConfig(speeds=(float(s),), tuples_per_speed=c.per_call, envs_per_speed=c.envs_per_speed,
+                                 steps=c.steps, survived_only=False, conditions=conditions, seed=seed + i)
+        data = dass.relabel(r.env_params, learner, r.guides(float(s)), cfg, round_index, states_of, r.names(float(s)))
+        sets.append(dass.subset(data, keep, seed + i))
+    return dass.union(sets)
+
+
+def check_relabelling(it: Iteration, iterations: int, relabeller: Relabeller | None) -> None:
+    """A guided iteration's relabelling settings, checked before anything compiles."""
+    rl = it.relabelling.validate()
+    if not rl.rounds:
+        return
+    if it.fine_tune or it.dass_weight <= 0:
+        raise ValueError("relabelling.rounds > 0 needs a DASS-guided iteration (dass_weight > 0, no fine_tune)")
+    if relabeller is None:
+        raise ValueError("relabelling.rounds > 0 needs a Relabeller: who labels the learner's states")
+    if iterations < rl.rounds + 1:
+        raise ValueError(f"relabelling.rounds {rl.rounds} needs at least rounds + 1 = {rl.rounds + 1} PPO "
+                         f"iterations, got {iterations}")
+    if rl.tuples_per_speed > relabeller.collection.per_call:
+        raise ValueError(f"relabelling.tuples_per_speed {rl.tuples_per_speed} exceeds the collection's per_call "
+                         f"{relabeller.collection.per_call}")
+    if rl.perturbed and relabeller.collection.envs_per_speed % len(rl.conditions):
+        raise ValueError(f"relabelling.perturbed: the collection's envs_per_speed "
+                         f"{relabeller.collection.envs_per_speed} does not split across {len(rl.conditions)} conditions")
+
+
+def round_path(run_dir: Path, k: int) -> Path:
+    return Path(run_dir) / "relabel" / f"round-{k}.npz"
+
+
+def saved_rounds(run_dir: Path, boundaries: tuple[int, ...], upto: int) -> int:
+    """How many rounds, from round 1 on, whose boundary is <= upto have their tuples saved in run_dir.
+    A saved round of another split of the run (its boundary recorded in the file) is an error."""
+    done = 0
+    for k, b in enumerate(boundaries, start=1):
+        if b > upto or not round_path(run_dir, k).is_file():
+            break
+        saved = dass.dataset_header(round_path(run_dir, k)).get("metadata", {}).get("boundary")
+        if saved != b:
+            raise ValueError(f"{round_path(run_dir, k)} is round {k} of a run split at PPO iteration {saved}, "
+                             f"this run's round {k} is at {b}: use another run folder")
+        done = k
+    return done
+
+
+def guide_after(base: dass.Dataset, run_dir: Path, rounds_done: int) -> dass.Dataset:
+    """The guide after `rounds_done` rounds: the base set and the saved tuples of those rounds."""
+    return dass.union([base] + [dass.load_dataset(round_path(run_dir, k)) for k in range(1, rounds_done + 1)])
+
+
+def latest_checkpoint(run_dir: Path) -> int:
+    """The PPO iteration a resumed run starts from (0 without checkpoints): orbax names each
+    finished checkpoint's folder by its step."""
+    folder = Path(run_dir) / "checkpoints"
+    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit()] if folder.is_dir() else []
+    return max(steps, default=0)
+
+
+def relabel_hook(it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path, r: Relabeller,
+                 capacity: int, done: int):
+    """train.train's dass_hook: once a round boundary is passed, relabel the learner's states (or read
+    back the saved round) and return the grown guide, in the fixed-capacity buffer; None otherwise.
+    `done`: the rounds already in the guide the run starts with."""
+    rl, speeds = it.relabelling, guide_speeds(base)
+    boundaries = round_boundaries(cfg.iterations, rl.rounds)
+    state = {"done": done}
+
+    def hook(ts, record):
+        due = sum(b <= record["iteration"] for b in boundaries)
+        if due == state["done"]:
+            return None
+        # Normally one round, at its boundary; a run resumed from the checkpoint of a boundary whose
+        # round was not saved relabels it here, one iteration late.
+        for k in range(state["done"] + 1, due + 1):
+            if saved_rounds(run_dir, boundaries, boundaries[k - 1]) < k:
+                learner = ts.policy(cfg.ppo.actor_hidden)
+                more = relabel_grid(r, learner, speeds, rl.tuples_per_speed, k, cfg.seed + 1000 * k,
+                                    f"learner at PPO iteration {record['iteration']} of {run_dir}", rl.conditions)
+                round_path(run_dir, k).parent.mkdir(parents=True, exist_ok=True)
+                dass.save_dataset(round_path(run_dir, k), more,
+                                  {"round": k, "boundary": boundaries[k - 1], "iteration": record["iteration"]})
+        state["done"] = due
+        return dass.to_dass_data(guide_after(base, run_dir, due), capacity)
+
+    return hook
 
 
 def iteration_train_config(it: Iteration, base: train.TrainConfig, init_hidden: tuple[int, ...] | None) -> train.TrainConfig:
@@ -257,23 +389,50 @@ def iteration_train_config(it: Iteration, base: train.TrainConfig, init_hidden: 
 
 def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, previous: networks.Policy | None,
                      dass_set: dass.Dataset | None, policy_out: Path, command: str, resume: bool = True,
-                     progress: bool = False) -> tuple[networks.Policy, list[dict]]:
-    """Train the iteration's policy (train.train: resumable) and save it with its provenance."""
+                     progress: bool = False, relabeller: Relabeller | None = None
+                     ) -> tuple[networks.Policy, list[dict]]:
+    """Train the iteration's policy (train.train: resumable) and save it with its provenance.
+
+    With it.relabelling.rounds > 0, `relabeller` says who labels the learner's states each round."""
     if it.fine_tune and previous is None:
         raise ValueError("fine-tuning needs the previous policy")
     if not it.fine_tune and it.dass_weight > 0 and dass_set is None:
         raise ValueError("a DASS-guided iteration needs DASS tuples of the previous policy")
+    check_relabelling(it, base.iterations, relabeller)
     cfg = iteration_train_config(it, base, previous.hidden if previous is not None else None)
-    data = dass.to_dass_data(dass_set) if (dass_set is not None and not it.fine_tune) else None
+    data, hook, guide = None, None, dass_set
+    if dass_set is not None and not it.fine_tune:
+        data = dass.to_dass_data(dass_set)
+    if it.relabelling.rounds:
+        data, hook, guide = relabelled_guide(it, cfg, dass_set, Path(out_dir), relabeller, resume)
     ts, _ = train.train(cfg, out_dir, resume=resume, dass=data, progress=progress,
-                        init_policy=previous if it.fine_tune else None)
+                        init_policy=previous if it.fine_tune else None, **({"dass_hook": hook} if hook else {}))
     # The log holds every sitting's iterations; a resumed run returns only its own.
     history = [json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line]
     policy = ts.policy(cfg.ppo.actor_hidden)
-    extra = {"iteration": dataclasses.asdict(it),
-             "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None}
+    if it.relabelling.rounds:  # the guide the run ended with (a run stopped by its time budget: fewer rounds)
+        boundaries = round_boundaries(cfg.iterations, it.relabelling.rounds)
+        guide = guide_after(dass_set, Path(out_dir), saved_rounds(Path(out_dir), boundaries, int(ts.iteration)))
+    extra = {"iteration": it.spec(),
+             "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None,
+             **({"relabelled_guide_checksum": guide.checksum()} if it.relabelling.rounds else {})}
     provenance.save_trained_policy(policy_out, policy, cfg, history, command=command, extra=extra)
     return policy, history
+
+
+def relabelled_guide(it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path,
+                     r: Relabeller, resume: bool):
+    """(initial DASS data, dass_hook, guide) of a run with relabelling rounds: a resumed run starts
+    from the guide it had at its checkpoint, rebuilt from the saved rounds."""
+    rl = it.relabelling
+    # Room for every round from the start: the buffer keeps its shape, the compiled iteration its program.
+    capacity = ppo.dass_capacity(len(base) + rl.rounds * len(guide_speeds(base)) * rl.tuples_per_speed)
+    start = latest_checkpoint(run_dir) if resume else 0
+    if start == 0:  # a run from scratch relabels with its own learner: rounds of an earlier start go
+        shutil.rmtree(Path(run_dir) / "relabel", ignore_errors=True)
+    done = saved_rounds(run_dir, round_boundaries(cfg.iterations, rl.rounds), start)
+    guide = guide_after(base, run_dir, done)
+    return dass.to_dass_data(guide, capacity), relabel_hook(it, cfg, base, run_dir, r, capacity, done), guide
 
 
 # ---------------------------------------------------------------------------------------------

@@ -41,6 +41,13 @@ class ConfigError(ValueError):
     """A configuration value is out of range; the message names the field."""
 
 
+# Fields of EnvConfig that the step reads from arrays of EnvParams, never from params.cfg: a jitted
+# function given program_params(params) then serves another reward or speed command unchanged.
+TRACED_FIELDS = ("reward", "min_reward", "clearance_height", "speed_range", "speeds")
+IN_PARAMS = "<an array of EnvParams>"  # what program_params puts in their place: fails loudly if read
+MAX_SPEEDS = 64  # capacity of the discrete speed set (padded, so its size does not shape the program)
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     gaits: tuple[str, ...] = ("forward",)  # reference gaits; the commanded speed picks one
@@ -82,6 +89,10 @@ class EnvConfig:
         for term, _ in self.reward:
             if term not in rewards_lib.TERMS:
                 raise ConfigError(f"reward: unknown term {term!r}; expected any of {sorted(rewards_lib.TERMS)}")
+        if len({term for term, _ in self.reward}) != len(self.reward):
+            raise ConfigError(f"reward: a term appears twice in {self.reward}")
+        if self.speeds is not None and len(self.speeds) > MAX_SPEEDS:
+            raise ConfigError(f"speeds: at most {MAX_SPEEDS} commanded speeds, got {len(self.speeds)}")
         if self.model_variant not in cm.VARIANTS:
             raise ConfigError(f"model_variant must be one of {cm.VARIANTS}, got {self.model_variant!r}")
         positive = {"control_dt": self.control_dt, "max_steps": self.max_steps, "push_period": self.push_period,
@@ -131,7 +142,13 @@ class EnvParams:
     gait_speed_hi: jax.Array
     speed_lo: jax.Array
     speed_hi: jax.Array
-    speed_set: jax.Array  # (S,) or (0,) when sampling uniformly
+    speed_set: jax.Array  # (MAX_SPEEDS,): the discrete speed set, padded
+    speed_count: jax.Array  # valid entries of speed_set; 0: sample uniformly from [speed_lo, speed_hi]
+    reward_weights: jax.Array  # (len(rewards.TERMS),): each term's weight, 0 where unused
+    min_reward: jax.Array  # end the episode below this step reward (-inf: never)
+    clearance_height: jax.Array  # m, the swing apex the foot rewards ask for
+    # Static: part of a jitted function's cache key. program_params(params) keeps only what shapes
+    # the program (TRACED_FIELDS replaced by IN_PARAMS), so that key holds no reward.
     cfg: EnvConfig = struct.field(pytree_node=False)
     sim_dt: float = struct.field(pytree_node=False)  # the model's timestep, static for the substep scan
 
@@ -179,6 +196,8 @@ def make_params(cfg: EnvConfig) -> EnvParams:
         design.append(spec.design_speed), lo.append(spec.speed_range[0]), hi.append(spec.speed_range[1])
     speed_lo, speed_hi = cfg.speed_range or cfg.gait_speed_span()
     f32 = lambda x: jp.asarray(np.asarray(x, dtype=np.float32))  # noqa: E731
+    speeds = np.zeros(MAX_SPEEDS, np.float32)
+    speeds[: len(cfg.speeds or ())] = cfg.speeds or ()
     return EnvParams(
         model=model,
         ref_qpos=f32(qpos),
@@ -188,10 +207,25 @@ def make_params(cfg: EnvConfig) -> EnvParams:
         gait_speed_hi=f32(hi),
         speed_lo=f32(speed_lo),
         speed_hi=f32(speed_hi),
-        speed_set=f32(cfg.speeds or ()),
+        speed_set=f32(speeds),
+        speed_count=jp.int32(len(cfg.speeds or ())),
+        reward_weights=f32(rewards_lib.weight_vector(cfg.reward)),
+        min_reward=f32(-np.inf if cfg.min_reward is None else cfg.min_reward),
+        clearance_height=f32(cfg.clearance_height),
         cfg=cfg,
         sim_dt=float(model.opt.timestep),
     )
+
+
+def program_config(cfg: EnvConfig) -> EnvConfig:
+    """cfg without the fields that EnvParams carries as arrays: the static part of the program."""
+    return dataclasses.replace(cfg, **{name: IN_PARAMS for name in TRACED_FIELDS})
+
+
+def program_params(params: EnvParams) -> EnvParams:
+    """params for a jitted function that should be compiled once for every reward, termination
+    threshold and speed command (training, evaluation): its static config keeps only the rest."""
+    return params.replace(cfg=program_config(params.cfg))
 
 
 def default_task(params: EnvParams, speed) -> Task:
@@ -287,9 +321,10 @@ def foot_heights_batch(data):
 
 
 def sample_speed(params: EnvParams, key):
-    if params.speed_set.shape[0] > 0:
-        return jax.random.choice(key, params.speed_set)
-    return jax.random.uniform(key, (), minval=params.speed_lo, maxval=params.speed_hi)
+    k_set, k_range = jax.random.split(key)
+    from_set = params.speed_set[jax.random.randint(k_set, (), 0, jp.maximum(params.speed_count, 1))]
+    from_range = jax.random.uniform(k_range, (), minval=params.speed_lo, maxval=params.speed_hi)
+    return jp.where(params.speed_count > 0, from_set, from_range)
 
 
 def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
@@ -312,7 +347,7 @@ def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
         data=data, obs=observe(params, robot_obs, phase, cycle, yaw, origin, task.speed), reward=zero,
         done=jp.bool_(False), truncated=jp.bool_(False), step_count=jp.int32(0), phase=phase, cycle=cycle, yaw=yaw,
         origin=origin, task=task, prev_motor_vel=data.qvel[_L.motor_qvel], swing_apex=jp.zeros(2),
-        cycle_lift=jp.full(2, jp.inf), rng=k_next,
+        cycle_lift=jp.full(2, jp.inf, jp.float32), rng=k_next,
         episode_return=zero, episode_length=jp.int32(0), last_return=zero, last_length=jp.int32(0),
         episodes_done=jp.int32(0), nan_resets=jp.int32(0),
         info={"speed_forward": zero, "foot_lift": jp.zeros(2), "tracking": zero},
@@ -379,14 +414,14 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     inputs = rewards_lib.RewardInputs(
         qpos=data.qpos, qvel=data.qvel, ref_qpos=ref_q, ref_qvel=ref_v, yaw=state.yaw, speed=state.task.speed,
         motor_accel=(motor_vel - state.prev_motor_vel) / cfg.control_dt, touchdown=on_ground & (state.swing_apex > 0.03),
-        swing_apex=apex_now, cycle_end=cycle_end, cycle_lift=lift_now, clearance_height=cfg.clearance_height,
+        swing_apex=apex_now, cycle_end=cycle_end, cycle_lift=lift_now, clearance_height=params.clearance_height,
     )
-    terms = rewards_lib.evaluate(cfg.reward, inputs)
-    reward = jp.where(finite, sum(w * terms[name] for name, w in cfg.reward), 0.0)
+    terms = rewards_lib.evaluate_all(inputs)
+    reward = jp.where(finite, rewards_lib.weighted_sum(params.reward_weights, terms), 0.0)
 
     step_count = state.step_count + 1
     fell = data.qpos[2] < cfg.min_height
-    low_reward = (reward < cfg.min_reward) if cfg.min_reward is not None else jp.bool_(False)
+    low_reward = reward < params.min_reward
     truncated = step_count >= cfg.max_steps
     done = fell | low_reward | truncated | ~finite
     episode_return = state.episode_return + reward
@@ -398,7 +433,7 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
         episode_return=episode_return, episode_length=state.episode_length + 1,
         nan_resets=state.nan_resets + (~finite).astype(jp.int32),
         info={"speed_forward": rotate_z(data.qvel[0:3], -state.yaw)[0], "foot_lift": apex_now,
-              "tracking": terms.get("tracking", rewards_lib.tracking(inputs))},
+              "tracking": terms["tracking"]},
     )
 
 

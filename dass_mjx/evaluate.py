@@ -50,8 +50,13 @@ def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
         nxt = env_step(state, action)
         # Frozen episodes keep their last state (no reset), and count nothing more.
         nxt = jax.tree.map(lambda a, b: jp.where(_bcast(alive, a), a, b), nxt, state)
-        out = dict(reward=nxt.reward * alive, tracking=nxt.info["tracking"] * alive,
+        # The env contains a NaN by keeping the last finite state, whose tracking is still high:
+        # a step that went non-finite tracks 0 (its reward is 0 too), and is counted.
+        finite_step = nxt.nan_resets == state.nan_resets
+        out = dict(reward=nxt.reward * alive, tracking=nxt.info["tracking"] * alive * finite_step,
                    speed=nxt.info["speed_forward"] * alive, alive=alive,
+                   non_finite_action=~jp.all(jp.isfinite(action), axis=-1) & alive,
+                   non_finite_state=~finite_step & alive,
                    pelvis_angvel=jp.linalg.norm(nxt.data.qvel[:, 3:6], axis=-1) * alive,
                    foot_height=env_lib.foot_heights_batch(nxt.data))
         fell = nxt.done & ~nxt.truncated
@@ -69,6 +74,8 @@ def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
         "mean_speed": out["speed"].sum(0) / n,
         "pelvis_angvel": out["pelvis_angvel"].sum(0) / n,
         "foot_height": out["foot_height"],  # (steps, envs, 2), for gait measures
+        "non_finite_actions": out["non_finite_action"].sum(0),  # steps whose action had a NaN or inf
+        "non_finite": out["non_finite_state"].any(0),  # the episode ended on a non-finite state
     }
 
 
@@ -106,6 +113,9 @@ def summarize(ep: dict) -> dict:
         "mean_speed_command": float(np.mean(ep["speed_command"])),
         "mean_episode_steps": float(np.mean(ep["steps"])),
         "mean_pelvis_angvel": float(np.mean(ep["pelvis_angvel"])),
+        # A NaN policy's episodes end on their first step, as falls: these say why.
+        "non_finite_episodes": int(np.sum(ep["non_finite"])),
+        "non_finite_actions": int(np.sum(ep["non_finite_actions"])),
     }
 
 
@@ -189,4 +199,5 @@ class GoalCheck:
 
     def passed(self, summary: dict) -> bool:
         return (summary["fall_rate"] <= self.max_fall_rate and summary["mean_step_tracking_reward"] >= self.min_tracking
-                and summary["mean_speed_error"] <= self.max_speed_error)
+                and summary["mean_speed_error"] <= self.max_speed_error
+                and summary.get("non_finite_actions", 0) == 0 and summary.get("non_finite_episodes", 0) == 0)

@@ -122,6 +122,8 @@ def training_env_config(policy_header: dict) -> dict:
 
 def export_policy(policy_path, out_path) -> Path:
     """Read a networks.Policy file and write its deployment file; returns the path written."""
+    if Path(out_path).resolve() == Path(policy_path).resolve():
+        raise ValueError(f"export to {out_path} would replace the policy file it reads; write to another path")
     policy, policy_header = networks.load_policy(policy_path)
     if policy_header.get("obs_size") != runtime.OBS_SIZE or policy_header.get("action_size") != runtime.ACTION_SIZE:
         raise networks.PolicyFileError(f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"

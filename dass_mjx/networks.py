@@ -8,6 +8,7 @@ Policies are saved as .npz (plain arrays + a JSON header with a schema version a
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -20,7 +21,11 @@ from flax import struct
 
 from dass_mjx import npzfile
 
-POLICY_SCHEMA = "dass-mjx-policy/1"
+# Schema 2: the checksum covers the behaviour fields of the header too (see behaviour_fields);
+# schema-1 files (checksum over the arrays alone, e.g. the shipped experts) still load.
+POLICY_SCHEMA = "dass-mjx-policy/2"
+POLICY_SCHEMA_1 = "dass-mjx-policy/1"
+READABLE_POLICY_SCHEMAS = (POLICY_SCHEMA_1, POLICY_SCHEMA)
 OBS_CLIP = 10.0  # z-scored observations are clipped to +-10, as the authors did
 
 
@@ -155,11 +160,29 @@ def _unflatten(flat: dict[str, np.ndarray]):
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over the arrays alone (name, dtype, shape, bytes): datasets, and policy files of schema 1."""
     h = hashlib.sha256()
     for k in sorted(arrays):
         a = np.ascontiguousarray(arrays[k])
         h.update(k.encode()), h.update(str(a.dtype).encode()), h.update(str(a.shape).encode()), h.update(a.tobytes())
     return h.hexdigest()
+
+
+def behaviour_fields(header: dict) -> dict:
+    """The header fields that change what a policy does: every top-level field (schema, hidden,
+    activation, obs_clip, sizes) and metadata["config"], which holds the env the policy is evaluated
+    and exported with (gaits, speed range, control_dt, mirror). The rest of the metadata (command,
+    device, training curves, evaluations, notes) only says where the file came from and how it
+    scored, so recording an evaluation keeps the checksum."""
+    fields = {k: v for k, v in header.items() if k not in ("checksum", "metadata")}
+    fields["config"] = header.get("metadata", {}).get("config")
+    return fields
+
+
+def policy_checksum(arrays: dict[str, np.ndarray], header: dict) -> str:
+    """sha256 over the arrays and the behaviour fields of the header (schema 2)."""
+    settings = json.dumps(behaviour_fields(header), sort_keys=True)
+    return hashlib.sha256(f"{checksum(arrays)}\n{settings}".encode()).hexdigest()
 
 
 def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
@@ -171,16 +194,21 @@ def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
 
 
 def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) -> Path:
+    """Write a schema-2 file; its checksum covers the arrays and the behaviour fields."""
     arrays = policy_arrays(policy)
     header = {"schema": POLICY_SCHEMA, "hidden": list(policy.hidden), "activation": "relu", "out": "tanh",
               "obs_size": int(arrays["obs_mean"].shape[0]), "action_size": int(arrays["log_std"].shape[0]),
-              "obs_clip": OBS_CLIP, "checksum": checksum(arrays), "metadata": metadata or {}}
-    return npzfile.write(path, arrays, header)
+              "obs_clip": OBS_CLIP, "metadata": metadata or {}}
+    header = json.loads(json.dumps(header))  # the checksum must see the header as it will be read back
+    check_contents(path, arrays, header)  # never write a file that would not load
+    return npzfile.write(path, arrays, {**header, "checksum": policy_checksum(arrays, header)})
 
 
 def load_policy(path: str | Path) -> tuple[Policy, dict]:
-    flat, header = npzfile.read(path, schema=POLICY_SCHEMA, checksum=checksum,
-                                error=PolicyFileError, what="dass-mjx policy file")
+    """The policy and header of a file of schema 1 or 2, after its checksum, every array's shape
+    (against the header) and every value (finite, obs_std > 0) check out."""
+    flat, header = _read_policy_file(path)
+    check_contents(path, flat, header)
     actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
     mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])
     normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std,
@@ -189,10 +217,74 @@ def load_policy(path: str | Path) -> tuple[Policy, dict]:
     return policy, header
 
 
+def _read_policy_file(path) -> tuple[dict[str, np.ndarray], dict]:
+    """npzfile.read with the checksum of the file's own schema. The schema-2 checksum needs the
+    header, which npzfile.read does not pass on: it is read first, and must be the one read with
+    the arrays (a file replaced in between is refused)."""
+    first = _header_or_empty(path)
+    schema = first.get("schema")
+    if schema not in READABLE_POLICY_SCHEMAS:
+        schema = POLICY_SCHEMA  # npzfile.read names the unreadable file or the unknown schema
+    checksum_of = checksum if schema == POLICY_SCHEMA_1 else (lambda arrays: policy_checksum(arrays, first))
+    flat, header = npzfile.read(path, schema=schema, checksum=checksum_of, error=PolicyFileError,
+                                what="dass-mjx policy file")
+    if header != first:
+        raise PolicyFileError(f"{path}: the file changed while it was read; load it again")
+    return flat, header
+
+
+def _header_or_empty(path) -> dict:
+    try:
+        return npzfile.read_header(path)
+    except Exception:  # unreadable: npzfile.read reports why, in its words
+        return {}
+
+
+def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
+    """Every array a policy file must hold, with its shape, from the header's sizes."""
+    sizes = [header["obs_size"], *header["hidden"], header["action_size"]]
+    names = [f"hidden_{i}" for i in range(len(header["hidden"]))] + ["out"]
+    shapes = {}
+    for name, n_in, n_out in zip(names, sizes, sizes[1:]):
+        shapes[f"actor/params/{name}/kernel"] = (n_in, n_out)
+        shapes[f"actor/params/{name}/bias"] = (n_out,)
+    shapes.update(obs_mean=(header["obs_size"],), obs_std=(header["obs_size"],), log_std=(header["action_size"],))
+    return shapes
+
+
+def check_contents(path, arrays: dict[str, np.ndarray], header: dict) -> None:
+    """Header settings this code can run, each array's shape as the header says, finite values,
+    and a positive observation std; PolicyFileError names the file and the field or array."""
+    for key, supported in (("activation", "relu"), ("out", "tanh"), ("obs_clip", OBS_CLIP)):
+        if header.get(key) != supported:
+            raise PolicyFileError(f"{path}: header {key} is {header.get(key)!r}, this code runs {supported!r}")
+    try:
+        shapes = expected_shapes(header)
+    except (KeyError, TypeError) as err:
+        raise PolicyFileError(f"{path}: header sizes (obs_size, hidden, action_size) unreadable: "
+                              f"{type(err).__name__}: {err}") from err
+    extra = sorted(set(arrays) - set(shapes))
+    if extra:
+        raise PolicyFileError(f"{path}: arrays {extra} are not part of a policy of hidden sizes {header['hidden']}")
+    for name, shape in shapes.items():
+        if name not in arrays:
+            raise PolicyFileError(f"{path}: array {name} is missing (expected shape {shape})")
+        if arrays[name].shape != shape:
+            raise PolicyFileError(f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}")
+        if not np.all(np.isfinite(arrays[name])):
+            raise PolicyFileError(f"{path}: array {name} has {int(np.sum(~np.isfinite(arrays[name])))} non-finite "
+                                  "values (NaN or inf)")
+    not_positive = np.flatnonzero(~(arrays["obs_std"] > 0)).tolist()
+    if not_positive:
+        raise PolicyFileError(f"{path}: array obs_std has values <= 0 at {not_positive}; an observation std must be "
+                              "positive")
+
+
 def record_metadata(path: str | Path, **entries) -> Path:
     """Add entries to a policy file's metadata (e.g. its evaluation); the weights are untouched.
 
-    The file is validated first and rewritten atomically, so a failure leaves it as it was.
+    The file is validated first and rewritten atomically, so a failure leaves it as it was. A
+    schema-1 file is rewritten as schema 2 (its checksum then covers the header too).
     """
     policy, header = load_policy(path)
     return save_policy(path, policy, {**header.get("metadata", {}), **entries})

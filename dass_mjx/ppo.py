@@ -88,17 +88,71 @@ class PPOConfig:
         return self
 
 
+# Hyperparameters that enter the iteration as traced numbers (HParams), not as constants of the
+# program: runs that differ only in these share one compiled iteration.
+HPARAM_FIELDS = ("gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "actor_lr", "critic_lr",
+                 "max_grad_norm", "rl_weight", "dass_weight", "reward_scale")
+MIN_DASS_CAPACITY = 2**16  # guide buffers of up to this many tuples all have one shape
+
+
+@struct.dataclass
+class HParams:
+    """The traced hyperparameters of one iteration (float32 scalars); see PPOConfig for meanings."""
+
+    gamma: jax.Array
+    gae_lambda: jax.Array
+    clip_eps: jax.Array
+    vf_coef: jax.Array
+    ent_coef: jax.Array
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    max_grad_norm: jax.Array
+    rl_weight: jax.Array
+    dass_weight: jax.Array
+    reward_scale: jax.Array
+
+    @staticmethod
+    def of(cfg: "PPOConfig", **overrides) -> "HParams":
+        values = {name: overrides.get(name, getattr(cfg, name)) for name in HPARAM_FIELDS}
+        return HParams(**{name: jp.float32(v) for name, v in values.items()})
+
+
+def program_config(cfg: "PPOConfig") -> "PPOConfig":
+    """cfg with the traced hyperparameters zeroed: what shapes the compiled iteration."""
+    return dataclasses.replace(cfg, **{name: 0.0 for name in HPARAM_FIELDS})
+
+
 @struct.dataclass
 class DassData:
-    """DASS tuples as the update consumes them: raw observations and deterministic actions."""
+    """DASS tuples as the update consumes them: raw observations and deterministic actions, in a
+    buffer of fixed capacity whose first `count` rows are valid. The capacity is a power of two
+    (at least MIN_DASS_CAPACITY), so guides of different sizes, and a guide that grows between
+    relabelling rounds, share one compiled iteration."""
 
-    obs: jax.Array  # (N, 85)
-    action: jax.Array  # (N, 10)
+    obs: jax.Array  # (capacity, 85)
+    action: jax.Array  # (capacity, 10)
+    count: jax.Array  # int32: valid rows at the front
+
+    @staticmethod
+    def padded(obs, action, capacity: int | None = None) -> "DassData":
+        n = int(obs.shape[0])
+        if n < 1 or action.shape[0] != n:
+            raise ConfigError(f"DASS data needs at least one tuple and one action per observation, "
+                              f"got {n} observations and {action.shape[0]} actions")
+        capacity = capacity or dass_capacity(n)
+        if capacity < n:
+            raise ConfigError(f"DASS buffer capacity {capacity} is smaller than its {n} tuples")
+        pad = lambda x: jp.zeros((capacity,) + x.shape[1:], jp.float32).at[:n].set(jp.asarray(x, jp.float32))  # noqa: E731
+        return DassData(pad(obs), pad(action), jp.int32(n))
 
     @staticmethod
     def empty(obs_size: int = env_lib.OBS_SIZE, action_size: int = 10) -> "DassData":
         # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
-        return DassData(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
+        return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
+
+
+def dass_capacity(n: int) -> int:
+    return max(MIN_DASS_CAPACITY, 1 << (int(n) - 1).bit_length())
 
 
 @struct.dataclass
@@ -118,11 +172,14 @@ class TrainState:
         return networks.Policy(self.actor, self.normalizer, self.log_std, tuple(hidden))
 
 
-def _optimizers(cfg: PPOConfig):
+def _optimizers(hp: "HParams | PPOConfig"):
+    """Adam after global-norm clipping. Built inside the iteration from traced numbers, so the
+    learning rates and the clip are not constants of the program; the state's structure does not
+    depend on them, so init builds it from the config's floats."""
     def make(lr):
-        return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+        return optax.chain(optax.clip_by_global_norm(hp.max_grad_norm), optax.adam(lr))
 
-    return make(cfg.actor_lr), make(cfg.critic_lr)
+    return make(hp.actor_lr), make(hp.critic_lr)
 
 
 def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
@@ -133,11 +190,22 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     log_std = jp.full((10,), cfg.log_std, jp.float32)
     actor_tx, critic_tx = _optimizers(cfg)
     env_state = _reset_batch(env_params, jax.random.split(k_env, cfg.num_envs))
-    return TrainState(
+    ts = TrainState(
         actor=actor, critic=critic, log_std=log_std, actor_opt=actor_tx.init((actor, log_std)),
         critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(env_lib.OBS_SIZE),
         env_state=env_state, rng=k_next, iteration=jp.int32(0), env_steps=jp.int32(0),
     )
+    return strong_types(ts)
+
+
+def strong_types(tree):
+    """The tree with no weakly typed leaves. The iteration's outputs are strongly typed, so a
+    weakly typed input (jp.full(2, jp.inf) is one) would make the second call compile again."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.result_type(x)) if _is_weak(x) else x, tree)
+
+
+def _is_weak(x) -> bool:
+    return bool(getattr(getattr(x, "aval", None), "weak_type", False))
 
 
 @jax.jit
@@ -182,23 +250,25 @@ def rollout(cfg: PPOConfig, env_params, ts: TrainState, key):
     return env_state, traj, last_value, states
 
 
-def gae(cfg: PPOConfig, traj: Transition, last_value):
-    """Generalized advantage estimation; a time-limit end bootstraps with the current value."""
+def gae(hp: HParams, traj: Transition, last_value):
+    """Generalized advantage estimation; a time-limit end bootstraps with the current value.
+    traj fields are [T, B], last_value [B]; returns advantages and value targets, [T, B]."""
     next_values = jp.concatenate([traj.value[1:], last_value[None]], axis=0)
     terminal = traj.done & ~traj.truncated
     next_values = jp.where(traj.truncated, traj.value, jp.where(terminal, 0.0, next_values))
-    deltas = traj.reward * cfg.reward_scale + cfg.gamma * next_values - traj.value
+    deltas = traj.reward * hp.reward_scale + hp.gamma * next_values - traj.value
 
     def back(adv, x):
         delta, done = x
-        adv = delta + cfg.gamma * cfg.gae_lambda * (1.0 - done) * adv
+        adv = delta + hp.gamma * hp.gae_lambda * (1.0 - done) * adv
         return adv, adv
 
     _, adv = jax.lax.scan(back, jp.zeros_like(last_value), (deltas, traj.done.astype(jp.float32)), reverse=True)
     return adv, adv + traj.value
 
 
-def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
+def loss_fn(cfg: PPOConfig, hp: HParams, actor_and_std, critic, normalizer, mb, dass_mb):
+    """The fused loss of one minibatch ([M] rows) and one DASS minibatch ([dass_batch] rows)."""
     actor, log_std = actor_and_std
     actor_apply = networks.actor_net(cfg.actor_hidden).apply
     obs_n = networks.normalize(mb["obs"], normalizer)
@@ -207,35 +277,39 @@ def loss_fn(cfg: PPOConfig, actor_and_std, critic, normalizer, mb, dass_mb):
     log_ratio = gaussian_log_prob(mb["action"], mean, log_std) - mb["log_prob"]
     ratio = jp.exp(log_ratio)
     adv = mb["advantage"]
-    surrogate = -jp.mean(jp.minimum(ratio * adv, jp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv))
+    surrogate = -jp.mean(jp.minimum(ratio * adv, jp.clip(ratio, 1 - hp.clip_eps, 1 + hp.clip_eps) * adv))
     value_loss = 0.5 * jp.mean((value - mb["target"]) ** 2)
     entropy = jp.sum(log_std + 0.5 * jp.log(2 * jp.pi * jp.e))
     dass_mean = actor_apply(actor, networks.normalize(dass_mb.obs, normalizer))
     dass_loss = jp.mean(jp.sum((dass_mean - dass_mb.action) ** 2, axis=-1))
-    rl_loss = surrogate + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
-    total = cfg.rl_weight * rl_loss + cfg.dass_weight * dass_loss
+    rl_loss = surrogate + hp.vf_coef * value_loss - hp.ent_coef * entropy
+    total = hp.rl_weight * rl_loss + hp.dass_weight * dass_loss
     return total, {"loss": total, "surrogate": surrogate, "value_loss": value_loss, "dass_loss": dass_loss,
                    # from the log-ratio: a ratio that underflows to 0 (the first updates of a fresh
                    # network move the policy far) would make log(ratio) -inf
-                   "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio), "clip_frac": jp.mean(jp.abs(ratio - 1) > cfg.clip_eps)}
+                   "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio), "clip_frac": jp.mean(jp.abs(ratio - 1) > hp.clip_eps)}
 
 
 def make_train_iteration(cfg: PPOConfig):
-    """The whole training iteration as one pure function (env_params, ts, dass) -> (ts, metrics); jit it.
+    """The whole training iteration as one pure function (env_params, hp, ts, dass) -> (ts, metrics);
+    jit it (or take jitted_iteration's).
 
-    The env params are an argument, not a closure, so the model and reference tables are not baked
-    into the program as constants: experts of different gaits share one compiled program (and the
-    persistent compilation cache), and XLA does not spend its compile time folding them.
+    Everything a design iteration changes is an argument, not a closure: the env params (model,
+    reference tables, reward weights, speed commands), the hyperparameters hp (learning rates, the
+    guide weight w, ...) and the DASS buffer. So experts and design stages share one compiled
+    program, and XLA does not spend its compile time folding them as constants. Only the fields
+    of program_config(cfg) (sizes, network widths, epochs) shape the program.
     """
-    actor_tx, critic_tx = _optimizers(cfg)
-    grad_fn = jax.grad(functools.partial(loss_fn, cfg), argnums=(0, 1), has_aux=True)
+    cfg = program_config(cfg)
+    grad_fn = jax.grad(functools.partial(loss_fn, cfg), argnums=(1, 2), has_aux=True)
 
-    def sgd_step(carry, mb_and_key, dass: DassData, normalizer):
+    def sgd_step(carry, mb_and_key, hp: HParams, dass: DassData, normalizer):
         actor, log_std, critic, actor_opt, critic_opt = carry
+        actor_tx, critic_tx = _optimizers(hp)
         mb, key = mb_and_key
-        idx = jax.random.randint(key, (cfg.dass_batch,), 0, dass.obs.shape[0])
-        dass_mb = DassData(dass.obs[idx], dass.action[idx])
-        (g_actor, g_critic), metrics = grad_fn((actor, log_std), critic, normalizer, mb, dass_mb)
+        idx = jax.random.randint(key, (cfg.dass_batch,), 0, dass.count)
+        dass_mb = DassData(dass.obs[idx], dass.action[idx], dass.count)
+        (g_actor, g_critic), metrics = grad_fn(hp, (actor, log_std), critic, normalizer, mb, dass_mb)
         if not cfg.learn_std:
             g_actor = (g_actor[0], jp.zeros_like(g_actor[1]))
         upd, actor_opt = actor_tx.update(g_actor, actor_opt, (actor, log_std))
@@ -244,10 +318,10 @@ def make_train_iteration(cfg: PPOConfig):
         critic = optax.apply_updates(critic, upd)
         return (actor, log_std, critic, actor_opt, critic_opt), metrics
 
-    def iteration(env_params: env_lib.EnvParams, ts: TrainState, dass: DassData):
+    def iteration(env_params: env_lib.EnvParams, hp: HParams, ts: TrainState, dass: DassData):
         key, k_roll, k_epochs = jax.random.split(ts.rng, 3)
         env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
-        advantage, target = gae(cfg, traj, last_value)
+        advantage, target = gae(hp, traj, last_value)
         flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
         batch = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                  "advantage": flat(advantage), "target": flat(target)}
@@ -260,7 +334,7 @@ def make_train_iteration(cfg: PPOConfig):
             keys = jax.random.split(k_dass, cfg.num_minibatches)
             # The loss normalizes with the statistics that sampled the actions, so the PPO ratio
             # compares like with like; the normalizer is updated after the epochs.
-            step = functools.partial(sgd_step, dass=dass, normalizer=ts.normalizer)
+            step = functools.partial(sgd_step, hp=hp, dass=dass, normalizer=ts.normalizer)
             return jax.lax.scan(step, carry, (mbs, keys))
 
         carry = (ts.actor, ts.log_std, ts.critic, ts.actor_opt, ts.critic_opt)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import platform
 from pathlib import Path
 
@@ -32,3 +34,58 @@ def save_trained_policy(path, policy: networks.Policy, cfg, history: list[dict],
         **(extra or {}),
     }
     return networks.save_policy(path, policy, metadata)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluations of a policy file, kept beside it: recording one never rewrites the policy.
+
+
+def evaluations_path(policy_path) -> Path:
+    """P.npz -> P.npz.evaluations.json"""
+    policy_path = Path(policy_path)
+    return policy_path.with_name(policy_path.name + ".evaluations.json")
+
+
+def read_evaluations(policy_path) -> list[dict]:
+    """The evaluations recorded beside a policy file, oldest first ([] when none)."""
+    path = evaluations_path(policy_path)
+    if not path.is_file():
+        return []
+    try:
+        record = json.loads(path.read_text())
+        evaluations = record["evaluations"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not an evaluations file ({type(err).__name__}: {err}); "
+                         "move it away to start a new one") from err
+    if not isinstance(evaluations, list):
+        raise ValueError(f"{path}: 'evaluations' is {type(evaluations).__name__}, expected a list")
+    return evaluations
+
+
+def record_evaluation(policy_path, evaluation: dict, in_place: bool = False) -> Path:
+    """Append an evaluation, stamped with the checksum of the policy it measured, to the file's
+    sidecar (evaluations_path), keeping the earlier ones; returns the path written. in_place
+    stores it in the policy file's own metadata instead ("evaluation" the latest, earlier ones
+    under "earlier_evaluations"): the file is rewritten, its weights and checksum kept."""
+    _, header = networks.load_policy(policy_path)  # refuse to record for a file that does not load
+    entry = {**evaluation, "policy_checksum": header["checksum"]}
+    if in_place:
+        meta = header.get("metadata", {})
+        earlier = meta.get("earlier_evaluations", []) + ([meta["evaluation"]] if "evaluation" in meta else [])
+        return networks.record_metadata(policy_path, evaluation=entry, earlier_evaluations=earlier)
+    evaluations = read_evaluations(policy_path) + [entry]
+    record = {"policy": Path(policy_path).name, "evaluations": evaluations}
+    return write_text_atomic(evaluations_path(policy_path), json.dumps(record, indent=1) + "\n")
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """The file is complete or, after a crash or an error, as it was before (as npzfile.write)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path

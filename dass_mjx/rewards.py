@@ -35,7 +35,7 @@ class RewardInputs:
     swing_apex: jax.Array  # (2,) highest foot height of the current/last swing
     cycle_end: jax.Array  # a gait cycle ended with this control step
     cycle_lift: jax.Array  # (2,) highest foot height over the gait cycle so far (inf: not judged)
-    clearance_height: float = struct.field(pytree_node=False, default=0.2)
+    clearance_height: jax.Array | float = 0.2
 
 
 def _heading_velocity(x: RewardInputs):
@@ -118,3 +118,19 @@ TERMS = {
 
 def evaluate(spec: tuple[tuple[str, float], ...], x: RewardInputs) -> dict[str, jax.Array]:
     return {name: TERMS[name](x) for name, _ in spec}
+
+
+def evaluate_all(x: RewardInputs) -> dict[str, jax.Array]:
+    """Every known term. The env weighs them with traced weights, so a new reward is a new array,
+    not a new program; the terms cost little beside the physics."""
+    return {name: term(x) for name, term in TERMS.items()}
+
+
+def weight_vector(spec: tuple[tuple[str, float], ...]) -> np.ndarray:
+    """The reward spec as one weight per known term (in TERMS order), 0 where unused."""
+    weights = dict(spec)
+    return np.array([weights.get(name, 0.0) for name in TERMS], np.float32)
+
+
+def weighted_sum(weights: jax.Array, terms: dict[str, jax.Array]) -> jax.Array:
+    return sum(weights[i] * terms[name] for i, name in enumerate(TERMS))

@@ -17,6 +17,12 @@ Conventions, identical to dass_mjx.env (tests compare both):
     at the *next* phase, and the PD targets are the action plus the next phase's motor positions.
   * in the second half cycle (phase >= 14) the observation is mirrored (legs swapped, lateral
     signs flipped) before the MLP and the action is mirrored back after it.
+
+Bad input raises, it is never turned into an action: a qpos, qvel or accel of the wrong size or
+with a NaN or inf, a non-finite yaw or speed, raises ObservationError naming the input and the
+indices (act() then leaves the phase where it was). The runtime does not guess a safe action for a
+broken sensor reading; the robot's control loop catches ObservationError and does what is safe on
+that robot (hold the last targets, damp, stop).
 """
 
 from __future__ import annotations
@@ -97,7 +103,57 @@ def read_deploy_file(path) -> tuple[dict[str, np.ndarray], dict]:
     for key, expected in (("obs_layout", OBS_LAYOUT), ("action_layout", ACTION_LAYOUT)):
         if header.get(key) != expected:
             raise DeployFileError(f"{path}: {key} {header.get(key)!r}, this runtime expects {expected!r}")
+    check_arrays(path, arrays, header)
     return arrays, header
+
+
+def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
+    """The shape of every array the runtime reads, from the header's network, gaits and sizes."""
+    net, nq, nv, phases = header["network"], int(header["nq"]), int(header["nv"]), int(header["phases"])
+    sizes = [OBS_SIZE, *net["hidden"], ACTION_SIZE]
+    if net["num_layers"] != len(sizes) - 1:
+        raise DeployFileError(f"network num_layers {net['num_layers']} does not match hidden {net['hidden']}")
+    shapes = {}
+    for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:])):
+        shapes[f"layer_{i}/weight"], shapes[f"layer_{i}/bias"] = (n_in, n_out), (n_out,)
+    for g in header["gaits"]:
+        shapes[f"gait/{g['name']}/qpos"], shapes[f"gait/{g['name']}/qvel"] = (phases, nq), (phases, nv)
+    per_motor = ("action_scale", "motor_qpos", "motor_qvel", "motor_mirror_perm", "motor_mirror_sign", "kp", "kd",
+                 "gear", "motor_torque_limit", "no_load_speed", "tracking_joint_weights")
+    shapes.update({name: (ACTION_SIZE,) for name in per_motor})
+    shapes.update(obs_mean=(OBS_SIZE,), obs_std=(OBS_SIZE,),
+                  robot_obs_mirror_perm=(ROBOT_OBS_SIZE,), robot_obs_mirror_sign=(ROBOT_OBS_SIZE,),
+                  ref_obs_mirror_perm=(OBS_SIZE - ROBOT_OBS_SIZE,), ref_obs_mirror_sign=(OBS_SIZE - ROBOT_OBS_SIZE,),
+                  qpos_mirror_perm=(nq,), qpos_mirror_sign=(nq,), qvel_mirror_perm=(nv,), qvel_mirror_sign=(nv,))
+    return shapes
+
+
+# Tables divided by, or that must be > 0 for the PD law and the normalizer to mean anything.
+POSITIVE_TABLES = ("obs_std", "gear", "no_load_speed")
+
+
+def check_arrays(path, arrays: dict[str, np.ndarray], header: dict) -> None:
+    """Each array's shape as the header says, every value finite, and the std, gears and motor
+    speeds positive; DeployFileError names the file and the array."""
+    try:
+        shapes = expected_shapes(header)
+    except DeployFileError as err:
+        raise DeployFileError(f"{path}: {err}") from err
+    except (KeyError, TypeError, ValueError) as err:
+        raise DeployFileError(f"{path}: header sizes unreadable: {type(err).__name__}: {err}") from err
+    for name, shape in shapes.items():
+        if name not in arrays:
+            raise DeployFileError(f"{path}: array {name} is missing (expected shape {shape})")
+        if arrays[name].shape != shape:
+            raise DeployFileError(f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}")
+    for name, a in arrays.items():
+        if np.issubdtype(a.dtype, np.number) and not np.all(np.isfinite(a)):
+            raise DeployFileError(f"{path}: array {name} has {int(np.sum(~np.isfinite(a)))} non-finite values "
+                                  "(NaN or inf)")
+    for name in POSITIVE_TABLES:
+        if not np.all(arrays[name] > 0):
+            raise DeployFileError(f"{path}: array {name} has values <= 0 at "
+                                  f"{np.flatnonzero(arrays[name] <= 0).tolist()}; it must be positive")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -233,6 +289,7 @@ class DeployedPolicy:
     # -- reference ------------------------------------------------------------------------------
 
     def gait_for(self, speed: float) -> Gait:
+        _check_finite_scalar("speed", speed)
         for g in self.gaits:
             if g.speed_range[0] - SPEED_TOLERANCE <= speed <= g.speed_range[1] + SPEED_TOLERANCE:
                 return g
@@ -289,9 +346,14 @@ class DeployedPolicy:
                                nq + nv + np.arange(3), t["passive_qpos"], nq + t["passive_qvel"]]).astype(np.intp)
 
     def robot_observation(self, qpos, qvel, accel, yaw: float) -> np.ndarray:
-        """The 46 robot values, in the heading frame, not mirrored."""
-        raw = np.concatenate((_checked(qpos, "qpos", self.header["nq"]), _checked(qvel, "qvel", self.header["nv"]),
-                              _checked(accel, "accel", 3)))
+        """The 46 robot values, in the heading frame, not mirrored. Raises ObservationError for a
+        wrong size or a non-finite value."""
+        inputs = {"qpos": _checked(qpos, "qpos", self.header["nq"]), "qvel": _checked(qvel, "qvel", self.header["nv"]),
+                  "accel": _checked(accel, "accel", 3)}
+        raw = np.concatenate(tuple(inputs.values()))
+        if not np.isfinite(raw).all():  # one check on the fast path; the message finds the culprit
+            raise ObservationError(_non_finite_message(inputs))
+        _check_finite_scalar("yaw", yaw)
         o = raw[self._robot_gather]
         # Orientation relative to the heading: yaw_quat(-yaw) * q, written out (x=y=0 in yaw_quat).
         c, s = math.cos(yaw / 2), math.sin(yaw / 2)
@@ -328,6 +390,8 @@ class DeployedPolicy:
         obs = np.asarray(obs)
         if obs.shape != (OBS_SIZE,):
             raise ObservationError(f"observation must have shape ({OBS_SIZE},), got {obs.shape}")
+        if not np.isfinite(obs).all():
+            raise ObservationError(_non_finite_message({"observation": obs}))
         x = (obs.astype(np.float32) - self.obs_mean) / self.obs_std
         np.minimum(np.maximum(x, -self.obs_clip, out=x), self.obs_clip, out=x)  # np.clip costs more here
         for w, b in self.layers[:-1]:
@@ -391,6 +455,16 @@ def _scaled_reference(g: Gait, phase: int, scale: float, cycle_time: float, spee
     return qpos, qvel
 
 
+def _non_finite_message(inputs: dict[str, np.ndarray]) -> str:
+    bad = {name: np.flatnonzero(~np.isfinite(x)).tolist() for name, x in inputs.items() if not np.isfinite(x).all()}
+    return "non-finite input (NaN or inf): " + "; ".join(f"{name} at indices {idx}" for name, idx in bad.items())
+
+
+def _check_finite_scalar(name: str, value) -> None:
+    if not math.isfinite(value):
+        raise ObservationError(f"{name} must be finite, got {value}")
+
+
 def _checked(x, name: str, size: int) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.shape != (size,):
@@ -417,19 +491,25 @@ class Controller:
 
     def __post_init__(self):
         self.policy.gait_for(self.speed)  # fail now on a speed no exported gait serves
+        _check_finite_scalar("yaw", self.yaw)
 
     def reset(self, phase: int = 0, origin=(0.0, 0.0), yaw: float | None = None) -> None:
         if not 0 <= phase < self.policy.phases:
             raise ObservationError(f"phase must be in [0, {self.policy.phases}), got {phase}")
-        self.phase, self.cycle, self.origin = int(phase), 0, np.asarray(origin, dtype=np.float64)
+        origin = np.asarray(origin, dtype=np.float64)
+        if origin.shape != (2,) or not np.isfinite(origin).all():
+            raise ObservationError(f"origin must be 2 finite numbers (world x, y), got {origin.tolist()}")
         if yaw is not None:
+            _check_finite_scalar("yaw", yaw)
             self.yaw = float(yaw)
+        self.phase, self.cycle, self.origin = int(phase), 0, origin
 
     def observation(self, qpos, qvel, accel) -> np.ndarray:
         return self.policy.observation(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
 
     def act(self, qpos, qvel, accel) -> np.ndarray:
-        """PD targets for the next control period; the phase moves on by one."""
+        """PD targets for the next control period; the phase moves on by one. A bad input raises
+        ObservationError (see the module docstring) and leaves the phase as it was."""
         target = self.policy.pd_targets(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
         self.phase, self.cycle = self.policy.next_phase(self.phase, self.cycle)
         return target

@@ -7,7 +7,8 @@ The loop is the env's, rebuilt from the deployment file and dass_mjx.runtime:
     accelerometer, phase) into PD targets; the PD torque is recomputed at every sim step of the
     model's timestep (cassie.xml: 2 ms; pass sim_dt=0.0005 for the paper's 2 kHz);
   * the same termination as the env: pelvis height < min_height, tracking reward < min_reward,
-    max_steps control steps (or a non-finite state, which counts as a fall);
+    max_steps control steps; or a non-finite action, state or accelerometer, or a torque command
+    MuJoCo refused, which ends the episode as "non_finite" (a fall, counted apart);
   * the same 2019 tracking reward, computed by the runtime in numpy.
 
 Latency (action_latency_ms): the new PD targets reach the motors that long after the start of the
@@ -140,6 +141,9 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
     for _ in range(max_steps):
         target = policy.pd_targets(data.qpos, data.qvel, data.sensordata[accel_rows], phase, cycle, start.yaw, origin,
                                    start.speed)
+        if not np.isfinite(target).all():  # a NaN action ends the episode here, before MuJoCo ignores it
+            end = "non_finite"
+            break
         phase, cycle = policy.next_phase(phase, cycle)
         for i in range(n_sub):
             active = previous_target if i < n_late else target
@@ -148,7 +152,7 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
         previous_target = target
         if record:
             frames.append(data.qpos.copy())
-        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+        if not is_finite_step(data, accel_rows):
             rewards.append(0.0), speeds.append(0.0)
             end = "non_finite"
             break
@@ -168,6 +172,14 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
     if record:
         out["qpos"] = np.array(frames)
     return out
+
+
+def is_finite_step(data: mujoco.MjData, accel_rows: slice) -> bool:
+    """State and accelerometer finite, and no torque command MuJoCo refused: it replaces a NaN or
+    huge ctrl by zero with a warning, so the robot would seem to fall, not to fail."""
+    return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
+                and np.isfinite(data.sensordata[accel_rows]).all()
+                and data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].number == 0)
 
 
 def run_episodes(policy: DeployedPolicy, starts: list[EpisodeStart], cfg: Sim2SimConfig) -> list[dict]:
@@ -194,6 +206,7 @@ def summarize(episodes: list[dict]) -> dict:
         "mean_episode_steps": float(steps.mean()),
         "ends": {k: int(sum(e["end"] == k for e in episodes))
                  for k in ("max_steps", "fell", "low_reward", "non_finite")},
+        "non_finite_episodes": int(sum(e["end"] == "non_finite" for e in episodes)),  # as evaluate.summarize
     }
 
 

@@ -11,6 +11,11 @@ networks.Policy like PPO's, so evaluation, DASS collection and export treat both
 
 Loss: mean over tuples of ||mu(s) - a||^2 (summed over the 10 action numbers), the same DASS
 regression term as ppo.loss_fn.
+
+With relabelling rounds (train_with_relabelling, not in the paper; 0 rounds is the paper's method):
+after each fit the student walks with its action noise (optionally under the four robustness
+conditions), the teacher labels the states it visited (dass.relabel), and a new student is fitted
+from scratch on all tuples so far, DAgger's aggregation.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import jax.numpy as jp
 import numpy as np
 import optax
 
-from dass_mjx import networks
+from dass_mjx import dass, networks
 
 
 class ConfigError(ValueError):
@@ -160,6 +165,27 @@ def train_on_dataset(train, cfg: SupervisedConfig, validation=None, log_std=None
     """train_policy on dass.Dataset objects (train and optional validation split)."""
     val = (validation.obs, validation.action) if validation is not None else None
     return train_policy(train.obs, train.action, cfg, validation=val, log_std=log_std)
+
+
+def train_with_relabelling(env_params, teacher: networks.Policy, train, cfg: SupervisedConfig,
+                           relabelling: dass.Relabelling, visit: dass.CollectConfig, validation=None, log_std=None,
+                           teacher_ref: dict | str = "teacher"):
+    """train_on_dataset, then relabelling.rounds rounds of: the student's own states labelled by the
+    teacher, joined to the set, and a student fitted again on the whole set.
+
+    visit: where the student walks (speeds, envs_per_speed, steps, seed); each round's tuple count
+    and conditions come from `relabelling`. Returns (student, result, the aggregated set)."""
+    relabelling.validate()
+    for k in range(1, relabelling.rounds + 1):  # every round's config checked before anything runs
+        relabelling.round_config(visit, k).validate(env_params)
+    data = train
+    student, result = train_on_dataset(data, cfg, validation, log_std)
+    for k in range(1, relabelling.rounds + 1):
+        more = dass.relabel(env_params, student, teacher, relabelling.round_config(visit, k), k,
+                            states_of=f"student of round {k - 1} ({list(cfg.hidden)})", labels_of=teacher_ref)
+        data = dass.union([data, more])
+        student, result = train_on_dataset(data, cfg, validation, log_std)
+    return student, result, data
 
 
 def save_student(

@@ -6,7 +6,9 @@ One loop serves PPO experts, DASS-guided design iterations and pure imitation; o
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -34,6 +36,13 @@ class TrainConfig:
     checkpoint_every: int = 20  # iterations
     eval_every: int = 20  # iterations; 0: never
     eval_envs: int = 128
+    # Skip a scheduled evaluation while the training rollouts' mean step tracking is below this
+    # (0: evaluate at every eval_every): a policy whose noisy rollouts track badly cannot meet a
+    # goal, and a 400-step evaluation costs as much as several iterations.
+    eval_min_tracking: float = 0.0
+    # The guide weight w goes linearly from ppo.dass_weight at the first iteration to this at the
+    # last (None: constant, the paper's w). Traced: a schedule compiles nothing new.
+    dass_weight_final: float | None = None
     num_devices: int | None = None  # None: all local devices
     time_budget_s: float | None = None  # stop (with a checkpoint) once this much wall-clock has passed
     # False: checkpoints leave out the env state (MBs instead of ~30 KB per env), so they can be
@@ -51,7 +60,18 @@ class TrainConfig:
                 raise ppo.ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_every < 0 or self.eval_envs < 1:
             raise ppo.ConfigError("eval_every must be >= 0 and eval_envs >= 1")
+        if not 0.0 <= self.eval_min_tracking <= 1.0:
+            raise ppo.ConfigError(f"eval_min_tracking must be within [0, 1], got {self.eval_min_tracking}")
+        if self.dass_weight_final is not None and not self.dass_weight_final >= 0:
+            raise ppo.ConfigError(f"dass_weight_final must be >= 0, got {self.dass_weight_final}")
         return self
+
+    def dass_weight_at(self, iteration: int) -> float:
+        """The guide weight of the iteration that starts after `iteration` iterations."""
+        if self.dass_weight_final is None:
+            return self.ppo.dass_weight
+        frac = iteration / max(self.iterations - 1, 1)
+        return self.ppo.dass_weight + frac * (self.dass_weight_final - self.ppo.dass_weight)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -83,7 +103,36 @@ def _comparable(cfg_json: dict) -> dict:
     # What must match for a resume: everything but the length and scheduling of the run.
     return {k: v for k, v in cfg_json.items() if k not in ("iterations", "checkpoint_every", "eval_every",
                                                            "time_budget_s", "num_devices",
-                                                           "checkpoint_env_state")}
+                                                           "checkpoint_env_state", "eval_min_tracking")}
+
+
+@functools.lru_cache(maxsize=8)
+def jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
+    """The jitted train iteration (env_params, hp, ts, dass) -> (ts, metrics), one per program
+    config and mesh in a process: runs that differ in reward, guide, hyperparameters or gait
+    tables reuse its compiled program. Outputs keep the inputs' shardings (envs over the batch
+    axis, the rest replicated), so the second call reuses the first one's program."""
+    replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
+    ts_shardings = ppo.TrainState(**{f.name: replicated for f in dataclasses.fields(ppo.TrainState)})
+    ts_shardings = ts_shardings.replace(env_state=batched)
+    return jax.jit(ppo.make_train_iteration(ppo.program_config(cfg)), donate_argnums=(2,),
+                   out_shardings=(ts_shardings, replicated))
+
+
+class AheadEvaluator:
+    """The evaluation program, compiled in a background thread while training runs (its compile
+    would otherwise stop training for about a minute on a GPU at the first evaluation)."""
+
+    def __init__(self, env_params, policy: networks.Policy, key, num_envs: int, steps: int):
+        # Shapes, dtypes and shardings only: the train state's buffers are donated meanwhile.
+        args = jax.tree.map(_abstract, (env_params, policy, key))
+        lowered = lambda: eval_lib._run.lower(*args, num_envs, steps, None, 0.0).compile()  # noqa: E731
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
+        self._compiled = self._pool.submit(lowered)
+        self._pool.shutdown(wait=False)
+
+    def __call__(self, env_params, policy: networks.Policy, key) -> dict:
+        return jax.device_get(self._compiled.result()(env_params, policy, key, None, 0.0))
 
 
 class Run:
@@ -179,19 +228,24 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo.DassData | None = None,
           progress: bool = True, on_eval=None, on_checkpoint=None, stop_when=None,
-          init_policy: networks.Policy | None = None) -> tuple[ppo.TrainState, list[dict]]:
+          init_policy: networks.Policy | None = None, dass_hook=None) -> tuple[ppo.TrainState, list[dict]]:
     """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl).
 
     init_policy: start the actor, log-std and normalizer from this policy (fine-tuning); a resume's
     checkpoint wins over it. stop_when(record) is asked after every iteration (the record holds
     "eval/..." keys after an evaluation); True stops training there, with a checkpoint (e.g. once
-    a goal is met)."""
+    a goal is met). dass_hook(ts, record) is asked after every iteration but the last: a DassData it
+    returns (of the same capacity) is the guide from the next iteration on (relabelling rounds).
+
+    Each record times its parts: iteration_s (the first pays the compile), eval_s, and the
+    run's totals so far (compile_s, train_s, eval_s_total) for where the minutes go."""
     cfg.validate()
     if dass is None and cfg.ppo.dass_weight > 0:
         raise ppo.ConfigError("dass_weight > 0 needs a DASS dataset")
     t_start = time.perf_counter()
     run = Run(cfg, out_dir, resume)
-    env_params = env_lib.make_params(cfg.env)
+    # The reward and speed commands are arrays, not constants of the compiled programs.
+    env_params = env_lib.program_params(env_lib.make_params(cfg.env))
     mesh = make_mesh(cfg.num_devices)
     ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
@@ -200,36 +254,46 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
         if restored is not None:
             ts = shard_train_state(restored, mesh)
             run.truncate_metrics(int(ts.iteration))
-    dass = dass if dass is not None else ppo.DassData.empty()
-    dass = jax.device_put(dass, NamedSharding(mesh, P()))
-    env_params = jax.device_put(env_params, NamedSharding(mesh, P()))  # replicated, like the parameters
-    # Outputs keep the inputs' shardings, so the second iteration reuses the first one's program.
-    ts_shardings = jax.tree.map(lambda x: x.sharding, ts)
-    iteration = jax.jit(ppo.make_train_iteration(cfg.ppo), donate_argnums=(1,),
-                        out_shardings=(ts_shardings, NamedSharding(mesh, P())))
+    replicated = NamedSharding(mesh, P())
+    dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
+    env_params = jax.device_put(env_params, replicated)  # replicated, like the parameters
+    iteration = jitted_iteration(cfg.ppo, mesh)
+    hparams = lambda it: jax.device_put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
     eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+    evaluator = None
+    if cfg.eval_every:
+        evaluator = AheadEvaluator(env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs,
+                                   env_params.cfg.max_steps)
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
     last_good = int(ts.iteration)
-    compile_s = None
+    totals = {"compile_s": None, "train_s": 0.0, "eval_s_total": 0.0}
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
-        ts, metrics = iteration(env_params, ts, dass)
+        ts, metrics = iteration(env_params, hparams(int(ts.iteration)), ts, dass)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
-        compile_s = dt if compile_s is None else compile_s
+        if totals["compile_s"] is None:
+            totals["compile_s"] = dt  # the first iteration of a process: compile (or cache load) and one iteration
+        else:
+            totals["train_s"] += dt
         it = int(ts.iteration)
         if not math.isfinite(metrics["loss"]):
             raise TrainingDiverged(f"loss became {metrics['loss']} at iteration {it}; stopped. The last good "
                                    f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept.")
         record = {"iteration": it, "env_steps": it * cfg.ppo.batch_size, "steps_per_s": cfg.ppo.batch_size / dt,
+                  "iteration_s": dt, "dass_weight": cfg.dass_weight_at(it - 1),
                   "wall_s": time.perf_counter() - t_start, **metrics}
-        if cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations):
-            ep = eval_lib.run_episodes(env_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it),
-                                       cfg.eval_envs)
+        scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
+        if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
+            t_eval = time.perf_counter()
+            ep = evaluator(env_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
+            record["eval_s"] = time.perf_counter() - t_eval
+            totals["eval_s_total"] += record["eval_s"]
             if on_eval is not None:
                 on_eval(record)
+        record.update(totals, wall_s=time.perf_counter() - t_start)
         run.log(record)
         history.append(record)
         bar(it, record)
@@ -242,8 +306,28 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
                 on_checkpoint(ts, history)
         if stop:
             break
+        if dass_hook is not None and it < cfg.iterations:  # a guide for the iterations still to come
+            new = dass_hook(ts, record)
+            if new is not None:
+                dass = _as_buffer(new, replicated, capacity=dass.obs.shape[0])
     bar(None, None)
     return ts, history
+
+
+def _abstract(x):
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=jax.typeof(x).weak_type)
+
+
+def _as_buffer(dass: ppo.DassData, sharding, capacity: int | None = None) -> ppo.DassData:
+    """dass replicated, in a buffer of `capacity` rows if given: a guide that keeps its capacity
+    keeps the compiled program."""
+    count = int(dass.count)
+    if capacity is not None and dass.obs.shape[0] != capacity:
+        if count > capacity:
+            raise ppo.ConfigError(f"the guide grew to {count} tuples, past its buffer of {capacity}; make the "
+                                  f"first guide with ppo.DassData.padded(..., capacity=...)")
+        dass = ppo.DassData.padded(dass.obs[:count], dass.action[:count], capacity)
+    return jax.device_put(dass, sharding)
 
 
 def restore_for_training(run: Run, template: ppo.TrainState) -> ppo.TrainState | None:

@@ -9,6 +9,12 @@ samples into (16, 16); (512, 512) and (8, 8) with 600; no noise (behaviour cloni
 (16, 16)). All rows' validation loss is measured on the DASS validation split, so the no-noise
 row shows how its students do off the limit cycle. Mean +- std across seeds.
 
+Beside the paper's rows (not in the paper): the 600 DASS tuples into (16, 16) plus the preset's
+rounds of on-policy relabelling (supervised.train_with_relabelling: the student walks with the
+expert's action noise, the expert labels the states it visited, a new student fits all tuples so
+far), once with the student walking unperturbed and once under the four robustness conditions.
+Their training loss is on the aggregated set; --relabel-rounds 0 leaves these rows out.
+
 Writes to --out: table.md (also printed), results.json (every seed's numbers), table.png,
 config.json (preset, command, device, expert checksum), the seed-0 datasets and all students.
 --figure4 also writes figure4.png (left knee over the BC and DASS datasets, the paper's Fig. 4).
@@ -44,6 +50,8 @@ class Preset:
     eval_steps: int  # the paper: 400 control steps
     max_iterations: int
     window: int = 1000
+    relabel_rounds: int = 2  # rounds of the relabelling rows (0: no such rows)
+    relabel_tuples: int = 600  # relabelled tuples per round
 
 
 PRESETS = {
@@ -59,6 +67,8 @@ PRESETS = {
         eval_steps=40,
         max_iterations=2000,
         window=500,
+        relabel_rounds=1,
+        relabel_tuples=30,
     ),
     # The paper's sample counts and 400-step robustness episodes on a 2-core CPU in about half an hour,
     # with fewer episodes per condition than the paper.
@@ -72,6 +82,7 @@ PRESETS = {
         eval_episodes=6,
         eval_steps=400,
         max_iterations=50_000,
+        relabel_tuples=300,
     ),
     "full": Preset(
         seeds=5,
@@ -94,6 +105,13 @@ ROWS = (
     ("(8, 8)", (8, 8), "samples", "dass"),
     ("no noise", (16, 16), "samples", "bc"),
 )
+# Relabelling rows (row name, whether the student walks under the four robustness conditions): the
+# "600 samples" row's set and network, plus the preset's relabelling rounds.
+RELABEL_ROWS = (
+    ("600 DASS + rounds", False),
+    ("600 DASS + perturbed rounds", True),
+)
+RELABEL_HIDDEN = (16, 16)
 DEFAULT_EXPERT = Path("dass_mjx/data/experts/in_place.npz")
 
 
@@ -105,6 +123,8 @@ class Args:
     speed: float = 0.0  # the stepping-in-place command
     seeds: int | None = None  # override the preset's
     max_iterations: int | None = None
+    relabel_rounds: int | None = None  # override the preset's (0: no relabelling rows)
+    relabel_tuples: int | None = None  # override the preset's tuples per round
     figure4: bool = False
 
 
@@ -202,6 +222,47 @@ def robustness_rows(env_params, policies: dict, seed, preset, speed) -> dict:
     }
 
 
+def relabelling_of(preset: Preset, perturbed: bool) -> dass.Relabelling:
+    return dass.Relabelling(rounds=preset.relabel_rounds, tuples_per_speed=preset.relabel_tuples, perturbed=perturbed)
+
+
+def relabel_visit(preset: Preset, speed: float, seed: int) -> dass.CollectConfig:
+    """Where a relabelling row's student walks: the expert's collection shape at the table's speed."""
+    return dass.CollectConfig(speeds=(speed,), tuples_per_speed=preset.relabel_tuples,
+                              envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
+
+
+def check_relabelling(env_params, preset: Preset, speed: float) -> None:
+    """The relabelling rows' settings, checked before anything compiles (errors name the field)."""
+    for _, perturbed in RELABEL_ROWS:
+        relabelling = relabelling_of(preset, perturbed).validate()
+        for k in range(1, relabelling.rounds + 1):
+            relabelling.round_config(relabel_visit(preset, speed, 0), k).validate(env_params)
+
+
+def row_slug(name: str) -> str:
+    return name.replace(" ", "_").replace("(", "").replace(")", "").replace(",", "").replace("+", "plus")
+
+
+def keep_student(out: Path, name: str, seed: int, student, fit, cfg, train, source, extra=None) -> dict:
+    """Save a row's student with its provenance; its row of losses."""
+    supervised.save_student(
+        out / "students" / f"{row_slug(name)}-seed{seed}.npz",
+        student,
+        fit,
+        cfg,
+        train.checksum(),
+        command=" ".join(["python -m experiments.compress", *sys.argv[1:]]),
+        extra={"row": name, "expert": source, **(extra or {})},
+    )
+    return {
+        "train_loss": fit.train_loss,
+        "validation_loss": fit.validation_loss,
+        "iterations": fit.iterations,
+        "stopped_by": fit.stopped_by,
+    }
+
+
 def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out: Path) -> dict:
     dass_set, bc_set = collect_pair(env_params, expert, source, preset, args.speed, seed)
     if seed == 0:
@@ -215,23 +276,24 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
             hidden=hidden, max_iterations=max_iterations, window=preset.window, seed=seed
         )
         student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
-        slug = name.replace(" ", "_").replace("(", "").replace(")", "").replace(",", "")
-        supervised.save_student(
-            out / "students" / f"{slug}-seed{seed}.npz",
-            student,
-            fit,
-            cfg,
-            train.checksum(),
-            command=" ".join(["python -m experiments.compress", *sys.argv[1:]]),
-            extra={"row": name, "expert": source},
-        )
         policies[name] = student
-        rows[name] = {
-            "train_loss": fit.train_loss,
-            "validation_loss": fit.validation_loss,
-            "iterations": fit.iterations,
-            "stopped_by": fit.stopped_by,
-        }
+        rows[name] = keep_student(out, name, seed, student, fit, cfg, train, source)
+    for name, perturbed in RELABEL_ROWS if preset.relabel_rounds else ():
+        train, val = splits["600 samples"]  # the paper's method is round 0
+        cfg = supervised.SupervisedConfig(
+            hidden=RELABEL_HIDDEN, max_iterations=max_iterations, window=preset.window, seed=seed
+        )
+        relabelling = relabelling_of(preset, perturbed)
+        student, fit, aggregated = supervised.train_with_relabelling(
+            env_params, expert, train, cfg, relabelling, relabel_visit(preset, args.speed, seed),
+            validation=val, log_std=expert.log_std, teacher_ref=source,
+        )
+        if seed == 0:
+            dass.save_dataset(out / f"{row_slug(name)}-seed0.npz", aggregated)
+        policies[name] = student
+        rows[name] = keep_student(out, name, seed, student, fit, cfg, aggregated, source,
+                                  {"relabelling": dataclasses.asdict(relabelling)})
+        rows[name]["tuples"] = len(aggregated)
     for name, robust in robustness_rows(env_params, policies, seed, preset, args.speed).items():
         rows[name].update(robust)
         print(
@@ -244,6 +306,11 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
 
 def row_label(row: str, preset: Preset) -> str:
     """The paper's row names, with the preset's actual sample counts where they differ."""
+    relabelled = dict(RELABEL_ROWS)
+    if row in relabelled:
+        where = ", perturbed" if relabelled[row] else ""
+        return (f"{preset.samples} DASS + {preset.relabel_rounds} x {preset.relabel_tuples} relabelled{where}, "
+                f"{RELABEL_HIDDEN}")
     return (
         row.replace("300", str(preset.small_samples)).replace("600", str(preset.samples))
         if row.endswith("samples")
@@ -320,6 +387,8 @@ def main(args: Args) -> dict:
 
     configure_xla()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
     preset = preset_of(args.preset, PRESETS)
+    overrides = {k: getattr(args, k) for k in ("relabel_rounds", "relabel_tuples") if getattr(args, k) is not None}
+    preset = dataclasses.replace(preset, **overrides)
     seeds = args.seeds or preset.seeds
     max_iterations = args.max_iterations or preset.max_iterations
     expert, header, source = load_expert(args.expert)
@@ -327,6 +396,7 @@ def main(args: Args) -> dict:
         gaits=expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps)
     )
     env_params = env_lib.make_params(env_cfg)
+    check_relabelling(env_params, preset, args.speed)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     record = run_record(
@@ -339,6 +409,7 @@ def main(args: Args) -> dict:
             "seeds": seeds,
             "max_iterations": max_iterations,
             "rows": [list(r) for r in ROWS],
+            "relabel_rows": [list(r) for r in RELABEL_ROWS] if preset.relabel_rounds else [],
         },
     )
     write_json(out / "config.json", record)

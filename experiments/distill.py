@@ -32,6 +32,7 @@ from dass_mjx import dass
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx import networks, supervised
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
 from dass_mjx.design import speed_grid
 from experiments.compress import expert_gaits, load_expert, mean_std, preset_of, run_record, write_json
 
@@ -241,8 +242,12 @@ def main(args: Args) -> dict:
 
     configure_xla()
     preset = preset_of(args.preset, PRESETS)
-    seeds = args.seeds or preset.seeds
-    max_iterations = args.max_iterations or preset.max_iterations
+    seeds = preset.seeds if args.seeds is None else args.seeds
+    max_iterations = preset.max_iterations if args.max_iterations is None else args.max_iterations
+    require_positive("--seeds", seeds)
+    require_positive("--max-iterations", max_iterations)
+    refuse_overwriting_inputs({"--out": args.out}, {"--in-place": args.in_place, "--forward": args.forward,
+                                                    "--backward": args.backward})
     experts = {
         "in_place": load_expert(args.in_place),
         "forward": load_expert(args.forward),

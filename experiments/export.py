@@ -2,7 +2,7 @@
 
 Any policy in the dass_mjx.networks format (PPO expert or supervised student) becomes one
 deployment file (schema dass-mjx-deploy/1) that dass_mjx.runtime runs with numpy alone.
-Prints a short JSON summary of what was written.
+Prints a short JSON summary of what was written. --out must not be the --policy file.
 """
 
 from __future__ import annotations
@@ -15,15 +15,17 @@ import tyro
 
 from dass_mjx import export
 from dass_mjx import runtime
+from dass_mjx.cli_checks import refuse_overwriting_inputs
 
 
 @dataclasses.dataclass
 class Args:
-    policy: Path  # a dass-mjx-policy/1 file
+    policy: Path  # a dass-mjx-policy file (schema 1 or 2)
     out: Path  # the deployment .npz to write
 
 
 def main(args: Args) -> dict:
+    refuse_overwriting_inputs({"--out": args.out}, {"--policy": args.policy})
     path = export.export_policy(args.policy, args.out)
     deployed = runtime.DeployedPolicy.load(path)  # read it back: the file must load as written
     h = deployed.header

@@ -32,7 +32,8 @@ import tyro
 
 from dass_mjx import dass, design, networks, provenance, supervised
 from experiments import pipeline as pl
-from experiments.stage_report import measure_each, open_run, policy_of
+from dass_mjx.cli_checks import refuse_overwriting_inputs
+from experiments.stage_report import measure_each, open_run, policy_files, policy_of
 
 EXPERT = "expert:in_place"
 
@@ -79,6 +80,10 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--guide {args.guide}: no such file")
     if args.relabel_out is not None and len(args.stages) != 1:
         raise SystemExit(f"--relabel-out takes the states of one policy, got --stages {list(args.stages)}")
+    inputs = {"--guide": args.guide, **policy_files(args.stages)}
+    refuse_overwriting_inputs({"--json-out": args.json_out, "--relabel-out": args.relabel_out}, inputs)
+    if args.json_out is not None and args.relabel_out is not None:
+        refuse_overwriting_inputs({"--json-out": args.json_out}, {"--relabel-out": args.relabel_out})
     run, refs = open_run(args.out, args.stages, args.preset)
     guide = run.b_rl_guide() if args.guide is None else dass.load_dataset(args.guide)
     expert = run.padded(EXPERT)

@@ -330,19 +330,19 @@ class Pipeline:
         self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
         it_b = guided(STABLE, 0.0, 0.0)
-        self.stage("B_rl", ["expert:in_place"], {"iteration": dataclasses.asdict(it_b)},
+        self.stage("B_rl", ["expert:in_place"], {"iteration": it_b.spec()},
                    lambda d: self.iterate(d, it_b, self.b_rl_guide, None, 2))
         self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
-        self.stage("B_finetune", ["expert:in_place"], {"iteration": dataclasses.asdict(it_ft)},
+        self.stage("B_finetune", ["expert:in_place"], {"iteration": it_ft.spec()},
                    lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4))
         # each part's command range is that of the gait whose expert guides it
         for name, speeds, gait, seed in (("C_mid", mid, "forward", 5), ("C_back", back, "backward", 6),
                                          ("C_fast", fast, "fast", 7)):
             it_c = guided(STABLE, *reference.GAITS[gait].speed_range)
             experts = sorted({self.tracking_experts(s) for s in speeds})
-            self.stage(name, experts, {"iteration": dataclasses.asdict(it_c), "guide_speeds": speeds},
+            self.stage(name, experts, {"iteration": it_c.spec(), "guide_speeds": speeds},
                        lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
                            d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed))
         self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
@@ -352,12 +352,12 @@ class Pipeline:
         self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
                    lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
         it_e = guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None)
-        self.stage("E_rl", ["D"], {"iteration": dataclasses.asdict(it_e), "guide_speeds": full},
+        self.stage("E_rl", ["D"], {"iteration": it_e.spec(), "guide_speeds": full},
                    lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11))
         self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
         it_f = guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None)
-        self.stage("F", ["E"], {"iteration": dataclasses.asdict(it_f), "guide_speeds": full},
+        self.stage("F", ["E"], {"iteration": it_f.spec(), "guide_speeds": full},
                    lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13))
         policies = list(REPORT_POLICIES)
         self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))

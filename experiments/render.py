@@ -30,7 +30,9 @@ import tyro  # noqa: E402
 
 from dass_mjx import sim2sim  # noqa: E402
 from dass_mjx.runtime import DeployedPolicy  # noqa: E402
-from experiments.sim2sim import deploy_file  # noqa: E402
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_non_negative  # noqa: E402
+from dass_mjx.cli_checks import require_positive  # noqa: E402
+from experiments.sim2sim import check_sim_args, deploy_file  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -46,6 +48,18 @@ class Args:
     sim_dt: float | None = None
     width: int = 360
     height: int = 420
+
+
+def check_args(args: Args) -> None:
+    """Sizes, counts and the start in range, and --out no input file, before anything is loaded."""
+    for flag, value in (("--frames", args.frames), ("--width", args.width), ("--height", args.height)):
+        require_positive(flag, value)
+    require_non_negative("--phase", args.phase)
+    if args.speed is not None:
+        require_finite("--speed", args.speed)
+    check_sim_args(args)
+    refuse_overwriting_inputs({"--out": args.out}, {"--deploy": args.deploy, "--policy": args.policy,
+                                                    "--model": args.model})
 
 
 def frame_indices(n_states: int, frames: int) -> np.ndarray:
@@ -87,9 +101,26 @@ def render_strip(model: mujoco.MjModel, qpos_frames: np.ndarray, yaw: float, wid
     return np.concatenate(images, axis=1)
 
 
+def save_image(path: Path, image: np.ndarray) -> Path:
+    """Atomic: a crash leaves the earlier image, not half a file."""
+    import matplotlib.image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        matplotlib.image.imsave(tmp, image, format=path.suffix.lstrip(".") or "png")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def main(args: Args) -> dict:
+    check_args(args)
     with tempfile.TemporaryDirectory() as tmp:
         policy = DeployedPolicy.load(deploy_file(args, Path(tmp)))
+    if args.phase >= policy.phases:
+        raise SystemExit(f"--phase must be in [0, {policy.phases}), got {args.phase}")
     cfg = sim2sim.Sim2SimConfig(model=args.model, sim_dt=args.sim_dt, steps=args.steps)
     model = sim2sim.load_model(policy, cfg)
     speed = args.speed if args.speed is not None else policy.gaits[0].design_speed
@@ -97,10 +128,7 @@ def main(args: Args) -> dict:
     episode = sim2sim.run_episode(model, policy, start, cfg, record=True)
     steps = frame_indices(len(episode["qpos"]), args.frames)
     strip = render_strip(model, episode["qpos"][steps], start.yaw, args.width, args.height)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    import matplotlib.image
-
-    matplotlib.image.imsave(args.out, strip)
+    save_image(args.out, strip)
     summary = {"out": str(args.out), "control_steps_shown": steps.tolist(), "episode_steps": episode["steps"],
                "end": episode["end"], "mean_tracking": float(episode["tracking"].mean()), "speed": speed}
     print(json.dumps(summary))

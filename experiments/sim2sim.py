@@ -4,7 +4,7 @@ Runs the exported policy in native MuJoCo (dass_mjx.sim2sim: C bindings, numpy r
 the sim rate, policy every 30 ms) and, unless --no-compare, the MJX evaluation of the same policy
 from the same episode starts, and prints both summaries side by side as JSON.
 
-    --policy FILE      the dass-mjx-policy/1 file (PPO or supervised); exported on the fly
+    --policy FILE      the dass-mjx-policy file (PPO or supervised); exported on the fly
                        when --deploy is not given
     --deploy FILE      its deployment file (from python -m experiments.export)
     --model FILE       another MJCF of Cassie with the same joint, body and site names
@@ -25,6 +25,7 @@ from pathlib import Path
 import tyro
 
 from dass_mjx import sim2sim
+from dass_mjx.cli_checks import require_non_negative, require_positive
 from dass_mjx.runtime import DeployedPolicy
 
 
@@ -42,6 +43,22 @@ class Args:
     tracking_tolerance: float = 0.10  # relative, for the acceptance line
 
 
+def check_args(args: Args) -> None:
+    """Counts, durations and tolerances in range, before a file is exported or MJX compiles."""
+    require_positive("--episodes", args.episodes)
+    check_sim_args(args)
+    require_non_negative("--action-latency-ms", args.action_latency_ms)
+    require_non_negative("--tracking-tolerance", args.tracking_tolerance)
+
+
+def check_sim_args(args) -> None:
+    """The flags experiments.sim2sim and experiments.render share."""
+    if args.steps is not None:
+        require_positive("--steps", args.steps)
+    if args.sim_dt is not None:
+        require_positive("--sim-dt", args.sim_dt)
+
+
 def deploy_file(args: Args, workdir: Path) -> Path:
     if args.deploy is not None:
         return args.deploy
@@ -53,6 +70,7 @@ def deploy_file(args: Args, workdir: Path) -> Path:
 
 
 def main(args: Args) -> dict:
+    check_args(args)
     cfg = sim2sim.Sim2SimConfig(model=args.model, sim_dt=args.sim_dt, action_latency_ms=args.action_latency_ms,
                                 steps=args.steps)
     with tempfile.TemporaryDirectory() as tmp:

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from dass_mjx import design, networks
+from dass_mjx import design, networks, provenance
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
 from experiments import pipeline as pl
 
 
@@ -77,9 +78,14 @@ def _finished(out: Path, name: str, path: Path | None, experts: dict) -> bool:
     return path.is_file() if path is not None else pl.is_finished(out, name, experts)
 
 
+def policy_files(stages) -> dict[str, Path]:
+    """The policy files that NAME=PATH refs name, by ref (inputs no output may overwrite)."""
+    return {f"--stages {ref}": path for ref in stages if (path := _parse(ref)[1]) is not None}
+
+
 def main(args: Args) -> dict:
-    if args.episodes < 1:
-        raise SystemExit(f"--episodes must be >= 1, got {args.episodes}")
+    require_positive("--episodes", args.episodes)
+    refuse_overwriting_inputs({"--json-out": args.json_out}, policy_files(args.stages))
     unknown = [ref for ref in args.stages if not pl.is_policy_ref(_parse(ref)[0])]
     if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
         raise SystemExit(f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
@@ -100,7 +106,7 @@ def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | No
         result["stages"][ref] = measure_one(name, path)
         print(ref, json.dumps(result["stages"][ref]), file=sys.stderr, flush=True)
     if json_out:
-        json_out.write_text(json.dumps(result, indent=1) + "\n")
+        provenance.write_text_atomic(json_out, json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
     return result
 

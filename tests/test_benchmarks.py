@@ -189,3 +189,26 @@ def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     assert walls[1] > walls[0]  # the second sitting's clock starts where the first stopped
     (written,) = (tmp_path / "results").glob("time-to-walk-*.json")
     assert record["results"]["seeds"] == 1 and json.loads(written.read_text())["runs"][0]["sittings"] == 2
+
+
+def test_a_quick_run_never_writes_into_the_committed_results(monkeypatch, capsys):
+    """Without --results-dir a smoke run writes into a new temporary folder; pointing it at
+    benchmarks/results is refused before any benchmark runs (the runners and summary are stubbed:
+    only where they would write is under test)."""
+    from benchmarks import summary
+
+    seen = {}
+    monkeypatch.setattr(suite, "RUNNERS", {name: (lambda quick, name=name: seen.setdefault(name, (
+        quick, common.results_dir()))) for name in suite.SUITE})
+    monkeypatch.setattr(summary, "write_summary", lambda results_dir: seen.setdefault("summary", results_dir))
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(common.RESULTS_DIR))  # even a caller's setting is overridden
+    suite.main(["--quick", "--only", "dass", "policy_latency"])
+    quick, where = seen["dass"]
+    assert quick and seen["policy_latency"] == (True, where) and seen["summary"] == where
+    assert where.is_dir() and where.name.startswith("dass-mjx-bench-quick-") and where != common.RESULTS_DIR
+    assert f"smoke run: results go to {where}" in capsys.readouterr().out
+    where.rmdir()
+    seen.clear()
+    with pytest.raises(SystemExit, match="--results-dir .* with --quick: a smoke run would overwrite the committed"):
+        suite.main(["--quick", "--results-dir", str(common.RESULTS_DIR / ".." / "results")])
+    assert seen == {}  # refused before any benchmark ran

@@ -235,3 +235,122 @@ def test_sim2sim_agrees_with_mjx_evaluation(comparison):
 def test_walking_expert_survives_sim2sim(comparison):
     assert comparison["sim2sim"]["fall_rate"] == 0.0 and comparison["same_survival"]
     assert min(comparison["per_episode_steps"]["sim2sim"]) == comparison["steps"] == 400
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite inputs and contents
+
+
+def test_non_finite_inputs_raise_naming_the_input(deployed):
+    rng = np.random.default_rng(4)
+    qpos, qvel, accel = _random_state(deployed, rng, 3)
+    bad_qvel = qvel.copy()
+    bad_qvel[[4, 9]] = np.nan, np.inf
+    with pytest.raises(R.ObservationError, match=r"non-finite input \(NaN or inf\): qvel at indices \[4, 9\]$"):
+        deployed.observation(qpos, bad_qvel, accel, 3, 0, 0.0, np.zeros(2), 0.4)
+    bad_accel = accel.copy()
+    bad_accel[2] = np.nan
+    with pytest.raises(R.ObservationError, match=r"accel at indices \[2\]"):
+        deployed.pd_targets(qpos, qvel, bad_accel, 3, 0, 0.0, np.zeros(2), 0.4)
+    with pytest.raises(R.ObservationError, match=r"observation at indices \[0\]"):
+        deployed.mean_action(np.r_[np.nan, np.zeros(84)])
+    with pytest.raises(R.ObservationError, match="yaw must be finite, got nan"):
+        deployed.observation(qpos, qvel, accel, 3, 0, float("nan"), np.zeros(2), 0.4)
+    with pytest.raises(R.ObservationError, match="speed must be finite, got nan"):
+        R.Controller(deployed, speed=float("nan"))
+    ctrl = R.Controller(deployed, speed=0.4)
+    ctrl.reset(phase=5)
+    bad_qpos = qpos.copy()
+    bad_qpos[0] = np.nan
+    with pytest.raises(R.ObservationError, match=r"qpos at indices \[0\]"):
+        ctrl.act(bad_qpos, qvel, accel)
+    assert (ctrl.phase, ctrl.cycle) == (5, 0)  # the failed call did not advance the clock
+    with pytest.raises(R.ObservationError, match="origin must be 2 finite numbers"):
+        ctrl.reset(origin=(np.nan, 0.0))
+
+
+def _nan_first_weight(arrays):
+    w = arrays["layer_0/weight"].copy()
+    w[0, 0] = np.nan
+    arrays["layer_0/weight"] = w
+
+
+DEPLOY_CONTENT = {
+    "NaN weight": (_nan_first_weight, "array layer_0/weight has 1 non-finite values"),
+    "zero obs_std": (lambda a: a.update(obs_std=np.zeros_like(a["obs_std"])),
+                     r"array obs_std has values <= 0 at \[0, 1,"),
+    "short bias": (lambda a: a.update({"layer_1/bias": a["layer_1/bias"][:-1]}),
+                   r"array layer_1/bias has shape \(255,\), the header says \(256,\)"),
+    "missing gait": (lambda a: a.pop("gait/forward/qvel"),
+                     r"array gait/forward/qvel is missing \(expected shape \(28, 32\)\)"),
+    "NaN gait": (lambda a: a["gait/forward/qpos"].__setitem__((3, 3), np.nan),
+                 "array gait/forward/qpos has 1 non-finite"),
+    "zero gear": (lambda a: a.update(gear=np.zeros_like(a["gear"])), "array gear has values <= 0"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEPLOY_CONTENT))
+def test_deploy_contents_are_checked_even_with_a_valid_checksum(deploy_path, tmp_path, case):
+    edit, message = DEPLOY_CONTENT[case]
+    bad = _rewrite(deploy_path, tmp_path / "bad.npz", edit_arrays=edit, fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match=message) as err:
+        R.DeployedPolicy.load(bad)
+    assert str(bad) in str(err.value)
+
+
+def test_header_unlike_the_arrays_is_named(deploy_path, tmp_path):
+    def wider(h):
+        h["network"] = {**h["network"], "hidden": [256, 128]}
+
+    bad = _rewrite(deploy_path, tmp_path / "h.npz", edit_header=wider, fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match=r"layer_1/weight has shape \(256, 256\), the header says \(256, 128\)"):
+        R.DeployedPolicy.load(bad)
+
+
+def test_export_refuses_to_overwrite_its_policy(tmp_path):
+    policy = tmp_path / "forward.npz"
+    policy.write_bytes(EXPERT.read_bytes())
+    before = policy.read_bytes()
+    with pytest.raises(SystemExit, match=r"--out .*forward.npz is the file given as --policy"):
+        export_cli.main(export_cli.Args(policy=policy, out=tmp_path / "." / "forward.npz"))
+    from dass_mjx import export
+
+    with pytest.raises(ValueError, match="would replace the policy file it reads"):
+        export.export_policy(policy, policy)
+    assert policy.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["forward.npz"]
+
+
+def test_export_refuses_an_edited_schema_2_header(tmp_path):
+    from npz_edit import rewrite
+
+    policy, header = networks.load_policy(EXPERT)
+    path = networks.save_policy(tmp_path / "p.npz", policy, header["metadata"])
+
+    def other_gait(h, f):
+        env = {**h["metadata"]["config"]["env"], "gaits": ["backward"]}
+        return {**h, "metadata": {**h["metadata"], "config": {**h["metadata"]["config"], "env": env}}}, f
+
+    rewrite(path, other_gait)
+    with pytest.raises(networks.PolicyFileError, match="checksum mismatch"):
+        export_cli.main(export_cli.Args(policy=path, out=tmp_path / "p.deploy.npz"))
+    assert not (tmp_path / "p.deploy.npz").exists()
+
+
+def test_sim2sim_counts_a_nan_policy_as_non_finite(deploy_path):
+    arrays, header = R.read_deploy_file(deploy_path)
+    _nan_first_weight(arrays)  # past the file checks: a policy built in memory
+    policy = R.DeployedPolicy.from_arrays(arrays, header)
+    cfg = S.Sim2SimConfig(steps=5)
+    episodes = S.run_episodes(policy, S.sample_starts(policy, 2, seed=0), cfg)
+    assert [(e["end"], e["steps"], e["fell"]) for e in episodes] == [("non_finite", 0, True)] * 2
+    summary = S.summarize(episodes)
+    assert summary["ends"] == {"max_steps": 0, "fell": 0, "low_reward": 0, "non_finite": 2}
+    assert summary["non_finite_episodes"] == 2 and summary["mean_step_tracking_reward"] == 0.0
+
+
+def test_sim2sim_counts_a_refused_torque_command_as_non_finite(deployed, monkeypatch, tmp_path):
+    """MuJoCo replaces a NaN ctrl by 0 and warns: the state stays finite, the robot would just fall."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warning to MUJOCO_LOG.TXT in the working directory
+    monkeypatch.setattr(R.DeployedPolicy, "pd_torque", lambda self, target, pos, vel: np.full(10, np.nan))
+    (episode,) = S.run_episodes(deployed, [S.EpisodeStart(speed=0.4, phase=0, yaw=0.0)], S.Sim2SimConfig(steps=5))
+    assert episode["end"] == "non_finite" and episode["steps"] == 1 and episode["tracking"].tolist() == [0.0]

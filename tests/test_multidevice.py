@@ -30,7 +30,8 @@ SCRIPT = textwrap.dedent("""
         dass = jax.device_put(ppo.DassData.empty(), NamedSharding(mesh, P()))
         init_actor = [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(ts.actor)]
         replicated = jax.device_put(params, NamedSharding(mesh, P()))
-        ts, metrics = jax.jit(iteration)(replicated, ts, dass)
+        hp = jax.device_put(ppo.HParams.of(cfg), NamedSharding(mesh, P()))
+        ts, metrics = jax.jit(iteration)(replicated, hp, ts, dass)
         out[n] = {"actor": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(ts.actor)],
                   "critic": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(ts.critic)],
                   "loss": float(metrics["loss"]), "reward": float(metrics["reward"]),

@@ -396,7 +396,7 @@ def test_shipped_gpu_run_is_complete(tmp_path):
     assert run.speeds_of("expert:fast") == run.speeds_of("C_fast") and tuple(run.speeds_of("D")) == full
     it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
     expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
-                "stage": {"iteration": dataclasses.asdict(it_b)}}
+                "stage": {"iteration": it_b.spec()}}
     assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
     # the report read every policy's measures, and they are shipped beside it
     expected = {run.measure_path(kind, r).name for r in pipeline.REPORT_POLICIES for kind in pipeline.measure_kinds(r)

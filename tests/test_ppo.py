@@ -22,7 +22,7 @@ def test_gae_matches_a_plain_loop():
     last = rng.normal(size=N).astype(np.float32)
     tr = ppo.Transition(obs=None, action=None, log_prob=None, value=jp.asarray(value), reward=jp.asarray(reward),
                         done=jp.asarray(done), truncated=jp.asarray(trunc))
-    adv, target = ppo.gae(cfg, tr, jp.asarray(last))
+    adv, target = ppo.gae(ppo.HParams.of(cfg), tr, jp.asarray(last))
     expected = np.zeros((T, N))
     for n in range(N):
         a = 0.0
@@ -48,7 +48,7 @@ def _loss_setup(**cfg_changes):
     action = mean + 0.1 * jax.random.normal(jax.random.fold_in(k, 2), mean.shape)
     mb = {"obs": obs, "action": action, "log_prob": ppo.gaussian_log_prob(action, mean, log_std),
           "advantage": jax.random.normal(jax.random.fold_in(k, 3), (32,)), "target": jp.zeros(32)}
-    dass = ppo.DassData(obs[:8], jp.zeros((8, 10)))
+    dass = ppo.DassData(obs[:8], jp.zeros((8, 10)), jp.int32(8))
     return cfg, (actor, log_std), critic, norm, mb, dass
 
 
@@ -57,14 +57,14 @@ def test_approx_kl_stays_finite_when_the_ratio_underflows():
     give the KL estimate (r - 1) - log r = 199, not infinity, and a finite loss."""
     cfg, a, c, norm, mb, dass = _loss_setup()
     far = {**mb, "log_prob": mb["log_prob"].at[0].add(200.0)}
-    total, m = ppo.loss_fn(cfg, a, c, norm, far, dass)
+    total, m = ppo.loss_fn(cfg, ppo.HParams.of(cfg), a, c, norm, far, dass)
     assert np.isfinite(float(total))
     assert float(m["approx_kl"]) == pytest.approx(199.0 / 32, rel=1e-3)
 
 
 def test_one_loss_for_ppo_dass_and_imitation():
     cfg, a, c, norm, mb, dass = _loss_setup(rl_weight=1.0, dass_weight=0.0)
-    ppo_only, m = ppo.loss_fn(cfg, a, c, norm, mb, dass)
+    ppo_only, m = ppo.loss_fn(cfg, ppo.HParams.of(cfg), a, c, norm, mb, dass)
     # On-policy (ratio 1): the surrogate is -mean(advantage) and the KL is 0.
     assert float(m["surrogate"]) == pytest.approx(-float(mb["advantage"].mean()), abs=1e-5)
     assert float(m["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
@@ -72,16 +72,16 @@ def test_one_loss_for_ppo_dass_and_imitation():
     assert float(ppo_only) == pytest.approx(rl, rel=1e-5)
     # The DASS term is mean ||mu(s_D) - a_D||^2, weighted by w, added to the same loss.
     cfg_w = dataclasses.replace(cfg, dass_weight=10.0)
-    fused, m2 = ppo.loss_fn(cfg_w, a, c, norm, mb, dass)
+    fused, m2 = ppo.loss_fn(cfg_w, ppo.HParams.of(cfg_w), a, c, norm, mb, dass)
     mu = networks.actor_net(cfg.actor_hidden).apply(a[0], networks.normalize(dass.obs, norm))
     expected_dass = float(jp.mean(jp.sum(mu**2, -1)))
     assert float(m2["dass_loss"]) == pytest.approx(expected_dass, rel=1e-5)
     assert float(fused) == pytest.approx(rl + 10.0 * expected_dass, rel=1e-5)
     # rl_weight 0: pure imitation, the gradient comes from the DASS term alone.
     cfg_im = dataclasses.replace(cfg, rl_weight=0.0, dass_weight=1.0)
-    imitation, _ = ppo.loss_fn(cfg_im, a, c, norm, mb, dass)
+    imitation, _ = ppo.loss_fn(cfg_im, ppo.HParams.of(cfg_im), a, c, norm, mb, dass)
     assert float(imitation) == pytest.approx(expected_dass, rel=1e-5)
-    g_critic = jax.grad(lambda cr: ppo.loss_fn(cfg_im, a, cr, norm, mb, dass)[0])(c)
+    g_critic = jax.grad(lambda cr: ppo.loss_fn(cfg_im, ppo.HParams.of(cfg_im), a, cr, norm, mb, dass)[0])(c)
     assert all(float(jp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_critic))
 
 
@@ -170,3 +170,70 @@ def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
     assert seen == [1, 2] and int(ts.iteration) == 2 and [h["iteration"] for h in history] == [1, 2]
     template = ppo.init(cfg.ppo, env_lib.make_params(cfg.env), jax.random.PRNGKey(0))
     assert int(train.Run(cfg, tmp_path / "stop", resume=True).restore(template).iteration) == 2
+
+
+def _cache_size(cfg: train.TrainConfig) -> int:
+    return train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))._cache_size()
+
+
+def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp_path):
+    """Iterations after the first, and a run with another reward, termination threshold, speed
+    command, learning rates, guide (another size, a schedule of its weight, a hook that grows it)
+    reuse the first run's compiled program, and give what a program jitted for that run alone gives."""
+    before = _cache_size(TINY)
+    train.train(dataclasses.replace(TINY, iterations=3), tmp_path / "a", progress=False)
+    after_a = _cache_size(TINY)
+    assert after_a - before <= 1  # the second and third iterations compiled nothing new
+
+    env_b = dataclasses.replace(TINY.env, reward=(("tracking", 0.75), ("speed", 0.25)), min_reward=0.2,
+                                speeds=(0.0,))
+    ppo_b = dataclasses.replace(TINY.ppo, actor_lr=6e-4, critic_lr=3e-3, gamma=0.95, dass_weight=3.0)
+    cfg_b = dataclasses.replace(TINY, env=env_b, ppo=ppo_b, iterations=2, dass_weight_final=1.0)
+    obs = jax.random.normal(jax.random.PRNGKey(5), (24, env_lib.OBS_SIZE))
+    guide = ppo.DassData.padded(obs[:12], jp.zeros((12, 10)))
+    grown = ppo.DassData.padded(obs, 0.1 * jp.ones((24, 10)))
+    hook_calls = []
+
+    def grow(ts, record):
+        hook_calls.append(record["iteration"])
+        return grown
+
+    ts_b, hist_b = train.train(cfg_b, tmp_path / "b", dass=guide, progress=False, dass_hook=grow)
+    assert _cache_size(TINY) == after_a
+    assert hook_calls == [1] and [h["dass_weight"] for h in hist_b] == pytest.approx([3.0, 1.0])
+
+    # The same two iterations through a program jitted for run B alone (its own closure and cache).
+    env_params = env_lib.make_params(env_b)
+    ts = ppo.init(ppo_b, env_params, jax.random.PRNGKey(cfg_b.seed))
+    alone = jax.jit(ppo.make_train_iteration(ppo_b))
+    for i, data in enumerate((guide, grown)):
+        ts, metrics = alone(env_params, ppo.HParams.of(ppo_b, dass_weight=cfg_b.dass_weight_at(i)), ts, data)
+        for key in ("loss", "reward", "dass_loss"):
+            assert hist_b[i][key] == pytest.approx(float(metrics[key]), rel=1e-5, abs=1e-6)
+    for a, b in zip(jax.tree.leaves(ts.actor), jax.tree.leaves(ts_b.actor)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_init_has_no_weakly_typed_leaves():
+    """The iteration's outputs are strongly typed; a weak input leaf would compile a second program."""
+    ts = ppo.init(TINY.ppo, env_lib.make_params(TINY.env), jax.random.PRNGKey(0))
+    weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(ts)[0] if jax.typeof(x).weak_type]
+    assert weak == []
+
+
+def test_dass_buffer_pads_to_a_shared_capacity_and_samples_only_valid_rows():
+    small, large = ppo.DassData.padded(jp.ones((3, 4)), jp.ones((3, 2))), ppo.DassData.padded(jp.ones((900, 4)), jp.ones((900, 2)))
+    assert small.obs.shape == large.obs.shape == (ppo.MIN_DASS_CAPACITY, 4) and int(small.count) == 3
+    assert ppo.dass_capacity(ppo.MIN_DASS_CAPACITY + 1) == 2 * ppo.MIN_DASS_CAPACITY
+    assert float(small.obs[3:].sum()) == 0.0 and float(small.obs[:3].sum()) == 12.0
+    with pytest.raises(ppo.ConfigError, match="smaller than its 3 tuples"):
+        ppo.DassData.padded(jp.ones((3, 4)), jp.ones((3, 2)), capacity=2)
+
+
+def test_guide_weight_schedule_is_linear_and_validated():
+    cfg = dataclasses.replace(TINY, iterations=5, ppo=dataclasses.replace(TINY.ppo, dass_weight=10.0),
+                              dass_weight_final=2.0)
+    assert [cfg.dass_weight_at(i) for i in range(5)] == pytest.approx([10.0, 8.0, 6.0, 4.0, 2.0])
+    assert dataclasses.replace(cfg, dass_weight_final=None).dass_weight_at(3) == 10.0
+    with pytest.raises(ppo.ConfigError, match="dass_weight_final"):
+        dataclasses.replace(cfg, dass_weight_final=-1.0).validate()

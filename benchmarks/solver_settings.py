@@ -1,0 +1,96 @@
+"""Physics cost per control step under cheaper solver settings: raw MJX physics steps/s and env
+control steps/s (PD at the sim rate, 30 ms control steps) for the model's settings against fewer
+Newton / line-search iterations, a longer timestep (fewer substeps) and the matmul precision, all
+on one device in one run, so the rows compare as ratios.
+
+    python -m benchmarks.solver_settings                 # GPU: 8192 envs
+    python -m benchmarks.solver_settings --quick         # smoke run: 2 envs, 1 control step
+
+A setting is only a candidate here: adopting one needs experts trained with it to pass the
+sim-to-sim check in MuJoCo C (2 kHz, every capsule colliding, 2 ms latency) and the loop closures
+of benchmarks.timestep_study to stay within 5 mm. This benchmark measures speed and the share of
+robots that fell holding the PD pose with zero actions, nothing more.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+
+from benchmarks import common, env_overhead
+
+# (name, Newton iterations, line-search iterations, timestep s, matmul precision); the first row is
+# the model file's settings (cassie_model/cassie.xml): the baseline of every ratio.
+SETTINGS = (
+    ("model (newton 4, ls 8, dt 2 ms)", 4, 8, 0.002, "default"),
+    ("newton 2, ls 8", 2, 8, 0.002, "default"),
+    ("newton 1, ls 8", 1, 8, 0.002, "default"),
+    ("newton 2, ls 4", 2, 4, 0.002, "default"),
+    ("newton 1, ls 4", 1, 4, 0.002, "default"),
+    ("dt 2.5 ms (12 substeps)", 4, 8, 0.0025, "default"),
+    ("dt 3 ms (10 substeps)", 4, 8, 0.003, "default"),
+    ("newton 2, ls 4, dt 3 ms", 2, 4, 0.003, "default"),
+    ("matmul precision highest", 4, 8, 0.002, "highest"),
+)
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="2 envs, 1 control step, 1 repeat, two settings")
+    parser.add_argument("--batch", type=int, default=8192)
+    parser.add_argument("--control-steps", type=int, default=10, help="control steps per timed scan")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.batch, args.control_steps, args.repeats = 2, 1, 1
+    if min(args.batch, args.control_steps, args.repeats) < 1:
+        parser.error("--batch, --control-steps and --repeats must be >= 1")
+    return args
+
+
+def model_with(variant: str, iterations: int, ls_iterations: int, timestep: float):
+    from cassie_model import robot
+
+    mj = robot.load_mj_model(variant, timestep)
+    mj.opt.iterations, mj.opt.ls_iterations = iterations, ls_iterations
+    return mj
+
+
+def measure_setting(name, iterations, ls_iterations, timestep, precision, args) -> dict:
+    from mujoco import mjx
+
+    from dass_mjx import env as env_lib
+
+    cfg = env_lib.EnvConfig(gaits=("forward",), sim_dt=timestep)
+    mj = model_with(cfg.model_variant, iterations, ls_iterations, timestep)
+    params = env_lib.make_params(cfg).replace(model=mjx.put_model(mj))
+    ns = argparse.Namespace(control_steps=args.control_steps, repeats=args.repeats, actions="zero",
+                            hidden=[256, 256], seed=0)
+    with jax.default_matmul_precision(None if precision == "default" else precision):
+        row = env_overhead.measure(params, mj, args.batch, ns)
+    return {"setting": name, "newton_iterations": iterations, "ls_iterations": ls_iterations, "timestep": timestep,
+            "matmul_precision": precision, **row}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    common.print_device()
+    settings = SETTINGS[:2] if args.quick else SETTINGS
+    rows, record = [], {}
+    for setting in settings:  # the result is written after each row: a run cut short keeps its rows
+        r = measure_setting(*setting, args)
+        r["control_steps_per_s_vs_model"] = r["control_steps_per_s"] / (rows or [r])[0]["control_steps_per_s"]
+        r["raw_physics_steps_per_s_vs_model"] = r["raw_physics_steps_per_s"] / (rows or [r])[0]["raw_physics_steps_per_s"]
+        rows.append(r)
+        print(f"{r['setting']:32s} env {r['control_steps_per_s']:10.0f} control steps/s "
+              f"({r['control_steps_per_s_vs_model']:.2f}x), raw physics {r['raw_physics_steps_per_s_vs_model']:.2f}x, "
+              f"fell {r['fell_fraction']:.2f}", flush=True)
+        record = {"config": vars(args), "rows": rows, "adopted": None,
+                  "note": "speed only; a setting is adopted only after experts trained with it pass sim2sim"}
+        common.write_result("solver-settings" + ("-smoke" if args.quick else ""), record)
+    return record
+
+
+if __name__ == "__main__":
+    main()
