@@ -50,6 +50,10 @@ def parse_args(argv=None):
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--preset", default="gpu")
     parser.add_argument("--eval-every", type=int, default=20)
+    parser.add_argument("--eval-min-tracking", type=float, default=0.7,
+                        help="skip a scheduled evaluation while the training rollouts' step tracking is below "
+                             "this (0: evaluate every --eval-every); the goal asks 0.75 of the deterministic "
+                             "policy, which tracks no worse than its noisy rollouts")
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
     parser.add_argument("--max-wall-s", type=float, default=900.0,
                         help="give up on a seed after this long (its sittings together)")
@@ -65,6 +69,10 @@ def parse_args(argv=None):
     args.max_iterations = args.max_iterations or (2 if args.quick else 400)
     if args.eval_every < 1 or args.max_iterations < 1:
         parser.error("--eval-every and --max-iterations must be >= 1")
+    if not 0.0 <= args.eval_min_tracking <= 1.0:
+        parser.error("--eval-min-tracking must be within [0, 1]")
+    if args.quick:
+        args.eval_min_tracking = 0.0
     return args
 
 
@@ -79,12 +87,15 @@ def run_seed(args) -> dict:
     from dass_mjx import train
     from experiments import train_expert
 
+    imports_s = time.perf_counter() - T_PROCESS
+
     seed_dir = args.out / f"seed{args.seed_case}"
     earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
         "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
     offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
     cfg = train_expert.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
-                                     eval_every=args.eval_every, checkpoint_every=10**9,
+                                     eval_every=args.eval_every, eval_min_tracking=args.eval_min_tracking,
+                                     checkpoint_every=10**9,
                                      time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
     if args.quick:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS)
@@ -110,7 +121,14 @@ def run_seed(args) -> dict:
     (seed_dir / SITTINGS_FILE).write_text(json.dumps(sittings))
     met = [e for e in evals if e["goal_met"]]
     last = met[0]["iteration"] if met else history[-1]["iteration"]
+    last_record = history[-1]
+    breakdown = {"imports_s": imports_s,  # this sitting's process start and imports
+                 "env_construction_and_init_s": history[0]["wall_s"] - history[0]["iteration_s"],
+                 "first_iteration_compile_s": last_record["compile_s"], "train_s": last_record["train_s"],
+                 "evaluation_s": last_record["eval_s_total"], "evaluations": sum("eval_s" in h for h in history)}
+    breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(time.perf_counter() - T_PROCESS, 1e-9)
     return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
+            "breakdown_last_sitting": breakdown,
             "iterations": last, "env_steps": last * cfg.ppo.batch_size, "sittings": sittings["sittings"],
             "first_iteration_s": first, "median_steps_per_s": float(np.median(rates or [history[0]["steps_per_s"]])),
             "evaluations": evals, "peak_memory": common.peak_memory()}
@@ -158,7 +176,8 @@ def main(argv=None) -> dict:
         cache.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
         cmd = [sys.executable, "-m", "benchmarks.time_to_walk", "--seed-case", str(seed), "--preset", args.preset,
-               "--eval-every", str(args.eval_every), "--max-iterations", str(args.max_iterations),
+               "--eval-every", str(args.eval_every), "--eval-min-tracking", str(args.eval_min_tracking),
+               "--max-iterations", str(args.max_iterations),
                "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)] + (["--resume"] if args.resume else []) + (
             ["--quick"] if args.quick else [])
         lines = []
@@ -177,7 +196,7 @@ def main(argv=None) -> dict:
                      f"iterations; stopped {stopped}"})
         runs.sort(key=lambda r: r["seed"])
         record = {"config": {"expert": "forward", "preset": args.preset, "quick": args.quick,
-                             "eval_every": args.eval_every,
+                             "eval_every": args.eval_every, "eval_min_tracking": args.eval_min_tracking,
                              "max_iterations": args.max_iterations, "max_wall_s": args.max_wall_s,
                              "goal": "<= 5 % falls, step tracking >= 0.75, speed error <= 0.1 m/s (issue 4)",
                              "cold_start": "fresh process, empty persistent compilation cache"},

@@ -237,7 +237,7 @@ def collect(
     while len(rollouts) < max_rollouts and (not rollouts or (kept < n).any()):
         out = jax.device_get(
             _collect(
-                env_params,
+                env_lib.program_params(env_params),  # one compiled collection for every reward
                 policy,
                 tasks,
                 jp.asarray(std),

@@ -24,8 +24,11 @@ def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: i
     compiled program: group g acts with policy g, and every group meets the same robots (initial
     states, env noise and action noise repeat across groups), so the groups compare like for like.
     """
-    steps = steps or env_params.cfg.max_steps
-    return jax.device_get(_run(env_params, policy, key, num_envs, steps, tasks, action_std))
+    steps = env_params.cfg.max_steps if steps is None else int(steps)
+    if steps < 1 or num_envs < 1:
+        raise ValueError(f"run_episodes needs steps >= 1 and num_envs >= 1, got {steps} and {num_envs}")
+    # program_params: evaluations under another reward or speed command share one compiled program
+    return jax.device_get(_run(env_lib.program_params(env_params), policy, key, num_envs, steps, tasks, action_std))
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))

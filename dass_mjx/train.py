@@ -106,16 +106,20 @@ def _comparable(cfg_json: dict) -> dict:
                                                            "checkpoint_env_state", "eval_min_tracking")}
 
 
-@functools.lru_cache(maxsize=8)
 def jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     """The jitted train iteration (env_params, hp, ts, dass) -> (ts, metrics), one per program
     config and mesh in a process: runs that differ in reward, guide, hyperparameters or gait
     tables reuse its compiled program. Outputs keep the inputs' shardings (envs over the batch
     axis, the rest replicated), so the second call reuses the first one's program."""
+    return _jitted_iteration(ppo.program_config(cfg), mesh)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
     ts_shardings = ppo.TrainState(**{f.name: replicated for f in dataclasses.fields(ppo.TrainState)})
     ts_shardings = ts_shardings.replace(env_state=batched)
-    return jax.jit(ppo.make_train_iteration(ppo.program_config(cfg)), donate_argnums=(2,),
+    return jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,),
                    out_shardings=(ts_shardings, replicated))
 
 
@@ -261,9 +265,6 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     hparams = lambda it: jax.device_put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
     eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
     evaluator = None
-    if cfg.eval_every:
-        evaluator = AheadEvaluator(env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs,
-                                   env_params.cfg.max_steps)
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
     last_good = int(ts.iteration)
@@ -277,6 +278,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             totals["compile_s"] = dt  # the first iteration of a process: compile (or cache load) and one iteration
         else:
             totals["train_s"] += dt
+        if evaluator is None and cfg.eval_every:
+            # Compiled while the next iterations run: started after the first one, whose tracing it
+            # would slow down (both hold Python's lock), it costs training no time.
+            evaluator = AheadEvaluator(env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs,
+                                       env_params.cfg.max_steps)
         it = int(ts.iteration)
         if not math.isfinite(metrics["loss"]):
             raise TrainingDiverged(f"loss became {metrics['loss']} at iteration {it}; stopped. The last good "

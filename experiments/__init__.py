@@ -1,0 +1,12 @@
+"""Entry points: python -m experiments.<name>. Each parses its command line with parse_cli."""
+
+
+def parse_cli(args_type):
+    """The command line parsed into args_type (tyro: the dataclass's fields are the flags), with
+    the persistent compilation cache turned on first (dass_mjx.compile_cache)."""
+    import tyro
+
+    from dass_mjx import compile_cache
+
+    compile_cache.enable()
+    return tyro.cli(args_type)

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import tyro
 
 import cassie_model as cm
 from dass_mjx import env as env_lib
@@ -92,4 +91,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -26,7 +26,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jp
 import numpy as np
-import tyro
 
 from dass_mjx import dass
 from dass_mjx import env as env_lib
@@ -300,4 +299,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 import jax
-import tyro
 
 # MJX prints a notice about its optional warp backend on import; keep stdout pure JSON.
 with contextlib.redirect_stdout(sys.stderr):
@@ -85,4 +84,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -11,7 +11,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import tyro
 
 from dass_mjx import export
 from dass_mjx import runtime
@@ -36,4 +35,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -28,7 +28,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 from dass_mjx import dass, design, networks, provenance, supervised
 from experiments import pipeline as pl
@@ -102,4 +101,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -29,7 +29,6 @@ import json
 import sys
 from pathlib import Path
 
-import tyro
 
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
@@ -103,4 +102,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -55,7 +55,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -63,7 +62,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
 
 from dass_mjx import dass, design, networks, ppo, provenance, reference, supervised, train
 from dass_mjx import evaluate as eval_lib
@@ -564,11 +562,9 @@ def setup_jax() -> None:
     from benchmarks.common import configure_xla
 
     configure_xla()
-    import jax
+    from dass_mjx import compile_cache
 
-    jax.config.update("jax_compilation_cache_dir",
-                      os.environ.get("JAX_COMPILATION_CACHE_DIR", "/tmp/dass-mjx-jax-cache"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    compile_cache.enable()
 
 
 def main(args: Args) -> dict:
@@ -599,4 +595,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -71,4 +71,6 @@ def main(args: Args) -> Path:
 
 
 if __name__ == "__main__":
-    print(main(tyro.cli(Args)))
+    from experiments import parse_cli
+
+    print(main(parse_cli(Args)))

@@ -26,7 +26,6 @@ from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 from dass_mjx import sim2sim  # noqa: E402
 from dass_mjx.runtime import DeployedPolicy  # noqa: E402
@@ -136,4 +135,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -22,7 +22,6 @@ import json
 import tempfile
 from pathlib import Path
 
-import tyro
 
 from dass_mjx import sim2sim
 from dass_mjx.cli_checks import require_non_negative, require_positive
@@ -91,4 +90,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

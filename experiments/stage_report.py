@@ -21,7 +21,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 from dass_mjx import design, networks, provenance
 from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
@@ -112,4 +111,6 @@ def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | No
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

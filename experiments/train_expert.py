@@ -11,7 +11,6 @@ import json
 import sys
 from pathlib import Path
 
-import tyro
 
 from dass_mjx import env as env_lib
 from dass_mjx import ppo, train
@@ -96,4 +95,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    from experiments import parse_cli
+
+    main(parse_cli(Args))

@@ -199,7 +199,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
         return grown
 
     ts_b, hist_b = train.train(cfg_b, tmp_path / "b", dass=guide, progress=False, dass_hook=grow)
-    assert _cache_size(TINY) == after_a
+    mesh = train.make_mesh(None)
+    assert train.jitted_iteration(ppo_b, mesh) is train.jitted_iteration(TINY.ppo, mesh)  # one jitted function
+    assert _cache_size(TINY) == after_a  # and one compiled program in it
     assert hook_calls == [1] and [h["dass_weight"] for h in hist_b] == pytest.approx([3.0, 1.0])
 
     # The same two iterations through a program jitted for run B alone (its own closure and cache).
