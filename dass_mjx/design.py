@@ -251,16 +251,20 @@ class Iteration:
     # Rounds of on-policy relabelling of the guide (tuples per round at each guide speed); 0 rounds
     # is the paper's method.
     relabelling: dass.Relabelling = dass.Relabelling()
+    # The guide weight at the iteration's last PPO iteration, reached linearly from dass_weight
+    # (None: constant, the paper's w).
+    dass_weight_final: float | None = None
 
     def env_config(self) -> env_lib.EnvConfig:
         return env_lib.EnvConfig(gaits=ALL_GAITS, speed_range=tuple(self.speed_range), reward=tuple(self.reward),
                                  min_reward=self.min_reward)
 
     def spec(self) -> dict:
-        """The iteration as a stage config: without relabelling rounds it is the dict it was before
-        relabelling existed, so finished stages of the paper's method stay current."""
+        """The iteration as a stage config. Fields beyond the paper's method appear only when set, so
+        a stage of the paper's method keeps the config it was made with, and stays current."""
         out = dataclasses.asdict(self)
-        return out if self.relabelling.rounds else {k: v for k, v in out.items() if k != "relabelling"}
+        beyond_paper = {"relabelling": self.relabelling.rounds == 0, "dass_weight_final": self.dass_weight_final is None}
+        return {k: v for k, v in out.items() if not beyond_paper.get(k, False)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,7 +388,8 @@ def iteration_train_config(it: Iteration, base: train.TrainConfig, init_hidden: 
     p = dataclasses.replace(p, dass_weight=0.0 if it.fine_tune else it.dass_weight,
                             dass_batch=p.minibatch_size,
                             actor_hidden=tuple(init_hidden) if it.fine_tune else p.actor_hidden)
-    return dataclasses.replace(base, env=it.env_config(), ppo=p)
+    final = None if it.fine_tune else it.dass_weight_final
+    return dataclasses.replace(base, env=it.env_config(), ppo=p, dass_weight_final=final)
 
 
 def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, previous: networks.Policy | None,

@@ -68,10 +68,7 @@ def gap(guide: dass.Dataset, expert: networks.Policy, policy: networks.Policy, o
 
 def relabelled(own: dass.Dataset, expert: networks.Policy, policy_ref: str) -> dass.Dataset:
     """The policy's own states with the expert's actions (DAgger's labels), marked as such."""
-    marks = {"mode": "relabelled", "states_of": policy_ref, "labels_of": EXPERT}
-    sources = [{**src, **marks} for src in own.sources]
-    return dataclasses.replace(own, action=np.asarray(expert.mean_action(own.obs)),
-                               sources=tuple(sources)).validate()
+    return dass.relabelled(own, expert, {"mode": "relabelled", "states_of": policy_ref, "labels_of": EXPERT})
 
 
 def main(args: Args) -> dict:

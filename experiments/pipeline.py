@@ -159,6 +159,21 @@ PRESETS = {
 }
 
 
+# Variants of a preset that change some design iterations beyond the paper's method. Their other
+# stages keep the configs of the preset's own run, so pointed at a copy of it (--out), a variant
+# reruns only the stages it changes and what depends on them.
+VARIANTS = {
+    # One DAgger-style round halfway through each iteration guided by a tracking expert (B_rl
+    # stood on states 2.5x farther from its guide than the expert's own; one round outside the
+    # pipeline made it step again: docs/pipeline-gpu/gpu-checks/B_rl-r1), and F's guide weight
+    # falling from the paper's 10 to 1 (at w = 1 F lifted its feet to 12 cm, at 10 to 4.7 cm).
+    "gpu-relabel": ("gpu", {**{name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
+                               for name in ("B_rl", "C_mid", "C_back", "C_fast")},
+                            "F": {"dass_weight_final": 1.0}}),
+}
+PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
+
+
 def check_preset(p: Preset) -> None:
     """What would otherwise fail minutes into a run, named before anything compiles."""
     p.ppo.validate()
@@ -297,8 +312,18 @@ class Pipeline:
         dass.save_dataset(path, guide)
         return guide
 
+    def variant_of(self, stage: str, it: Iteration) -> Iteration:
+        """The stage's iteration under this preset's variant (the paper's method otherwise)."""
+        changes = VARIANTS.get(self.name, (None, {}))[1].get(stage, {})
+        return dataclasses.replace(it, **changes)
+
+    def relabeller(self, guides_by_speed: Callable[[float], str]) -> design.Relabeller:
+        """Who labels a relabelling round's states: at each speed, the policy that guides it."""
+        return design.Relabeller(self.probe, guides=lambda s: self.policy(guides_by_speed(s)),
+                                 names=guides_by_speed, collection=self.p.collection)
+
     def iterate(self, stage_dir: Path, it: Iteration, make_guide: Callable[[], dass.Dataset] | None,
-                previous: str | None, seed: int) -> dict:
+                previous: str | None, seed: int, guides_by_speed: Callable[[float], str] | None = None) -> dict:
         guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
         remaining = self.remaining_s()
         base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations,
@@ -306,14 +331,16 @@ class Pipeline:
                                  checkpoint_env_state=not self.p.portable_checkpoints,
                                  time_budget_s=None if remaining is None else max(remaining, 0.0))
         prev = self.policy(previous) if it.fine_tune else None
+        relabeller = self.relabeller(guides_by_speed) if it.relabelling.rounds else None
         _, history = design.design_iteration(it, base, stage_dir / "run", prev, guide, stage_dir / "policy.npz",
-                                             self.command)
+                                             self.command, relabeller=relabeller)
         first, last = history[0], history[-1]
         if last["iteration"] < self.p.iterations:  # stopped by the time budget: the stage stays pending
             raise SittingOver(f"time budget reached in {stage_dir.name} at PPO iteration {last['iteration']} of "
                               f"{self.p.iterations}")
         keys = ("reward", "episode_length", "dass_loss", "tracking")
-        return {"outputs": ["policy.npz"], "datasets": ["guide.npz"] if guide is not None else [],
+        rounds = [f"run/relabel/round-{k}.npz" for k in range(1, it.relabelling.rounds + 1)]
+        return {"outputs": ["policy.npz"], "datasets": (["guide.npz"] if guide is not None else []) + rounds,
                 "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
                 "dass_tuples": len(guide) if guide is not None else 0, "iterations": last["iteration"]}
 
@@ -328,8 +355,9 @@ class Pipeline:
         self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
         it_b = guided(STABLE, 0.0, 0.0)
-        self.stage("B_rl", ["expert:in_place"], {"iteration": it_b.spec()},
-                   lambda d: self.iterate(d, it_b, self.b_rl_guide, None, 2))
+        it_b_rl = self.variant_of("B_rl", it_b)
+        self.stage("B_rl", ["expert:in_place"], {"iteration": it_b_rl.spec()},
+                   lambda d: self.iterate(d, it_b_rl, self.b_rl_guide, None, 2, lambda s: "expert:in_place"))
         self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
                    lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
@@ -338,25 +366,28 @@ class Pipeline:
         # each part's command range is that of the gait whose expert guides it
         for name, speeds, gait, seed in (("C_mid", mid, "forward", 5), ("C_back", back, "backward", 6),
                                          ("C_fast", fast, "fast", 7)):
-            it_c = guided(STABLE, *reference.GAITS[gait].speed_range)
+            it_c = self.variant_of(name, guided(STABLE, *reference.GAITS[gait].speed_range))
             experts = sorted({self.tracking_experts(s) for s in speeds})
             self.stage(name, experts, {"iteration": it_c.spec(), "guide_speeds": speeds},
                        lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
-                           d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed))
+                           d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed,
+                           self.tracking_experts))
         self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
                    lambda d: self.distill(d, self.c_part, full, seed=8))
         self.stage("D", ["C"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "C", full, (64, 64), seed=9))
         self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
                    lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
-        it_e = guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None)
+        it_e = self.variant_of("E_rl", guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None))
         self.stage("E_rl", ["D"], {"iteration": it_e.spec(), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11))
+                   lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11,
+                                          lambda s: "D"))
         self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
                    lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
-        it_f = guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None)
+        it_f = self.variant_of("F", guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None))
         self.stage("F", ["E"], {"iteration": it_f.spec(), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13))
+                   lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13,
+                                          lambda s: "E"))
         policies = list(REPORT_POLICIES)
         self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))
         summary = {"wall_s": time.perf_counter() - start,
@@ -494,6 +525,8 @@ class Pipeline:
     def summary_markdown(self, s: dict, figures: list[str]) -> str:
         p = self.p
         lines = [f"# Design process A to F ({self.name})\n"]
+        if self.name in TOO_SMALL_TO_WALK:
+            lines.append(f"**{TOO_SMALL_TO_WALK[self.name]}**\n")
         if s["not_finished"]:
             lines.append(f"Not finished yet, so not in this report: {', '.join(s['not_finished'])}.\n")
         lines += [f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
@@ -556,6 +589,12 @@ class Args:
     measure_finished: bool = False  # only measure (and report) the finished policies (no training), then stop
 
 
+# Said at the start of a run and in its report: a smoke run's falls are its scale, not the method.
+TOO_SMALL_TO_WALK = {"cpu-smoke": "cpu-smoke checks that every stage runs; its policies are too small to walk (10 PPO "
+                     "iterations of 16 robots, 60-tuple compressions) and fall in most episodes. Walking policies: "
+                     "python -m experiments.main (the shipped experts), docs/pipeline-cpu/, docs/pipeline-gpu/."}
+
+
 def setup_jax() -> None:
     """Before the first computation: XLA's CPU flags, and a persistent compilation cache, so a
     rerun (or a changed stage) does not compile the MJX programs again."""
@@ -572,6 +611,8 @@ def main(args: Args) -> dict:
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
     check_preset(PRESETS[args.preset])
+    if args.preset in TOO_SMALL_TO_WALK:
+        print(TOO_SMALL_TO_WALK[args.preset], flush=True)
     experts = {"in_place": args.in_place, "forward": args.forward, "backward": args.backward, "fast": args.fast}
     missing = [str(p) for p in experts.values() if not Path(p).is_file()]
     if missing:

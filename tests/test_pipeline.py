@@ -547,3 +547,21 @@ def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
         guide_gap.main(dataclasses.replace(args, stages=("B_rl", "B"), relabel_out=tmp_path / "g.npz"))
     with pytest.raises(SystemExit, match="C_mid"):  # pending, not finished
         guide_gap.main(dataclasses.replace(args, stages=("C_mid",)))
+
+
+def test_relabel_variant_changes_only_its_stages(tmp_path):
+    """gpu-relabel is the gpu preset with relabelling rounds in the expert-guided iterations and a
+    falling guide weight in F: pointed at the shipped gpu run, a stage it leaves alone (A) is
+    current, and the first one it changes (B_rl) would run again."""
+    it = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0))
+    paper = pipeline.Pipeline("gpu", tmp_path / "paper", SHIPPED_EXPERTS, log=lambda m: None)
+    assert all(paper.variant_of(name, it) == it for name in pipeline.STAGES)
+    assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - {"relabelling", "dass_weight_final"}
+    out = tmp_path / "variant"
+    shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
+    variant = pipeline.Pipeline("gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
+    assert variant.variant_of("B_rl", it).relabelling.rounds == 1 and variant.variant_of("A", it) == it
+    assert variant.variant_of("F", it).dass_weight_final == 1.0 and "relabelling" in variant.variant_of("C_mid", it).spec()
+    with pytest.raises(pipeline.SittingOver, match="B_rl"):
+        variant.run()
+    assert variant.records["A"]["skipped"]
