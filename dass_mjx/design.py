@@ -64,33 +64,83 @@ def file_checksum(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
+class StageChanged(RuntimeError):
+    """A stage folder holds the work of another config; it is neither deleted nor overwritten."""
+
+
+def read_record(path: Path) -> dict:
+    """A stage's JSON record (stage.json, pending.json), or an error naming the file."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise StageChanged(f"{path}: not a readable stage record ({err}); move it away or use another --out") from err
+    if not isinstance(record, dict):
+        raise StageChanged(f"{path}: a stage record is a JSON object, found {type(record).__name__}")
+    return record
+
+
 def stage_is_current(stage_dir: Path, config: dict) -> bool:
     record = stage_dir / STAGE_FILE
     if not record.is_file():
         return False
-    saved = json.loads(record.read_text())
+    saved = read_record(record)
     return _jsonable(saved.get("config")) == _jsonable(config) and all(
         (stage_dir / name).exists() for name in saved.get("outputs", ())
     )
 
 
-def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print) -> dict:
+def saved_config(stage_dir: Path) -> dict | None:
+    """The config a stage folder was made with (its finished record, else its pending one)."""
+    for name, key in ((STAGE_FILE, "config"), (PENDING_FILE, None)):
+        if (stage_dir / name).is_file():
+            record = read_record(stage_dir / name)
+            return record.get(key) if key else record
+    return None
+
+
+def config_diff(old, new, prefix: str = "") -> list[str]:
+    """Dotted paths where two JSON configs differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for k in sorted(set(old) | set(new), key=str)
+                for d in config_diff(old.get(k), new.get(k), f"{prefix}{k}.")]
+    return [] if old == new else [prefix.rstrip(".") or "(the whole config)"]
+
+
+def set_aside(stage_dir: Path) -> Path:
+    """Move a stage folder out of the way (NAME.replaced-K beside it), keeping every file in it."""
+    k = 1
+    while (aside := stage_dir.with_name(f"{stage_dir.name}.replaced-{k}")).exists():
+        k += 1
+    stage_dir.rename(aside)
+    return aside
+
+
+def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print,
+              rerun_changed: bool = False) -> dict:
     """Run fn(stage_dir) -> {"outputs": [file names], "datasets": [file names] (optional), ...summary}
     unless the stage is current.
+
+    A folder of the same config (a crashed stage, or one missing an output) is run again in place:
+    its training run resumes. A folder made with another config, or not by a stage, is refused
+    (StageChanged, naming what differs) unless rerun_changed, and then moved aside, never deleted.
 
     Returns the stage record (config, outputs, datasets, summary, wall_s, device, skipped)."""
     stage_dir = Path(root) / name
     if stage_is_current(stage_dir, config):
-        record = json.loads((stage_dir / STAGE_FILE).read_text())
+        record = read_record(stage_dir / STAGE_FILE)
         log(f"[{name}] up to date, skipped")
         return {**record, "skipped": True}
     pending = stage_dir / PENDING_FILE
-    # A stage left by a crash with this same config resumes (its training run continues); anything
-    # else in the folder is from another config and is removed.
-    if stage_dir.exists() and not (pending.is_file() and _jsonable(json.loads(pending.read_text())) == _jsonable(config)):
-        shutil.rmtree(stage_dir)
+    saved = saved_config(stage_dir) if stage_dir.exists() else None
+    if stage_dir.exists() and _jsonable(saved) != _jsonable(config):
+        why = (f"it was made with another config (differs in {', '.join(config_diff(saved, _jsonable(config))[:6])})"
+               if saved is not None else "it holds files no stage recorded")
+        if not rerun_changed:
+            raise StageChanged(f"stage {name}: {stage_dir} is not this run's: {why}. Pass --rerun-changed to run it "
+                               f"again (its folder is moved aside, not deleted), or use another --out")
+        log(f"[{name}] {why}: moved to {set_aside(stage_dir)}")
     stage_dir.mkdir(parents=True, exist_ok=True)
-    pending.write_text(json.dumps(_jsonable(config), indent=1))
+    provenance.write_text_atomic(pending, json.dumps(_jsonable(config), indent=1))
     log(f"[{name}] running")
     start = time.perf_counter()
     result = fn(stage_dir)
@@ -100,7 +150,7 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
     missing = [o for o in record["outputs"] + record["datasets"] if not (stage_dir / o).exists()]
     if missing:
         raise RuntimeError(f"stage {name} did not write the files it named: {missing}")
-    (stage_dir / STAGE_FILE).write_text(json.dumps(record, indent=1))
+    provenance.write_text_atomic(stage_dir / STAGE_FILE, json.dumps(record, indent=1))
     pending.unlink()
     log(f"[{name}] done in {record['wall_s']:.0f} s")
     return {**record, "skipped": False}

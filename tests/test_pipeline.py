@@ -41,8 +41,13 @@ def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
     assert first["device"].startswith("CPU")  # the machine that ran it: sittings may move between them
     again = design.run_stage(tmp_path, "s", {"a": 1}, fn, log=lambda m: None)
     assert (fn.calls, again["skipped"], again["summary"]["value"]) == (1, True, 1)  # summary read back
-    design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)  # changed config
+    with pytest.raises(design.StageChanged, match=r"stage s: .* \(differs in a\)\. Pass --rerun-changed"):
+        design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)  # changed config: refused
+    assert fn.calls == 1 and (tmp_path / "s" / "out.txt").read_text() == "x"  # nothing touched
+    design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None, rerun_changed=True)
     assert fn.calls == 2
+    aside = tmp_path / "s.replaced-1"  # the old folder, every file kept
+    assert design.read_record(aside / design.STAGE_FILE)["config"] == {"a": 1} and (aside / "out.txt").exists()
     (tmp_path / "s" / "out.txt").unlink()  # missing output
     design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
     assert fn.calls == 3
@@ -71,15 +76,31 @@ def test_crashed_stage_resumes_in_place_and_other_config_starts_clean(tmp_path):
     (tmp_path / "s" / "checkpoint").write_text("kept for a resume")
     design.run_stage(tmp_path, "s", {"a": 1}, FakeStage(), log=lambda m: None)
     assert (tmp_path / "s" / "checkpoint").exists()  # same config: the folder is resumed
-    design.run_stage(tmp_path, "s", {"a": 9}, FakeStage(), log=lambda m: None)
+    design.run_stage(tmp_path, "s", {"a": 9}, FakeStage(), log=lambda m: None, rerun_changed=True)
     assert not (tmp_path / "s" / "checkpoint").exists()  # another config: a clean folder
+    assert (tmp_path / "s.replaced-1" / "checkpoint").exists()  # the old one set aside
+
+
+def test_stage_folder_not_made_by_a_stage_or_with_a_corrupt_record_is_refused(tmp_path):
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "notes.txt").write_text("mine")
+    with pytest.raises(design.StageChanged, match="holds files no stage recorded"):
+        design.run_stage(tmp_path, "s", {"a": 1}, FakeStage(), log=lambda m: None)
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / design.STAGE_FILE).write_text('{"config": ')
+    with pytest.raises(design.StageChanged, match=r"t/stage.json: not a readable stage record"):
+        design.run_stage(tmp_path, "t", {"a": 1}, FakeStage(), log=lambda m: None)
+    (tmp_path / "t" / design.STAGE_FILE).write_text("[1, 2]")
+    with pytest.raises(design.StageChanged, match="a JSON object, found list"):
+        design.run_stage(tmp_path, "t", {"a": 1}, FakeStage(), log=lambda m: None)
+    assert (tmp_path / "s" / "notes.txt").read_text() == "mine"
 
 
 def test_changed_upstream_output_reruns_downstream(tmp_path):
     def chain(up_config, up, down):
-        design.run_stage(tmp_path, "up", up_config, up, log=lambda m: None)
+        design.run_stage(tmp_path, "up", up_config, up, log=lambda m: None, rerun_changed=True)
         inputs = {"up": design.file_checksum(tmp_path / "up" / "out.txt")}
-        design.run_stage(tmp_path, "down", {"inputs": inputs}, down, log=lambda m: None)
+        design.run_stage(tmp_path, "down", {"inputs": inputs}, down, log=lambda m: None, rerun_changed=True)
 
     up, down = FakeStage("v1"), FakeStage()
     chain({"k": 1}, up, down)
