@@ -69,7 +69,7 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
         return dass.load_dataset(args.dataset)
     lo, hi = args.speed_range
     speeds = design.speed_grid(lo, hi, args.grid_step) if hi > lo else (lo,)
-    keep = args.tuples_per_speed or preset.guide_per_speed
+    keep = preset.guide_per_speed if args.tuples_per_speed is None else args.tuples_per_speed
     # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
     c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))
     probe = design.probe_env(max(c.steps, preset.eval_steps))
@@ -77,10 +77,26 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
                                args.seed, source=dass.expert_source(args.previous, header))
 
 
-def main(args: Args) -> dict:
-    setup_jax()
+def check_args(args: Args) -> None:
+    """Bad values named before anything loads or compiles; a 0 is never replaced by a default."""
+    from dass_mjx import cli_checks
+
+    cli_checks.require_positive("--grid-step", args.grid_step)
+    cli_checks.require_range("--speed-range", args.speed_range)
+    cli_checks.require_non_negative("--dass-weight", args.dass_weight)
+    for flag, value in (("--tuples-per-speed", args.tuples_per_speed), ("--iterations", args.iterations),
+                        ("--num-envs", args.num_envs)):
+        if value is not None:
+            cli_checks.require_positive(flag, value)
+    if args.min_reward is not None:
+        cli_checks.require_finite("--min-reward", args.min_reward)
     if args.preset not in PRESETS:
         raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
+
+
+def main(args: Args) -> dict:
+    check_args(args)
+    setup_jax()
     preset = PRESETS[args.preset]
     it = Iteration(reward=parse_reward(args.reward), speed_range=tuple(args.speed_range), min_reward=args.min_reward,
                    dass_weight=0.0 if args.no_dass else args.dass_weight, fine_tune=args.no_dass)
@@ -90,12 +106,13 @@ def main(args: Args) -> dict:
     guide = None if args.no_dass else guide_dataset(args, previous, header, preset)
     if guide is not None:
         dass.save_dataset(args.out / "guide.npz", guide)
-    base = train.TrainConfig(ppo=ppo_cfg, iterations=args.iterations or preset.iterations, eval_every=0,
-                             checkpoint_every=max(1, (args.iterations or preset.iterations) // 5), seed=args.seed)
+    iterations = preset.iterations if args.iterations is None else args.iterations
+    base = train.TrainConfig(ppo=ppo_cfg, iterations=iterations, eval_every=0,
+                             checkpoint_every=max(1, iterations // 5), seed=args.seed)
     command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
     _, history = design.design_iteration(it, base, args.out / "run", previous, guide, args.out / "policy.npz",
                                          command, progress=True)
-    summary = {"iteration": dataclasses.asdict(it), "dass_tuples": len(guide) if guide is not None else 0,
+    summary = {"iteration": it.spec(), "dass_tuples": len(guide) if guide is not None else 0,
                "final": history[-1], "policy": str(args.out / "policy.npz")}
     print(json.dumps(summary, indent=1, default=str))
     return summary

@@ -233,3 +233,19 @@ def test_stage_report_and_guide_gap_refuse_to_overwrite_their_inputs(tmp_path, m
         guide_gap.main(guide_gap.Args(out=tmp_path, stages=("B_rl",), relabel_out=tmp_path / "out.json",
                                       json_out=tmp_path / "out.json"))
     assert guide.read_bytes() == b"a guide set"
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(grid_step=0.0), r"--grid-step must be > 0, got 0.0"),
+    (dict(tuples_per_speed=0), r"--tuples-per-speed must be > 0, got 0"),
+    (dict(iterations=0), r"--iterations must be > 0, got 0"),
+    (dict(speed_range=(float("nan"), float("nan"))), r"--speed-range must be finite"),
+    (dict(dass_weight=-1.0), r"--dass-weight must be >= 0"),
+])
+def test_iterate_refuses_bad_flags_before_loading_anything(tmp_path, change, match):
+    from experiments import iterate
+
+    args = iterate.Args(previous=tmp_path / "absent.npz", out=tmp_path / "run", **change)
+    with pytest.raises(SystemExit, match=match):
+        iterate.main(args)
+    assert not (tmp_path / "run").exists()
