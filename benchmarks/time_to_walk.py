@@ -101,7 +101,10 @@ def run_seed(args) -> dict:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS)
     goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
 
+    first_iteration_done = []
+
     def goal_met(record) -> bool:
+        first_iteration_done[:] = first_iteration_done or [time.perf_counter()]
         if "eval/fall_rate" not in record:  # not an evaluation iteration
             return False
         summary = {k.removeprefix("eval/"): v for k, v in record.items() if k.startswith("eval/")}
@@ -112,6 +115,7 @@ def run_seed(args) -> dict:
         print(f"seed {args.seed_case} iteration {record['iteration']}: {evals[-1]}", flush=True)
         return met
 
+    t_train = time.perf_counter()
     _, history = train.train(cfg, seed_dir, resume=args.resume, progress=False, stop_when=goal_met)
     # A sitting's first iteration pays the compile (or the cache load): not a steady-state figure.
     rates = earlier["steps_per_s"] + [h["steps_per_s"] for h in history[1:]]
@@ -121,11 +125,13 @@ def run_seed(args) -> dict:
     (seed_dir / SITTINGS_FILE).write_text(json.dumps(sittings))
     met = [e for e in evals if e["goal_met"]]
     last = met[0]["iteration"] if met else history[-1]["iteration"]
-    last_record = history[-1]
-    breakdown = {"imports_s": imports_s,  # this sitting's process start and imports
-                 "env_construction_and_init_s": history[0]["wall_s"] - history[0]["iteration_s"],
-                 "first_iteration_compile_s": last_record["compile_s"], "train_s": last_record["train_s"],
-                 "evaluation_s": last_record["eval_s_total"], "evaluations": sum("eval_s" in h for h in history)}
+    # This sitting's parts (the records' totals run on across sittings).
+    breakdown = {"imports_s": imports_s,  # process start and imports
+                 "env_construction_and_init_s": first_iteration_done[0] - t_train - history[0]["iteration_s"],
+                 "first_iteration_compile_s": history[0]["iteration_s"],
+                 "train_s": sum(h["iteration_s"] for h in history[1:]),
+                 "evaluation_s": sum(h.get("eval_s", 0.0) for h in history),
+                 "evaluations": sum("eval_s" in h for h in history)}
     breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(time.perf_counter() - T_PROCESS, 1e-9)
     return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
             "breakdown_last_sitting": breakdown,

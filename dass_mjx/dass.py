@@ -498,6 +498,7 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
         "checksum": networks.checksum(arrays),
         "metadata": metadata or {},
     }
+    networks.remove_stale_temps(path)
     return npzfile.write(path, arrays, header)
 
 

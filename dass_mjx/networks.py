@@ -201,7 +201,40 @@ def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) 
               "obs_clip": OBS_CLIP, "metadata": metadata or {}}
     header = json.loads(json.dumps(header))  # the checksum must see the header as it will be read back
     check_contents(path, arrays, header)  # never write a file that would not load
+    remove_stale_temps(path)
     return npzfile.write(path, arrays, {**header, "checksum": policy_checksum(arrays, header)})
+
+
+def remove_stale_temps(path: str | Path) -> None:
+    """Remove the temporary files that killed atomic writes of exactly `path` left beside it: the
+    atomic writers (npzfile.write, provenance.write_text_atomic, onnx_export.write_bytes_atomic)
+    name them .{name}.{pid}.tmp. One of a process still running (a concurrent write) is kept."""
+    path = Path(path)
+    prefix = f".{path.name}."
+    try:
+        names = [p.name for p in path.parent.iterdir()]
+    except OSError:  # no folder yet: nothing left over
+        return
+    for name in names:
+        pid = name[len(prefix):-len(".tmp")] if name.startswith(prefix) and name.endswith(".tmp") else ""
+        if pid.isdigit() and not _other_live_process(int(pid)) and (path.parent / name).is_file():
+            (path.parent / name).unlink(missing_ok=True)
+
+
+def _other_live_process(pid: int) -> bool:
+    import os
+
+    if pid == os.getpid():
+        return False  # this process writes one file at a time: its own is a leftover
+    if os.name != "posix":
+        return True  # no cheap liveness check: keep it
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, of another user
+        return True
+    return True
 
 
 def load_policy(path: str | Path) -> tuple[Policy, dict]:

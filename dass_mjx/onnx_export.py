@@ -148,6 +148,9 @@ def write_bytes_atomic(path, data: bytes) -> Path:
     bytes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    from dass_mjx import networks
+
+    networks.remove_stale_temps(path)  # left by a killed write
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_bytes(data)

@@ -82,6 +82,7 @@ def write_text_atomic(path, text: str) -> Path:
     """The file is complete or, after a crash or an error, as it was before (as npzfile.write)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    networks.remove_stale_temps(path)  # left by a killed write
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(text)

@@ -11,6 +11,8 @@ import dataclasses
 import functools
 import json
 import math
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -22,9 +24,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, ppo
+from dass_mjx import networks, ppo, provenance
 
 CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+DAMAGED_CHECKPOINTS = "checkpoints-damaged"  # where a resume sets aside checkpoints it cannot read
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +84,11 @@ class TrainConfig:
 
 class CheckpointMismatch(ValueError):
     """A run directory holds a checkpoint made with another config."""
+
+
+class RunDirectoryError(CheckpointMismatch):
+    """A run directory's file is damaged or not a training run's (config.json, metrics.jsonl, the
+    checkpoints); the message names the file and what is wrong with it."""
 
 
 class TrainingDiverged(RuntimeError):
@@ -147,16 +157,17 @@ class Run:
         self.dir.mkdir(parents=True, exist_ok=True)
         cfg_path = self.dir / CONFIG_FILE
         if cfg_path.exists():
-            saved = json.loads(cfg_path.read_text())
+            saved = _read_config(cfg_path, cfg.to_json())
             if _comparable(_jsonable(saved)) != _comparable(_jsonable(cfg.to_json())):
                 raise CheckpointMismatch(f"{self.dir} holds a run with another config; use another --out or the "
                                          f"same config. Differences: {_diff(saved, cfg.to_json())}")
-            if not resume and (self.dir / "checkpoints").exists():
-                raise CheckpointMismatch(f"{self.dir} already holds checkpoints; pass --resume to continue")
-        cfg_path.write_text(json.dumps(cfg.to_json(), indent=1))
-        self.manager = ocp.CheckpointManager(self.dir / "checkpoints",
-                                             options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
-        self.metrics_file = self.dir / "metrics.jsonl"
+        if not resume and _checkpoint_steps(self.dir / CHECKPOINTS):
+            raise CheckpointMismatch(f"{self.dir} already holds checkpoints; pass --resume to continue")
+        provenance.write_text_atomic(cfg_path, json.dumps(cfg.to_json(), indent=1))  # a kill leaves the old one
+        self.manager = ocp.CheckpointManager(self.dir / CHECKPOINTS,
+                                             options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
+                                                                                  cleanup_tmp_directories=True))
+        self.metrics_file = self.dir / METRICS_FILE
         from tensorboardX import SummaryWriter
 
         self.tb = SummaryWriter(str(self.dir / "tb"))
@@ -177,10 +188,43 @@ class Run:
         self.manager.wait_until_finished()
 
     def restore(self, template: ppo.TrainState) -> ppo.TrainState | None:
-        step = self.manager.latest_step()
-        if step is None:
-            return None
-        saved = self.manager.restore(step, args=ocp.args.StandardRestore())  # flat dict keyed by leaf path
+        """The newest checkpoint that can be read (None: there is none). Newer ones that cannot be
+        read (damaged) are reported and set aside in checkpoints-damaged/, so that training saves
+        their iterations again; none readable is a RunDirectoryError naming the folder."""
+        folder, damaged = self.dir / CHECKPOINTS, []
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                saved = self.manager.restore(step, args=ocp.args.StandardRestore())  # flat dict keyed by leaf path
+            except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds for a damaged file
+                why = (str(e).strip().splitlines() or [""])[0][:200]
+                print(f"warning: checkpoint {folder / str(step)} is damaged, it cannot be read "
+                      f"({type(e).__name__}: {why})", file=sys.stderr, flush=True)
+                damaged.append(step)
+                continue
+            if damaged:
+                print(f"warning: resuming from the newest intact checkpoint, {folder / str(step)} (iteration "
+                      f"{step}); {self._set_aside(damaged)}", file=sys.stderr, flush=True)
+            return self._fit(saved, step, template)
+        if damaged:
+            raise RunDirectoryError(f"no intact checkpoint in {folder}: every one ({', '.join(map(str, damaged))}) is "
+                                    f"damaged; move the folder away to train from the start")
+        return None
+
+    def _set_aside(self, steps: list[int]) -> str:
+        aside = self.dir / DAMAGED_CHECKPOINTS
+        aside.mkdir(exist_ok=True)
+        moved = []
+        for step in steps:
+            target = aside / str(step)
+            n = 1
+            while target.exists():
+                target, n = aside / f"{step}.{n}", n + 1
+            shutil.move(str(self.dir / CHECKPOINTS / str(step)), str(target))
+            moved.append(str(target))
+        self.manager.reload()
+        return f"the damaged one{'s' if len(moved) > 1 else ''} moved to {', '.join(moved)}"
+
+    def _fit(self, saved: dict, step: int, template: ppo.TrainState) -> ppo.TrainState:
         expected = _leaf_dict(template)
         unknown = sorted(set(saved) - set(expected))
         if unknown:
@@ -190,12 +234,106 @@ class Run:
         # Leaves absent from the checkpoint (the env state of a portable checkpoint) keep the template's.
         return jax.tree.unflatten(treedef, [_as_like(saved.get(_leaf_name(k)), leaf) for k, leaf in paths])
 
-    def truncate_metrics(self, iteration: int):
-        # Metrics logged after the checkpoint we resume from are dropped, so the log reads as one run.
+    def truncate_metrics(self, iteration: int) -> list[dict]:
+        """Drop the records of iterations after `iteration` (those after the checkpoint a run resumes
+        from, every one for a run that starts from scratch), so the log reads as one run; returns
+        the records kept. A final line cut short (a kill during an append) is dropped with a
+        warning; any other line that is not a record is a RunDirectoryError naming the line."""
         if not self.metrics_file.exists():
-            return
-        lines = [ln for ln in self.metrics_file.read_text().splitlines() if ln and json.loads(ln)["iteration"] <= iteration]
-        self.metrics_file.write_text("".join(ln + "\n" for ln in lines))
+            return []
+        text = self.metrics_file.read_bytes().decode("utf-8", errors="replace")
+        if iteration <= 0:  # nothing to keep: whatever the file holds
+            kept, lost = [], [ln for ln in text.splitlines() if ln.strip()]
+        else:
+            kept, lost = _kept_records(read_metrics(self.metrics_file, text), iteration)
+        new_text = "".join(json.dumps(r) + "\n" for r in kept)
+        if new_text != text:
+            if lost:
+                start = (f"iteration {iteration}, the checkpoint this run resumes from" if iteration > 0 else
+                         "the start: no checkpoint was left, training starts from scratch")
+                print(f"note: {self.metrics_file}: dropped {len(lost)} record(s) of lost iterations, after {start}",
+                      file=sys.stderr, flush=True)
+            provenance.write_text_atomic(self.metrics_file, new_text)  # a kill leaves the old log
+        if iteration > 0 and (not kept or kept[-1]["iteration"] != iteration):
+            print(f"warning: {self.metrics_file} holds no record of iteration {iteration}, the checkpoint's; "
+                  f"the log has a gap", file=sys.stderr, flush=True)
+        return kept
+
+
+def read_metrics(path: str | Path, text: str | None = None) -> list[dict]:
+    """The records of a metrics.jsonl. A final line with no newline that is not JSON (a kill during
+    an append) is skipped with a warning; any other line that is not a record is a
+    RunDirectoryError naming the file and the line."""
+    path = Path(path)
+    text = path.read_bytes().decode("utf-8", errors="replace") if text is None else text
+    lines = text.split("\n")  # a log that ends in a newline ends in ""
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as e:
+            if number == len(lines):
+                print(f"warning: {path}, line {number}: skipping a record cut short ({line[:60]!r}...)",
+                      file=sys.stderr, flush=True)
+                break
+            raise RunDirectoryError(f"{path}, line {number}: not JSON ({e.msg}, column {e.colno}); the log is "
+                                    f"damaged: mend or remove that line to resume") from None
+        if not isinstance(record, dict) or type(record.get("iteration")) is not int:
+            raise RunDirectoryError(f"{path}, line {number}: not a metrics record (a JSON object with an integer "
+                                    f"'iteration'); mend or remove that line to resume")
+        records.append(record)
+    return records
+
+
+def _kept_records(records: list[dict], iteration: int) -> tuple[list[dict], list[dict]]:
+    # A record of an iteration at or below an earlier one's starts a later sitting, which redid
+    # those iterations: its records replace the earlier sitting's from that iteration on.
+    kept, lost = [], []
+    for r in records:
+        while kept and kept[-1]["iteration"] >= r["iteration"]:
+            lost.append(kept.pop())
+        kept.append(r)
+    lost += [r for r in kept if r["iteration"] > iteration]
+    return [r for r in kept if r["iteration"] <= iteration], lost
+
+
+def _checkpoint_steps(folder: Path) -> list[int]:
+    # Orbax names a finished checkpoint by its step; its temporary folders have other names.
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
+
+
+def _read_config(path: Path, expected: dict) -> dict:
+    """The saved config of a run directory, after it is checked to be one (JSON, an object, the keys
+    of a TrainConfig); anything else is a RunDirectoryError naming the file and what is wrong."""
+    how = "it is not a training run's config.json: use another --out, or move it away"
+    try:
+        saved = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunDirectoryError(f"{path}: not JSON ({e}); {how}") from None
+    if not isinstance(saved, dict):
+        raise RunDirectoryError(f"{path}: a JSON {type(saved).__name__}, not an object of config fields; {how}")
+    missing, not_objects = [], []
+    _missing_fields(saved, _comparable(expected), "", missing, not_objects)
+    wrong = [f"field {k} is not a JSON object" for k in not_objects]
+    if missing:
+        wrong.append(f"missing fields {missing[:8]}{' ...' if len(missing) > 8 else ''}")
+    if wrong:
+        raise RunDirectoryError(f"{path}: {'; '.join(wrong)}; {how}")
+    return saved
+
+
+def _missing_fields(saved: dict, expected: dict, prefix: str, missing: list, not_objects: list):
+    for k, v in expected.items():
+        if k not in saved:
+            missing.append(prefix + k)
+        elif isinstance(v, dict) and not isinstance(saved[k], dict):
+            not_objects.append(prefix + k)
+        elif isinstance(v, dict):
+            _missing_fields(saved[k], v, f"{prefix}{k}.", missing, not_objects)
 
 
 def _leaf_dict(tree) -> dict:
@@ -253,11 +391,14 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     mesh = make_mesh(cfg.num_devices)
     ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
-    if resume:
-        restored = restore_for_training(run, ts)
-        if restored is not None:
-            ts = shard_train_state(restored, mesh)
-            run.truncate_metrics(int(ts.iteration))
+    restored = restore_for_training(run, ts) if resume else None
+    if restored is not None:
+        ts = shard_train_state(restored, mesh)
+    # Records after the iteration training starts from were of lost iterations (all of them, when
+    # it starts from scratch): they are dropped. The clocks go on from the last record kept.
+    kept = run.truncate_metrics(int(ts.iteration))
+    before = kept[-1] if kept else {}
+    wall_before = float(before.get("wall_s") or 0.0)
     replicated = NamedSharding(mesh, P())
     dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
     env_params = jax.device_put(env_params, replicated)  # replicated, like the parameters
@@ -268,14 +409,17 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
     last_good = int(ts.iteration)
-    totals = {"compile_s": None, "train_s": 0.0, "eval_s_total": 0.0}
+    totals = {"compile_s": None, "train_s": float(before.get("train_s") or 0.0),
+              "eval_s_total": float(before.get("eval_s_total") or 0.0)}
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
         ts, metrics = iteration(env_params, hparams(int(ts.iteration)), ts, dass)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         if totals["compile_s"] is None:
-            totals["compile_s"] = dt  # the first iteration of a process: compile (or cache load) and one iteration
+            # The first iteration of a process: compile (or cache load) and one iteration, added
+            # to the earlier sittings'.
+            totals["compile_s"] = float(before.get("compile_s") or 0.0) + dt
         else:
             totals["train_s"] += dt
         if evaluator is None and cfg.eval_every:
@@ -289,7 +433,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
                                    f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept.")
         record = {"iteration": it, "env_steps": it * cfg.ppo.batch_size, "steps_per_s": cfg.ppo.batch_size / dt,
                   "iteration_s": dt, "dass_weight": cfg.dass_weight_at(it - 1),
-                  "wall_s": time.perf_counter() - t_start, **metrics}
+                  "wall_s": wall_before + time.perf_counter() - t_start, **metrics}
         scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
         if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
             t_eval = time.perf_counter()
@@ -299,11 +443,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
             totals["eval_s_total"] += record["eval_s"]
             if on_eval is not None:
                 on_eval(record)
-        record.update(totals, wall_s=time.perf_counter() - t_start)
+        elapsed = time.perf_counter() - t_start  # this sitting's: the time budget is per sitting
+        record.update(totals, wall_s=wall_before + elapsed)
         run.log(record)
         history.append(record)
         bar(it, record)
-        out_of_time = cfg.time_budget_s is not None and record["wall_s"] > cfg.time_budget_s
+        out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
         stop = out_of_time or (stop_when is not None and bool(stop_when(record)))
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
             run.save(ts)
