@@ -1,5 +1,9 @@
 """Entry points: python -m experiments.<name>. Each parses its command line with parse_cli."""
 
+from dass_mjx import quiet
+
+quiet.install()  # no "Failed to import warp" from mujoco.mjx, no MUJOCO_LOG.TXT from MuJoCo C
+
 
 def parse_cli(args_type):
     """The command line parsed into args_type (tyro: the dataclass's fields are the flags), with

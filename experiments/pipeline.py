@@ -216,12 +216,13 @@ class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
     def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print,
-                 time_budget_s: float | None = None, stop_after: str | None = None):
+                 time_budget_s: float | None = None, stop_after: str | None = None, rerun_changed: bool = False):
         if stop_after is not None and stop_after not in STAGES:
             raise ValueError(f"stop_after {stop_after!r}: expected one of {STAGES}")
         self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.stop_after = stop_after
+        self.rerun_changed = rerun_changed  # stages of another config: run again (moved aside), not refused
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
         self.full = design.speed_grid(*SPEED_RANGE, self.p.grid_step)
         self.sparse = design.speed_grid(*SPEED_RANGE, self.p.sparse_step)
@@ -250,7 +251,7 @@ class Pipeline:
         config = {"preset": dataclasses.asdict(self.p), "inputs": self.checksums(inputs), "stage": spec}
         if self.budget_spent() and not design.stage_is_current(self.out / name, config):
             raise SittingOver(f"time budget spent before stage {name}")
-        self.records[name] = design.run_stage(self.out, name, config, fn, self.log)
+        self.records[name] = design.run_stage(self.out, name, config, fn, self.log, self.rerun_changed)
         if name == self.stop_after and name != STAGES[-1]:
             raise StoppedAfter(f"stopped after stage {name} (--stop-after {name})")
         return self.records[name]
@@ -587,6 +588,9 @@ class Args:
     time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
     stop_after: Literal[STAGES] | None = None  # end this sitting once this stage is done (or found done)
     measure_finished: bool = False  # only measure (and report) the finished policies (no training), then stop
+    # Run again the stages of --out made with another config (preset, input files): their folders are
+    # moved aside (NAME.replaced-K), never deleted. Without it such a stage stops the run, named.
+    rerun_changed: bool = False
 
 
 # Said at the start of a run and in its report: a smoke run's falls are its scale, not the method.
@@ -620,7 +624,8 @@ def main(args: Args) -> dict:
     if args.time_budget_s is not None and args.time_budget_s <= 0:
         raise SystemExit(f"--time-budget-s must be > 0, got {args.time_budget_s}")
     try:
-        run = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s, stop_after=args.stop_after)
+        run = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s, stop_after=args.stop_after,
+                       rerun_changed=args.rerun_changed)
         if args.measure_finished:
             refs = run.measure_finished()
             print(f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}; "
@@ -630,6 +635,8 @@ def main(args: Args) -> dict:
     except SittingOver as stop:
         print(f"{stop}; {stop.hint}", flush=True)
         raise SystemExit(SITTING_OVER_EXIT) from None
+    except design.StageChanged as changed:
+        raise SystemExit(str(changed)) from None
     print(json.dumps(summary, indent=1))
     print(f"wrote {args.out}/report/summary.md")
     return summary

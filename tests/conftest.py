@@ -12,6 +12,10 @@ import dass_mjx  # imports no JAX: the flag below is set before JAX starts its b
 
 dass_mjx.set_default_xla_flag("xla_backend_optimization_level", "0")
 
+from dass_mjx import quiet  # noqa: E402
+
+quiet.install()  # MuJoCo C's warnings to the log, not into MUJOCO_LOG.TXT in the working tree
+
 import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache"))
