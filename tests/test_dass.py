@@ -171,7 +171,10 @@ def test_save_load_round_trip(tmp_path, collected):
         np.testing.assert_array_equal(getattr(back, name), getattr(noisy, name))
     assert back.sources == noisy.sources and back.sources[0]["env"]["gaits"] == ["forward"]
     assert back.checksum() == noisy.checksum() == dass.dataset_header(path)["checksum"]
-    assert dass.to_dass_data(back).obs.shape == (len(noisy), E.OBS_SIZE)
+    buffer = dass.to_dass_data(back)  # the update's fixed-capacity buffer: the tuples first, then zeros
+    assert int(buffer.count) == len(noisy) and buffer.obs.shape[1] == E.OBS_SIZE
+    np.testing.assert_array_equal(np.asarray(buffer.obs[: len(noisy)]), noisy.obs)
+    np.testing.assert_array_equal(np.asarray(buffer.action[: len(noisy)]), noisy.action)
 
 
 def _with_checksum(header, flat):

@@ -495,7 +495,7 @@ def test_training_log_of_a_resumed_stage_reads_as_one_run():
     assert log["episode_length"][0] == pytest.approx(rows[0]["episode_length"])
 
 
-@pytest.mark.parametrize("argv, named", [(["--num-envs", "0"], "num_envs"), (["--preset", "tpu"], "--preset"),
+@pytest.mark.parametrize("argv, named", [(["--num-envs", "0"], "num.envs"), (["--preset", "tpu"], "--preset"),
                                          (["--reward", "height:x"], "--reward")])
 def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
     import tyro
