@@ -207,7 +207,7 @@ def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) 
 
 def remove_stale_temps(path: str | Path) -> None:
     """Remove the temporary files that killed atomic writes of exactly `path` left beside it: the
-    atomic writers (npzfile.write, provenance.write_text_atomic, onnx_export.write_bytes_atomic)
+    atomic writers (npzfile.write, provenance.write_text_atomic, provenance.write_bytes_atomic)
     name them .{name}.{pid}.tmp. One of a process still running (a concurrent write) is kept."""
     path = Path(path)
     prefix = f".{path.name}."

@@ -35,7 +35,6 @@ functions here, so importing dass_mjx never needs it.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -139,25 +138,9 @@ def export_onnx(policy_path, out_path) -> Path:
         "numpy": np.__version__,
     }
     model = build_model(net_arrays, net_info["num_layers"], obs_clip, metadata)
-    return write_bytes_atomic(out_path, model.SerializeToString())
+    from dass_mjx import provenance
 
-
-def write_bytes_atomic(path, data: bytes) -> Path:
-    """The file is complete or, after a crash or an error, as it was before: the pattern of
-    provenance.write_text_atomic and npzfile.write (a temporary file beside it, then rename), for
-    bytes."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    from dass_mjx import networks
-
-    networks.remove_stale_temps(path)  # left by a killed write
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return provenance.write_bytes_atomic(out_path, model.SerializeToString())
 
 
 def read_metadata(path) -> dict[str, str]:

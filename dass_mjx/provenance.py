@@ -80,12 +80,18 @@ def record_evaluation(policy_path, evaluation: dict, in_place: bool = False) -> 
 
 def write_text_atomic(path, text: str) -> Path:
     """The file is complete or, after a crash or an error, as it was before (as npzfile.write)."""
+    return write_bytes_atomic(path, text.encode())
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """The file is complete or, after a crash or an error, as it was before: a temporary file
+    beside it, then a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     networks.remove_stale_temps(path)  # left by a killed write
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text)
+        tmp.write_bytes(data)
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)

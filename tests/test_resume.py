@@ -217,7 +217,7 @@ def test_a_corrupt_or_foreign_config_names_the_file(tmp_path, monkeypatch, text,
 def test_atomic_writes_remove_the_temporary_files_of_killed_writes(tmp_path):
     import jax.numpy as jp
 
-    from dass_mjx import dass, networks, onnx_export, provenance
+    from dass_mjx import dass, networks, provenance
     from dass_mjx.env import OBS_SIZE
 
     actor = networks.actor_net((8,)).init(jax.random.PRNGKey(0), jp.zeros((1, OBS_SIZE)))
@@ -228,7 +228,7 @@ def test_atomic_writes_remove_the_temporary_files_of_killed_writes(tmp_path):
                                 speed=np.zeros(n), phase=np.arange(n), episode=np.zeros(n), step=np.arange(n),
                                 episode_fell=np.zeros(n, bool), source=np.zeros(n))
     writers = {"notes.json": lambda p: provenance.write_text_atomic(p, "{}"),
-               "policy.onnx": lambda p: onnx_export.write_bytes_atomic(p, b"onnx"),
+               "policy.onnx": lambda p: provenance.write_bytes_atomic(p, b"onnx"),
                "policy.npz": lambda p: networks.save_policy(p, policy),
                "guide.npz": lambda p: dass.save_dataset(p, dataset)}
     out = tmp_path / "out"
