@@ -96,3 +96,59 @@ def write_bytes_atomic(path, data: bytes) -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+# ---------------------------------------------------------------------------------------------
+# A checksum manifest of shipped files (docs/MANIFEST.sha256): one line per file, in the format of
+# `sha256sum` ("<hex digest>  <path relative to the folder>"), so `cd docs && sha256sum -c
+# MANIFEST.sha256` checks it too.
+
+MANIFEST = "MANIFEST.sha256"
+
+
+def file_sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def manifest_files(folder) -> list[str]:
+    """Every file under folder, as sorted POSIX paths relative to it, the manifest itself left out."""
+    folder = Path(folder)
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                  if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST)
+
+
+def write_manifest(folder, name: str = MANIFEST) -> Path:
+    """FOLDER/name: the sha256 of every file under folder."""
+    folder = Path(folder)
+    lines = [f"{file_sha256(folder / rel)}  {rel}\n" for rel in manifest_files(folder)]
+    return write_text_atomic(folder / name, "".join(lines))
+
+
+def read_manifest(path) -> dict[str, str]:
+    """path -> sha256 of a manifest file; a line that is not '<64 hex digits>  <path>' is an error."""
+    entries = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), start=1):
+        digest, sep, rel = line.partition("  ")
+        if not sep or len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest) or not rel:
+            raise ValueError(f"{path}:{n}: expected '<sha256 hex>  <path>', found {line!r}")
+        if rel in entries:
+            raise ValueError(f"{path}:{n}: {rel} is listed twice")
+        entries[rel] = digest
+    return entries
+
+
+def check_manifest(folder, name: str = MANIFEST) -> list[str]:
+    """What differs between the files under folder and FOLDER/name, one line each ('missing: P',
+    'changed: P', 'not listed: P'); [] when every file is listed with its checksum."""
+    folder = Path(folder)
+    listed, present = read_manifest(folder / name), set(manifest_files(folder))
+    out = [f"missing: {rel}" for rel in sorted(set(listed) - present)]
+    out += [f"changed: {rel}" for rel in sorted(set(listed) & present) if file_sha256(folder / rel) != listed[rel]]
+    out += [f"not listed: {rel}" for rel in sorted(present - set(listed))]
+    return out

@@ -1,6 +1,6 @@
 """How far policies stray from B_rl's guide, the DASS tuples of the in-place expert at 0 m/s:
 python -m experiments.guide_gap --out docs/pipeline-gpu --stages expert:in_place B_rl B_finetune
-python -m experiments.guide_gap --out docs/pipeline-gpu --stages B_rl cpu=docs/pipeline-cpu/B_rl/policy.npz
+python -m experiments.guide_gap --out docs/pipeline-gpu --stages B_rl cpu=results/pipeline-cpu/B_rl/policy.npz
 
 DASS holds a policy to the expert's actions at the guide's states only. This asks whether a guided
 policy that stopped stepping did so through states the guide does not cover. The guide set is

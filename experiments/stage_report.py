@@ -1,6 +1,6 @@
 """Measure finished stages of a pipeline run that is still in progress (its report stage comes last):
 python -m experiments.stage_report --out docs/pipeline-gpu --stages expert:in_place B_rl B B_finetune
-python -m experiments.stage_report --out docs/pipeline-gpu --stages B_rl=runs/B_rl-w1/policy.npz
+python -m experiments.stage_report --out docs/pipeline-gpu --stages B_rl B_rl=results/B_rl-r1/policy.npz
 
 A stage given as NAME=PATH measures the policy file PATH as stage NAME would be measured (at its
 speeds): a policy trained outside the pipeline, compared on equal terms. NAME must be one of the

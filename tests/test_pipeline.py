@@ -10,7 +10,7 @@ import jax.numpy as jp
 import numpy as np
 import pytest
 
-from dass_mjx import dass, design, networks, ppo, supervised, train
+from dass_mjx import dass, design, networks, ppo, provenance, supervised, train
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from experiments import pipeline
@@ -357,101 +357,213 @@ def test_a_bad_preset_is_named_before_compiling(change, named):
 
 
 # ---------------------------------------------------------------------------------------------
-# The shipped cpu-preset run (docs/pipeline-cpu): its files are the ones its stages read and wrote.
+# A tiny pipeline run (tmp folder, made once for the tests below): its files are the ones its
+# stages read and wrote, and a copy of it without its datasets is a finished run.
+#
+# The stages run as the pipeline runs them (Pipeline.run, its stage wiring, configs, checksums,
+# guide sets, the supervised fits of the compressions, the report and its kept measures), with the
+# simulations replaced by cheap stand-ins: a "collection" labels seeded random observations with
+# the policy's mean actions (so a compression really fits the policy file it read), a "design
+# iteration" writes a seeded policy with a training log and a checkpoint folder, and the report's
+# episodes and robustness rows are made up from the speeds. The real pieces have their own tests
+# above (design_iteration, measure, the time budget); MJX compiles would cost this run many minutes.
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = REPO / "docs" / "pipeline-cpu"
-SHIPPED_EXPERTS = {name: REPO / path for name, path in pipeline.EXPERTS.items()}
+SHIPPED_EXPERTS = {name: REPO / path for name, path in pipeline.EXPERTS.items()}  # package data, not run output
+EXPECTED_INPUTS = {  # each stage reads the policies of these (Fig. 3 of the paper)
+    "A": ["expert:in_place"], "B_rl": ["expert:in_place"], "B": ["B_rl"], "B_finetune": ["expert:in_place"],
+    "C_mid": ["expert:forward", "expert:in_place"], "C_back": ["expert:backward"], "C_fast": ["expert:fast"],
+    "C": ["C_mid", "C_back", "C_fast"], "D": ["C"], "D_sparse": ["C"], "E_rl": ["D"], "E": ["E_rl"], "F": ["E"],
+    "report": list(pipeline.REPORT_POLICIES)}
 
 
-def test_shipped_cpu_run_is_one_consistent_chain():
-    stages = {p.parent.name: json.loads(p.read_text()) for p in SHIPPED.glob("*/stage.json")}
-    assert set(stages) >= {"A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse",
-                           "E_rl", "E", "F", "report"}
-    cpu, hidden = dataclasses.asdict(pipeline.PRESETS["cpu"]), {}
+def _stub_collect(env_params, policies, speeds, keep, c, seed, action_std=None, source=None):
+    """design.collect_grid without simulating: per speed, `keep` seeded random observations (one
+    episode of consecutive steps) labelled with the mean actions of that speed's policy."""
+    sets = []
+    for i, s in enumerate(speeds):
+        obs = np.random.default_rng(seed + i).normal(size=(keep, env_lib.OBS_SIZE)).astype(np.float32)
+        action = np.asarray(policies(float(s)).mean_action(jp.asarray(obs)))
+        step = np.arange(keep)
+        sets.append(dass.make_dataset([{"stub": "collect", "speed": float(s), "seed": seed + i}], obs=obs,
+                                      action=action, speed=np.full(keep, s), phase=step % design.CYCLE,
+                                      episode=np.zeros(keep), step=step, episode_fell=np.zeros(keep),
+                                      source=np.zeros(keep)))
+    return dass.union(sets)
+
+
+def _stub_design_iteration(it, base, out_dir, previous, dass_set, policy_out, command, resume=True,
+                           progress=False, relabeller=None):
+    """design.design_iteration without PPO: the previous policy nudged (fine-tuning) or a fresh one
+    fitted to the guide's observations, seeded; a metrics log and a checkpoint folder as a run leaves."""
+    cfg = design.iteration_train_config(it, base, previous.hidden if previous is not None else None)
+    key = jax.random.PRNGKey(cfg.seed)
+    if it.fine_tune:
+        leaves, tree = jax.tree.flatten(previous.actor)
+        noise = [1e-3 * jax.random.normal(k, x.shape) for k, x in zip(jax.random.split(key, len(leaves)), leaves)]
+        policy = dataclasses.replace(previous, actor=jax.tree.unflatten(tree, [x + n for x, n in zip(leaves, noise)]))
+    else:
+        hidden = cfg.ppo.actor_hidden
+        actor = networks.actor_net(hidden).init(key, jp.zeros((1, env_lib.OBS_SIZE)))
+        policy = networks.Policy(actor, networks.fitted_normalizer(jp.asarray(dass_set.obs)), jp.full((10,), -2.0),
+                                 tuple(hidden))
+    history = [{"iteration": k, "reward": 0.5 + 0.01 * k, "episode_length": 40.0, "dass_loss": 1.0 / k,
+                "tracking": 0.6, "env_steps": k * 128, "wall_s": 0.1 * k} for k in range(1, cfg.iterations + 1)]
+    (Path(out_dir) / "checkpoints" / str(cfg.iterations)).mkdir(parents=True, exist_ok=True)
+    (Path(out_dir) / "checkpoints" / str(cfg.iterations) / "state").write_text("stub checkpoint")
+    (Path(out_dir) / "metrics.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
+    extra = {"iteration": it.spec(), "dass_checksum": dass_set.checksum() if dass_set is not None else None}
+    provenance.save_trained_policy(policy_out, policy, cfg, history, command=command, extra=extra)
+    return policy, history
+
+
+def _stub_episodes(probe, policy, speeds, batch, steps, seed=0):
+    """design.episodes_at's arrays without simulating: every robot at 0.9 x its command, stepping."""
+    speeds = np.asarray(speeds, np.float32)
+    n, t = len(speeds), np.arange(steps)
+    swing = 0.05 * np.maximum(np.sin(2 * np.pi * t / design.CYCLE), 0)
+    return {"foot_height": np.broadcast_to(np.stack([swing, swing[::-1]], -1)[:, None], (steps, n, 2)).copy(),
+            "steps": np.full(n, steps), "pelvis_angvel": np.full(n, 0.3), "fell": np.zeros(n, bool),
+            "mean_speed": 0.9 * speeds, "mean_tracking": np.full(n, 0.8), "speed_command": speeds}
+
+
+def _stub_robustness(probe, policy, episodes, steps, speeds, seed=0):
+    return {c: {"mean": 0.9 * steps, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+
+
+def _no_simulation(*_, **__):
+    raise AssertionError("a finished stage or a kept measure was computed again")
+
+
+NO_SIMULATION = [(design, "collect_grid"), (design, "design_iteration"), (design, "episodes_at"),
+                 (design, "robustness_row"), (supervised, "train_on_dataset")]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """Every stage of the cpu-smoke pipeline, A to the report, run once into a tmp folder (the
+    stand-ins above for the simulations); about a minute on 2 cores, most of it the compressions'
+    supervised fits and the report's figures."""
+    out = tmp_path_factory.mktemp("tiny") / "pipeline"
+    with pytest.MonkeyPatch.context() as mp:
+        for name, stub in (("collect_grid", _stub_collect), ("design_iteration", _stub_design_iteration),
+                           ("episodes_at", _stub_episodes), ("robustness_row", _stub_robustness)):
+            mp.setattr(design, name, stub)
+        summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None).run()
+    assert list(summary["stages"]) == list(pipeline.STAGES) and not any(s["skipped"] for s in summary["stages"].values())
+    return out
+
+
+def _shipped_copy(run: Path, to: Path) -> Path:
+    """The run as a run is shipped: its stage records, policies, configs, report and JSON measures,
+    without the stages' datasets, training runs (logs, checkpoints) and the report's state sets."""
+    shutil.copytree(run, to)
+    for record in to.glob(f"*/{design.STAGE_FILE}"):
+        for name in design.read_record(record)["datasets"]:
+            (record.parent / name).unlink(missing_ok=True)
+        shutil.rmtree(record.parent / "run", ignore_errors=True)
+    for states in (to / pipeline.MEASURES).glob("states-*.npz"):
+        states.unlink()
+    (to / "pipeline.json").unlink()
+    return to
+
+
+def test_tiny_run_is_one_consistent_chain(tiny_run):
+    """Each stage's recorded inputs are the very files the upstream stages wrote (the checksums in
+    its stage.json), and each downstream stage learned from the policy it names."""
+    stages = {p.parent.name: design.read_record(p) for p in tiny_run.glob(f"*/{design.STAGE_FILE}")}
+    assert set(stages) == set(pipeline.STAGES)
+    smoke, hidden = design._jsonable(dataclasses.asdict(PRESETS["cpu-smoke"])), {}
     for name, record in stages.items():
-        assert json.loads(json.dumps(cpu)) == record["config"]["preset"], f"{name}: not the cpu preset"
+        assert record["config"]["preset"] == smoke, f"{name}: not the cpu-smoke preset"
+        assert sorted(record["config"]["inputs"]) == sorted(EXPECTED_INPUTS[name]), name
         for ref, checksum in record["config"]["inputs"].items():
-            path = SHIPPED_EXPERTS[ref.split(":")[1]] if ref.startswith("expert:") else SHIPPED / ref / "policy.npz"
-            assert design.file_checksum(path) == checksum, f"{name} read another {ref} than the one shipped"
+            path = pipeline.policy_file(tiny_run, ref, SHIPPED_EXPERTS)
+            assert design.file_checksum(path) == checksum, f"{name} read another {ref} than the one in the run"
+        assert all((tiny_run / name / f).is_file() for f in record["outputs"] + record["datasets"]), name
         if name != "report":
-            policy, header = networks.load_policy(SHIPPED / name / "policy.npz")  # schema and checksum checked
+            policy, header = networks.load_policy(tiny_run / name / "policy.npz")  # schema and checksum checked
             assert np.isfinite(np.asarray(policy.log_std)).all() and header.get("checksum")
             hidden[name] = tuple(policy.hidden)
-    assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {"A": (16, 16), "B": (16, 16), "D": (64, 64), "D_sparse": (64, 64), "E": (64, 64)}
-    assert (SHIPPED / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu)")
-
-
-def test_shipped_cpu_run_resumes_as_done(tmp_path):
-    """Copied without its datasets, the shipped run is complete: the same command skips every stage
-    (the time budget is spent at once, so a stage that would rerun stops the test instead)."""
-    out = tmp_path / "pipeline-cpu"
-    shutil.copytree(SHIPPED, out)
-    summary = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
-    assert list(summary["stages"]) == list(pipeline.STAGES)
-    assert all(s["skipped"] for s in summary["stages"].values())
-    # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
-    run = pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
-    with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
-        run.run()
-    assert list(run.records) == list(pipeline.STAGES[:pipeline.STAGES.index("D_sparse") + 1])
-    with pytest.raises(ValueError, match="'Dsparse'"):
-        pipeline.Pipeline("cpu", out, SHIPPED_EXPERTS, stop_after="Dsparse")
-
-
-def test_shipped_gpu_run_is_complete(tmp_path):
-    """docs/pipeline-gpu, made over several sittings on H100s, H200s and the CPU, is one run of the
-    gpu preset: every stage's recorded config is the one the preset builds, so the same command
-    skips them all (the time budget is spent at once: a stage that would rerun stops the test)."""
-    out = tmp_path / "pipeline-gpu"
-    shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
-    run = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
-    summary = run.run()
-    assert list(summary["stages"]) == list(pipeline.STAGES)
-    assert all(s["skipped"] for s in summary["stages"].values())
+    assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {"A": (16, 16), "B": (16, 16), "D": (64, 64),
+                                                                       "D_sparse": (64, 64), "E": (64, 64)}
+    assert hidden["B_finetune"] == networks.load_policy(SHIPPED_EXPERTS["in_place"])[0].hidden  # the expert's size
+    # what a stage learned from is the policy it names: B's tuples are B_rl's actions, F's guide E's
+    run = pipeline.Pipeline("cpu-smoke", tiny_run, SHIPPED_EXPERTS, log=lambda m: None)
+    for stage, tuples, source in (("B", "dataset.npz", "B_rl"), ("D", "dataset.npz", "C"), ("F", "guide.npz", "E")):
+        data = dass.load_dataset(tiny_run / stage / tuples)
+        np.testing.assert_allclose(data.action, np.asarray(run.padded(source).mean_action(jp.asarray(data.obs))),
+                                   atol=1e-5, err_msg=f"{stage} did not learn from {source}")
+    # the B_rl stage's config is the one the preset builds from its iteration
+    it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
+    expected = {"preset": dataclasses.asdict(PRESETS["cpu-smoke"]), "inputs": run.checksums(["expert:in_place"]),
+                "stage": {"iteration": it_b.spec()}}
+    assert design._jsonable(expected) == stages["B_rl"]["config"]
     # each policy is measured at the speeds it was trained on, an expert at those it guides
     full = tuple(run.full)
     assert run.speeds_of("expert:in_place") == run.speeds_of("B") == (0.0,)
     assert run.speeds_of("expert:backward") == run.speeds_of("C_back") == tuple(s for s in full if s < 0)
-    assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= 0.8)
+    assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= pipeline.FAST_ABOVE)
     assert run.speeds_of("expert:fast") == run.speeds_of("C_fast") and tuple(run.speeds_of("D")) == full
-    it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
-    expected = {"preset": dataclasses.asdict(pipeline.PRESETS["gpu"]), "inputs": run.checksums(["expert:in_place"]),
-                "stage": {"iteration": it_b.spec()}}
-    assert design._jsonable(expected) == json.loads((out / "B_rl" / "stage.json").read_text())["config"]
-    # the report read every policy's measures, and they are shipped beside it
+    # the report read every policy's measures, kept under measures/ by policy file and settings
     expected = {run.measure_path(kind, r).name for r in pipeline.REPORT_POLICIES for kind in pipeline.measure_kinds(r)
-                if kind != "states"}  # the state sets are datasets: not shipped
-    assert {f.name for f in (out / pipeline.MEASURES).glob("*.json")} == expected
-    assert (out / "report" / "summary.md").read_text().startswith("# Design process A to F (gpu)")
+                if kind != "states"}
+    assert {f.name for f in (tiny_run / pipeline.MEASURES).glob("*.json")} == expected
+    assert (tiny_run / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu-smoke)")
 
 
-def _run_in_progress(tmp_path) -> Path:
-    """A gpu run with B_rl finished (the shipped one) and C_mid pending."""
-    shutil.copytree(REPO / "docs" / "pipeline-gpu" / "B_rl", tmp_path / "run" / "B_rl")
+def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, monkeypatch):
+    """Copied as a run is shipped (no datasets, logs, checkpoints or state sets), the run is
+    complete: the same command skips every stage (the time budget is spent at once, so a stage
+    that would rerun stops the test instead, and nothing is simulated or fitted)."""
+    out = _shipped_copy(tiny_run, tmp_path / "copy")
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
+    assert list(summary["stages"]) == list(pipeline.STAGES)
+    assert all(s["skipped"] for s in summary["stages"].values())
+    # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
+    run = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
+    with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
+        run.run()
+    assert list(run.records) == list(pipeline.STAGES[:pipeline.STAGES.index("D_sparse") + 1])
+    with pytest.raises(ValueError, match="'Dsparse'"):
+        pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, stop_after="Dsparse")
+    # A changed policy file reruns what reads it, not what it came from: E replaced by D's policy.
+    shutil.copy(out / "D" / "policy.npz", out / "E" / "policy.npz")
+    changed = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
+    with pytest.raises(pipeline.SittingOver, match="before stage F"):
+        changed.run()
+    assert list(changed.records) == list(pipeline.STAGES[:pipeline.STAGES.index("F")])
+    assert all(r["skipped"] for r in changed.records.values())
+
+
+def _run_in_progress(tiny_run, tmp_path) -> Path:
+    """A run with B_rl finished (the tiny run's) and C_mid pending."""
+    shutil.copytree(tiny_run / "B_rl", tmp_path / "run" / "B_rl")
     (tmp_path / "run" / "C_mid").mkdir()
     (tmp_path / "run" / "C_mid" / design.PENDING_FILE).write_text("{}")
     return tmp_path / "run"
 
 
-def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes(tmp_path):
+def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes(tiny_run, tmp_path):
     from experiments import stage_report
 
-    args = stage_report.Args(out=_run_in_progress(tmp_path),
+    args = stage_report.Args(out=_run_in_progress(tiny_run, tmp_path), preset="cpu-smoke",
                              stages=("B_rl", "C_mid", "expert:sideways", "B_rl=no/such/policy.npz"))
     with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways', 'B_rl=no/such/policy.npz'\]"):
         stage_report.main(args)
     with pytest.raises(SystemExit, match="--episodes"):
         stage_report.main(dataclasses.replace(args, stages=("B_rl",), episodes=0))
     # a name that is no stage would say nothing of the speeds to measure at
-    policy = REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz"
+    policy = args.out / "B_rl" / "policy.npz"
     with pytest.raises(SystemExit, match=r"expert:NAME: \['B_rl_r1=.*policy.npz'\]"):
         stage_report.main(dataclasses.replace(args, stages=("B_rl", f"B_rl_r1={policy}")))
     with pytest.raises(ValueError, match="'B_rl_r1' is neither a stage"):
-        pipeline.Pipeline("gpu", args.out, SHIPPED_EXPERTS).speeds_of("B_rl_r1")
+        pipeline.Pipeline("cpu-smoke", args.out, SHIPPED_EXPERTS).speeds_of("B_rl_r1")
 
 
-def test_stage_report_measures_a_policy_file_as_the_named_stage(monkeypatch):
+def test_stage_report_measures_a_policy_file_as_the_named_stage(tiny_run, monkeypatch):
     """B_rl=PATH measures the file at B_rl's speeds; plain B_rl the run's own policy (the measures
     themselves are stubbed: only which policy, speeds and batch reach them is under test)."""
     from experiments import stage_report
@@ -462,37 +574,41 @@ def test_stage_report_measures_a_policy_file_as_the_named_stage(monkeypatch):
     monkeypatch.setattr(design, "gait_measures", lambda episodes: {})
     monkeypatch.setattr(design, "robustness_row", lambda probe, policy, episodes, steps, speeds:
                         {"speeds": list(speeds), "episodes": episodes})
-    other = REPO / "docs" / "pipeline-gpu" / "cpu-checks" / "B_rl-w1" / "policy.npz"
-    result = stage_report.main(stage_report.Args(out=REPO / "docs" / "pipeline-gpu",
-                                                 stages=("B_rl", f"B_rl={other}"), episodes=2))
+    other = tiny_run / "F" / "policy.npz"  # another policy of the same size
+    result = stage_report.main(stage_report.Args(out=tiny_run, preset="cpu-smoke", stages=("B_rl", f"B_rl={other}"),
+                                                 episodes=2))
     assert list(result["stages"]) == ["B_rl", f"B_rl={other}"]
     assert all(r["robustness"] == {"speeds": [0.0], "episodes": 2} for r in result["stages"].values())
-    pad = PRESETS["gpu"].pad_hidden
-    own = REPO / "docs" / "pipeline-gpu" / "B_rl" / "policy.npz"
-    for (policy, speeds, batch, steps), path in zip(seen, (own, other)):
+    pad = PRESETS["cpu-smoke"].pad_hidden
+    for (policy, speeds, batch, steps), path in zip(seen, (tiny_run / "B_rl" / "policy.npz", other)):
         expected = networks.pad_policy(networks.load_policy(path)[0], pad)
         for got, want in zip(jax.tree.leaves(policy), jax.tree.leaves(expected)):
             np.testing.assert_array_equal(got, want)
-        assert (batch, steps) == (8, PRESETS["gpu"].eval_steps) and np.all(speeds == 0.0) and speeds.shape == (8,)
-    first, second = (jax.tree.leaves(p[0].actor)[0] for p in seen)
-    assert not np.array_equal(first, second)  # two different policies were measured
+        assert (batch, steps) == (8, PRESETS["cpu-smoke"].eval_steps) and np.all(speeds == 0.0) and speeds.shape == (8,)
+    first, second = (jax.tree.leaves(p[0].actor) for p in seen)
+    assert not all(np.array_equal(a, b) for a, b in zip(first, second))  # two different policies were measured
 
 
-def test_training_log_of_a_resumed_stage_reads_as_one_run():
-    """B_rl's log spans two sittings: the second's clock restarts, and iterations in which no
-    episode ended log length 0. plot_training lays the sittings end to end and leaves those gaps."""
+def test_training_log_of_a_resumed_stage_reads_as_one_run(tmp_path):
+    """A log spanning two sittings: the second's clock restarts, and iterations in which no episode
+    ended log length 0. plot_training lays the sittings end to end and leaves those gaps."""
     from experiments import plot_training
 
-    path = REPO / "docs" / "pipeline-gpu" / "B_rl" / "metrics.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines()]
+    rows = [{"iteration": k, "env_steps": 1000 * k, "wall_s": 2.0 * (k if k <= 30 else k - 30),
+             "reward": 0.5, "episode_length": 0.0 if k in (12, 45) else 20.0 + k, "dass_loss": 0.1, "tracking": 0.8}
+            for k in range(1, 51)]
+    path = tmp_path / "B_rl" / "metrics.jsonl"
+    path.parent.mkdir()
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     log = plot_training.read_log(path)
     assert plot_training.label_of(path) == "B_rl" and plot_training.label_of(Path("forward-metrics.jsonl")) == "forward"
     assert rows[30]["wall_s"] < rows[29]["wall_s"]  # the second sitting's clock restarted
     assert all(b > a for a, b in zip(log["wall_s"], log["wall_s"][1:]))
     assert log["wall_s"][30] == pytest.approx(rows[29]["wall_s"] + rows[30]["wall_s"])
     none_ended = [i for i, r in enumerate(rows) if r["episode_length"] == 0]
-    assert none_ended and all(np.isnan(log["episode_length"][i]) for i in none_ended)
+    assert none_ended == [11, 44] and all(np.isnan(log["episode_length"][i]) for i in none_ended)
     assert log["episode_length"][0] == pytest.approx(rows[0]["episode_length"])
+    assert plot_training.main(plot_training.Args(logs=(path,), out=tmp_path / "curves.png")).is_file()
 
 
 @pytest.mark.parametrize("argv, named", [(["--num-envs", "0"], "num.envs"), (["--preset", "tpu"], "--preset"),
@@ -533,9 +649,9 @@ def test_nearest_distance_agrees_with_brute_force_in_chunks():
     np.testing.assert_allclose(design.nearest_distance(np.zeros((1, 2)), np.array([[3.0, 4.0]])), [5.0])
 
 
-def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_path):
+def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tiny_run, tmp_path):
     """The expert's own row is the reference: its actions are the guide's, on the guide's states and
-    on its own. A compressed copy of it (the shipped cpu run's A) walks near the guide yet differs;
+    on its own. A (16, 16) student of it (the tiny run's A) walks near the guide yet differs;
     relabelled, its own states carry the expert's actions, so the expert's gap on them is 0."""
     from experiments import guide_gap
 
@@ -545,7 +661,7 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
     own = guide_gap.gap(guide, expert, expert, guide_gap.walk(run, expert, seed=100))
     assert own["guide_loss"] < 1e-10 and own["own_gap"] < 1e-10 and own["own_tuples"] == SMOKE.guide_per_speed
     assert 0 < own["distance_median"] <= own["distance_p90"]  # noise-free states near the noisy guide's
-    compressed = networks.pad_policy(networks.load_policy(SHIPPED / "A" / "policy.npz")[0], SMOKE.pad_hidden)
+    compressed = networks.pad_policy(networks.load_policy(tiny_run / "A" / "policy.npz")[0], SMOKE.pad_hidden)
     walked = guide_gap.walk(run, compressed, seed=100)
     other = guide_gap.gap(guide, expert, compressed, walked)
     assert other["guide_loss"] > 1e-4 and other["own_gap"] > 1e-4
@@ -558,10 +674,10 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tmp_p
     assert supervised.policy_loss(expert, labelled.obs, labelled.action + 1.0) == pytest.approx(10.0, rel=1e-5)
 
 
-def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
+def test_guide_gap_names_a_bad_argument_before_collecting(tiny_run, tmp_path):
     from experiments import guide_gap
 
-    args = guide_gap.Args(out=_run_in_progress(tmp_path), stages=("B_rl",))
+    args = guide_gap.Args(out=_run_in_progress(tiny_run, tmp_path), preset="cpu-smoke", stages=("B_rl",))
     with pytest.raises(SystemExit, match="no/such/guide.npz"):
         guide_gap.main(dataclasses.replace(args, guide=Path("no/such/guide.npz")))
     with pytest.raises(SystemExit, match="one policy"):
@@ -570,19 +686,44 @@ def test_guide_gap_names_a_bad_argument_before_collecting(tmp_path):
         guide_gap.main(dataclasses.replace(args, stages=("C_mid",)))
 
 
-def test_relabel_variant_changes_only_its_stages(tmp_path):
+def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch):
     """gpu-relabel is the gpu preset with relabelling rounds in the expert-guided iterations and a
-    falling guide weight in F: pointed at the shipped gpu run, a stage it leaves alone (A) is
-    current, and the first one it changes (B_rl) would run again."""
+    falling guide weight in F. The same changes on the tiny run's preset, pointed at a copy of that
+    run: the stages whose own config changes are exactly the variant's, a stage it leaves alone (A)
+    is current, and the first one it changes (B_rl) would run again."""
     it = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0))
     paper = pipeline.Pipeline("gpu", tmp_path / "paper", SHIPPED_EXPERTS, log=lambda m: None)
     assert all(paper.variant_of(name, it) == it for name in pipeline.STAGES)
     assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - {"relabelling", "dass_weight_final"}
-    out = tmp_path / "variant"
-    shutil.copytree(REPO / "docs" / "pipeline-gpu", out)
-    variant = pipeline.Pipeline("gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
-    assert variant.variant_of("B_rl", it).relabelling.rounds == 1 and variant.variant_of("A", it) == it
-    assert variant.variant_of("F", it).dass_weight_final == 1.0 and "relabelling" in variant.variant_of("C_mid", it).spec()
-    with pytest.raises(pipeline.SittingOver, match="B_rl"):
+    gpu_variant = pipeline.Pipeline("gpu-relabel", tmp_path / "gpu-variant", SHIPPED_EXPERTS, log=lambda m: None)
+    assert gpu_variant.variant_of("B_rl", it).relabelling.rounds == 1 and gpu_variant.variant_of("A", it) == it
+    assert gpu_variant.variant_of("F", it).dass_weight_final == 1.0
+    assert "relabelling" in gpu_variant.variant_of("C_mid", it).spec()
+    assert pipeline.PRESETS["gpu-relabel"] == pipeline.PRESETS["gpu"]
+    base, changes = pipeline.VARIANTS["gpu-relabel"]
+    assert base == "gpu" and set(changes) == {"B_rl", "C_mid", "C_back", "C_fast", "F"}
+    monkeypatch.setitem(pipeline.VARIANTS, "smoke-relabel", ("cpu-smoke", changes))
+    monkeypatch.setitem(pipeline.PRESETS, "smoke-relabel", pipeline.PRESETS["cpu-smoke"])
+    out = _shipped_copy(tiny_run, tmp_path / "variant")
+    # Which stages' own configs differ from the run's records (each stage found done, so that the
+    # files, and with them every input checksum, stay the run's): the variant's, in what it changes.
+    differ = {}
+
+    def compare(root, name, config, fn, log=print, rerun_changed=False):
+        record = design.read_record(Path(root) / name / design.STAGE_FILE)
+        if design._jsonable(config) != record["config"]:
+            differ[name] = design.config_diff(record["config"], design._jsonable(config))
+        return {**record, "skipped": True}
+
+    with monkeypatch.context() as m:
+        m.setattr(design, "run_stage", compare)
+        pipeline.Pipeline("smoke-relabel", out, SHIPPED_EXPERTS, log=lambda m: None).run()
+    assert differ == {"B_rl": ["stage.iteration.relabelling"], "C_mid": ["stage.iteration.relabelling"],
+                      "C_back": ["stage.iteration.relabelling"], "C_fast": ["stage.iteration.relabelling"],
+                      "F": ["stage.iteration.dass_weight_final"]}
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    variant = pipeline.Pipeline("smoke-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
+    with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):
         variant.run()
-    assert variant.records["A"]["skipped"]
+    assert list(variant.records) == ["A"] and variant.records["A"]["skipped"]
