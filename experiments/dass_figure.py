@@ -19,8 +19,8 @@ import cassie_model as cm
 from dass_mjx import dass
 from dass_mjx import env as env_lib
 
-# Observation slices of the motors (env.robot_observation): positions 5:15, velocities 21:31.
-MOTOR_POS, MOTOR_VEL = 5, 21
+# Where the motors' positions and velocities start in the observation (cassie_model.policy_layout).
+MOTOR_POS, MOTOR_VEL = cm.OBS_SLICES["motor_pos"].start, cm.OBS_SLICES["motor_vel"].start
 LEFT_KNEE = cm.MOTOR_NAMES.index("left-knee")
 
 
@@ -34,6 +34,19 @@ def left_knee(dataset: dass.Dataset) -> tuple[np.ndarray, np.ndarray]:
     sign = np.where(mirrored, cm.MIRROR_MOTOR_SIGN[slot], 1.0)
     rows = np.arange(len(dataset))
     return (dataset.obs[rows, MOTOR_POS + slot] * sign, dataset.obs[rows, MOTOR_VEL + slot] * sign)
+
+
+def spread_around_cycle(dataset: dass.Dataset) -> dict:
+    """How far the left knee's states lie from the limit cycle: the standard deviation of its angle
+    and velocity among the tuples of each reference phase, averaged over the phases (0 for a
+    dataset that only visits the cycle)."""
+    angle, vel = left_knee(dataset)
+    phases = [p for p in np.unique(dataset.phase) if np.count_nonzero(dataset.phase == p) > 1]
+    return {
+        "angle_std_rad": float(np.mean([angle[dataset.phase == p].std() for p in phases])),
+        "velocity_std_rad_s": float(np.mean([vel[dataset.phase == p].std() for p in phases])),
+        "tuples": len(dataset),
+    }
 
 
 def plot_knee(dass_set: dass.Dataset, bc_set: dass.Dataset, path: Path) -> Path:
