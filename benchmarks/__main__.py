@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from benchmarks import common
+from dass_mjx import xla_cpu
 
 SUITE = ("physics", "env_overhead", "training", "dass", "policy_latency")
 
@@ -117,7 +118,7 @@ def main(argv=None) -> dict:
         print(f"smoke run: results go to {args.results_dir}", flush=True)
     if args.results_dir is not None:
         os.environ[common.RESULTS_DIR_ENV] = str(args.results_dir)  # write_result and subprocesses read it
-    common.configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     if args.quick:
         cache_compiles()
     walls = {}

@@ -46,14 +46,6 @@ def time_compiled(fn, args_for, state, repeats: int, stat=np.median):
     return compile_s, float(stat(times)), out
 
 
-def configure_xla() -> None:
-    """Call before the first JAX computation. Importing dass_mjx turns off XLA's multi-threaded
-    Eigen on CPU (an XLA_FLAGS that already sets the option wins), and dass_mjx.xla_cpu routes CPU
-    Cholesky around jaxlib's LAPACK thread pool, whose batched calls can deadlock on small machines
-    (block_until_ready never returns, all threads idle; see there). GPU kernels use neither."""
-    from dass_mjx import xla_cpu  # noqa: F401
-
-
 def _version(package: str) -> str | None:
     try:
         return importlib.metadata.version(package)

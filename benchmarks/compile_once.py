@@ -6,8 +6,8 @@ and a fresh process on a warm persistent compilation cache (its time to the firs
     python -m benchmarks.compile_once            # GPU: the gpu preset of the forward expert
     python -m benchmarks.compile_once --quick    # smoke run: a tiny learner on the CPU
 
-Every phase is a training run of experiments.train_expert's preset; the cache folder starts
-empty (--cache), so the first phase is a cold start.
+Every phase is a training run of an expert preset (dass_mjx.presets, as experiments.train_expert
+runs them); the cache folder starts empty (--cache), so the first phase is a cold start.
 """
 
 from __future__ import annotations
@@ -45,10 +45,10 @@ def parse_args(argv=None):
 
 
 def config(args, **env_changes):
-    from experiments import train_expert
+    from dass_mjx import presets
 
-    cfg = train_expert.preset_config("forward", "cpu-smoke" if args.quick else "gpu", iterations=args.iterations,
-                                     eval_every=3, checkpoint_every=10**9, checkpoint_env_state=False)
+    cfg = presets.preset_config("forward", "cpu-smoke" if args.quick else "gpu", iterations=args.iterations,
+                                eval_every=3, checkpoint_every=10**9, checkpoint_env_state=False)
     if args.quick:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=2)
     return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **env_changes))
@@ -95,6 +95,9 @@ def run_phase(args, name: str, cache: Path) -> dict:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    from dass_mjx import xla_cpu
+
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu); its phases inherit the flags
     if args.phase:
         print(TAG + json.dumps(phase(args)), flush=True)
         return {}

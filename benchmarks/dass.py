@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from benchmarks import common
+from dass_mjx import xla_cpu
 
 
 @dataclasses.dataclass
@@ -100,7 +101,7 @@ def check(args: Args) -> None:
 
 def main(args: Args) -> Path:
     check(args)
-    common.configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     common.print_device()
     from dass_mjx import env as env_lib
     from dass_mjx import networks

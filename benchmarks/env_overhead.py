@@ -19,6 +19,7 @@ import argparse
 import numpy as np
 
 from benchmarks import common
+from dass_mjx import xla_cpu
 
 GPU_BATCH_SIZES = (1024, 4096, 16384)
 CPU_BATCH_SIZES = (16, 64)
@@ -121,7 +122,7 @@ def measure(params, mj_model, batch: int, args) -> dict:
 
 
 def main(argv=None):
-    common.configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     common.print_device()
     args = parse_args(argv)
     from cassie_model import robot

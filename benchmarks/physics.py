@@ -19,8 +19,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx, rollout
 
-from benchmarks.common import configure_xla, home_data, print_device, time_compiled, write_result
+from benchmarks.common import home_data, print_device, time_compiled, write_result
 from cassie_model import robot
+from dass_mjx import xla_cpu
 
 GPU_BATCH_SIZES = (1, 64, 256, 1024, 4096, 8192, 16384)
 CPU_BATCH_SIZES = (1, 16, 64)
@@ -155,7 +156,7 @@ def plot(results: dict, path) -> None:
 
 
 def main(argv=None):
-    configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     info = print_device()
     args = parse_args(argv)
     model = robot.load_mj_model(timestep=args.timestep)

@@ -29,7 +29,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks.common import configure_xla, print_device, write_result  # noqa: E402
+import cassie_model as cm  # noqa: E402
+from benchmarks.common import print_device, write_result  # noqa: E402
+from dass_mjx import xla_cpu  # noqa: E402
 
 SIZES = ((64, 64), (256, 256))
 GOAL_US = 50.0
@@ -48,10 +50,12 @@ def random_deploy_file(hidden, workdir: Path, seed: int = 0) -> Path:
     from dass_mjx import export, networks
 
     k_actor, k_mean, k_std = jax.random.split(jax.random.PRNGKey(seed), 3)
-    actor = networks.actor_net(hidden).init(k_actor, jax.numpy.zeros(85))
-    normalizer = networks.init_normalizer(85).replace(mean=jax.random.normal(k_mean, (85,)),
-                                                      std=jax.random.uniform(k_std, (85,), minval=0.5, maxval=2.0))
-    policy = networks.Policy(actor=actor, normalizer=normalizer, log_std=jax.numpy.full(10, -2.0), hidden=tuple(hidden))
+    n = cm.OBS_SIZE
+    actor = networks.actor_net(hidden).init(k_actor, jax.numpy.zeros(n))
+    normalizer = networks.init_normalizer(n).replace(
+        mean=jax.random.normal(k_mean, (n,)), std=jax.random.uniform(k_std, (n,), minval=0.5, maxval=2.0))
+    policy = networks.Policy(actor=actor, normalizer=normalizer, log_std=jax.numpy.full(cm.ACTION_SIZE, -2.0),
+                             hidden=tuple(hidden))
     name = "x".join(map(str, hidden))
     src = networks.save_policy(workdir / f"policy-{name}.npz", policy, {"purpose": "latency benchmark"})
     return export.export_policy(src, workdir / f"deploy-{name}.npz")
@@ -109,7 +113,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
-    configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     core = pin_to_one_core()
     info = print_device()
     print(f"pinned to core {core}; BLAS/OpenMP threads 1", flush=True)

@@ -19,6 +19,7 @@ import argparse
 import jax
 
 from benchmarks import common, env_overhead
+from dass_mjx import xla_cpu
 
 # (name, Newton iterations, line-search iterations, timestep s, matmul precision); the first row is
 # the model file's settings (cassie_model/cassie.xml): the baseline of every ratio.
@@ -75,6 +76,7 @@ def measure_setting(name, iterations, ls_iterations, timestep, precision, args) 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     common.print_device()
     settings = SETTINGS[:2] if args.quick else SETTINGS
     rows, record = [], {}

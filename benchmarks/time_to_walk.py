@@ -6,10 +6,10 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
-construction and every compile are inside the time. Training is experiments.train_expert's
-(preset gpu), evaluated deterministically every --eval-every iterations on its eval envs (256
-episodes); the clock stops after the first evaluation that meets the goal. Seeds merge into
-benchmarks/results/time-to-walk-<device>.json (a seed run again replaces its row).
+construction and every compile are inside the time. Training is experiments.train_expert's (the
+preset gpu of dass_mjx.presets), evaluated deterministically every --eval-every iterations on its
+eval envs (256 episodes); the clock stops after the first evaluation that meets the goal. Seeds
+merge into benchmarks/results/time-to-walk-<device>.json (a seed run again replaces its row).
 
 Sittings: where one process may not run long enough (a device call limit), --max-wall-s stops a
 seed with a checkpoint, and `--resume` on the same machine continues it from there, with the
@@ -84,8 +84,7 @@ def run_seed(args) -> dict:
     from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
-    from dass_mjx import train
-    from experiments import train_expert
+    from dass_mjx import presets, train
 
     imports_s = time.perf_counter() - T_PROCESS
 
@@ -93,10 +92,10 @@ def run_seed(args) -> dict:
     earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
         "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
     offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
-    cfg = train_expert.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
-                                     eval_every=args.eval_every, eval_min_tracking=args.eval_min_tracking,
-                                     checkpoint_every=10**9,
-                                     time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
+    cfg = presets.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
+                                eval_every=args.eval_every, eval_min_tracking=args.eval_min_tracking,
+                                checkpoint_every=10**9,
+                                time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
     if args.quick:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS)
     goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
@@ -163,6 +162,9 @@ def summarize(runs: list[dict]) -> dict:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    from dass_mjx import xla_cpu
+
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu); its seeds inherit the flags
     if args.seed_case is not None:
         print(CASE_TAG + json.dumps(run_seed(args)), flush=True)
         return {}

@@ -20,9 +20,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from benchmarks.common import configure_xla, closure_error, home_data, print_device, simulate, write_result
+from benchmarks.common import closure_error, home_data, print_device, simulate, write_result
 from benchmarks.physics import batched_data, make_rollout, perturbed_starts
 from cassie_model import robot
+from dass_mjx import xla_cpu
 
 DTS = (0.0005, 0.001, 0.002, 0.004)
 MODEL_CHOICE = {"timestep": 0.002, "solver": "Newton", "iterations": 4}  # what cassie.xml uses
@@ -191,7 +192,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> None:
-    configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     print_device()
     args = parse_args(argv)
     rollout = make_rollout(args.chunk, "pd")  # one jitted function: recompiles only for new iterations

@@ -35,6 +35,7 @@ import time
 import numpy as np
 
 from benchmarks import common
+from dass_mjx import xla_cpu
 
 CASE_TAG = "CASE_RESULT "
 BRAX_EPOCHS = 3  # the last is timed: epoch 1 compiles, and any retrace would show in epoch 2
@@ -254,7 +255,7 @@ def describe(row: dict) -> str:
 
 
 def main(argv=None):
-    common.configure_xla()
+    xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
     args = parse_args(argv)
     if args.case:  # child process: one case, result on stdout
         spec = json.loads(args.case)

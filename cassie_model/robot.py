@@ -1,6 +1,8 @@
 """The single home of Cassie's numbers: model loading, joint layout, gains, limits, motor model.
 
 Nothing else in the project repeats a joint index, a gain or a limit; it imports them from here.
+The policy's observation blocks and action size are cassie_model.policy_layout's (re-exported by
+cassie_model), which needs no MuJoCo.
 """
 
 from __future__ import annotations
@@ -13,6 +15,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+# The joint names the policy's observation and action are made of live with that layout (standard
+# library only, for the numpy runtime); they are Cassie's names as well.
+from cassie_model.policy_layout import MOTOR_NAMES, MOTOR_PARTS, OBSERVED_PASSIVE_PARTS, SIDES  # noqa: F401
+
 MODEL_DIR = Path(__file__).resolve().parent
 MODEL_XML = MODEL_DIR / "cassie.xml"
 
@@ -20,13 +26,7 @@ MODEL_XML = MODEL_DIR / "cassie.xml"
 # capsule of the legs and pelvis on against the floor (left and right legs also collide).
 VARIANTS = ("feet", "full")
 
-SIDES = ("left", "right")
-MOTOR_PARTS = ("hip-roll", "hip-yaw", "hip-pitch", "knee", "foot")
-# Passive joints the observation carries (per leg), in the order of the authors' environment.
-OBSERVED_PASSIVE_PARTS = ("shin", "tarsus", "foot")
 SPRING_PARTS = ("shin", "heel-spring")
-
-MOTOR_NAMES = tuple(f"{s}-{p}" for s in SIDES for p in MOTOR_PARTS)
 
 # PD gains of the paper, per leg: hip roll, hip yaw, hip pitch, knee, foot (output side, Nm/rad).
 KP_LEG = (100.0, 100.0, 88.0, 96.0, 50.0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax.numpy as jp
 from brax.envs.base import Env, State
 
+import cassie_model as cm
 from dass_mjx import env as env_lib
 
 
@@ -36,11 +37,11 @@ class CassieBraxEnv(Env):
 
     @property
     def observation_size(self) -> int:
-        return env_lib.OBS_SIZE
+        return cm.OBS_SIZE
 
     @property
     def action_size(self) -> int:
-        return 10
+        return cm.ACTION_SIZE
 
     @property
     def backend(self) -> str:

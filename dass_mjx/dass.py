@@ -42,18 +42,22 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
+import cassie_model as cm
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx import networks, npzfile
 
 DATASET_SCHEMA = "dass-mjx-dataset/1"
-# The meaning of the 85 observation numbers: env.observe (robot values of env.robot_observation,
-# mirrored in the second half cycle, then the reference at the next phase). Bump when env changes it.
-OBS_LAYOUT = "dass-mjx-obs/1"
-ACTION_SIZE = 10
-# Per-tuple arrays: name -> (dtype, trailing shape); obs and action are (N, 85) and (N, 10).
+# The meaning of the observation numbers: env.observe, in the blocks of cassie_model.policy_layout
+# (robot values mirrored in the second half cycle, then the reference at the next phase). Files
+# carry its version (obs_layout) and, since it was added, its block list (obs_blocks).
+OBS_LAYOUT = cm.OBS_LAYOUT
+# What dataset files named the same layout before cassie_model.policy_layout named it for every file.
+LEGACY_OBS_LAYOUTS = ("dass-mjx-obs/1",)
+ACTION_SIZE = cm.ACTION_SIZE
+# Per-tuple arrays: name -> (dtype, trailing shape); obs and action are (N, OBS_SIZE) and (N, ACTION_SIZE).
 TUPLE_FIELDS = {
-    "obs": (np.float32, (env_lib.OBS_SIZE,)),
+    "obs": (np.float32, (cm.OBS_SIZE,)),
     "action": (np.float32, (ACTION_SIZE,)),
     "speed": (np.float32, ()),  # commanded speed, m/s
     "phase": (np.int32, ()),  # reference phase 0..27 at the state
@@ -262,7 +266,7 @@ def collect(
     meta = {
         **(source or {}),
         "obs_layout": OBS_LAYOUT,
-        "obs_size": env_lib.OBS_SIZE,
+        "obs_size": cm.OBS_SIZE,
         "mode": cfg.mode,
         "action_std": std.tolist(),
         "speeds": list(cfg.speeds),
@@ -491,7 +495,8 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
     header = {
         "schema": DATASET_SCHEMA,
         "obs_layout": OBS_LAYOUT,
-        "obs_size": env_lib.OBS_SIZE,
+        "obs_blocks": cm.obs_blocks_record(),
+        "obs_size": cm.OBS_SIZE,
         "action_size": ACTION_SIZE,
         "num_tuples": len(dataset),
         "sources": list(dataset.sources),
@@ -505,11 +510,15 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
 def load_dataset(path: str | Path) -> Dataset:
     flat, header = npzfile.read(path, schema=DATASET_SCHEMA, checksum=networks.checksum,
                                 error=DatasetError, what="dataset file")
-    if header.get("obs_layout") != OBS_LAYOUT or header.get("obs_size") != env_lib.OBS_SIZE:
+    layout_ok = header.get("obs_layout") in (OBS_LAYOUT, *LEGACY_OBS_LAYOUTS)
+    if not layout_ok or header.get("obs_size") != cm.OBS_SIZE:
         raise DatasetError(
             f"{path}: observation layout {header.get('obs_layout')!r} of size "
-            f"{header.get('obs_size')}, expected {OBS_LAYOUT!r} of size {env_lib.OBS_SIZE}"
+            f"{header.get('obs_size')}, expected {OBS_LAYOUT!r} of size {cm.OBS_SIZE}"
         )
+    mismatch = cm.obs_blocks_mismatch(header["obs_blocks"]) if "obs_blocks" in header else None
+    if mismatch:  # files written before obs_blocks existed have the layout their obs_layout names
+        raise DatasetError(f"{path}: observation blocks differ from cassie_model.policy_layout's: {mismatch}")
     missing = sorted(set(TUPLE_FIELDS) - set(flat))
     if missing:
         raise DatasetError(f"{path}: missing arrays {missing}")

@@ -263,9 +263,9 @@ def nearest_distance(states: np.ndarray, to: np.ndarray, chunk: int = 1024) -> n
 
 
 def unmirrored_motors(ds: dass.Dataset) -> tuple[np.ndarray, np.ndarray]:
-    """Motor positions and velocities (N, 10) in the robot's own frame: the observation is
+    """Motor positions and velocities (N, ACTION_SIZE) in the robot's own frame: the observation is
     mirrored in the second half cycle, so those rows are mirrored back."""
-    q, v = ds.obs[:, 5:15], ds.obs[:, 21:31]
+    q, v = ds.obs[:, cm.OBS_SLICES["motor_pos"]], ds.obs[:, cm.OBS_SLICES["motor_vel"]]
     second = (ds.phase >= env_lib.HALF)[:, None]
     mq = np.asarray(jax.vmap(cm.mirror_motor)(jp.asarray(q)))
     mv = np.asarray(jax.vmap(cm.mirror_motor)(jp.asarray(v)))

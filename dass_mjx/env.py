@@ -22,19 +22,38 @@ from mujoco import mjx
 
 import cassie_model as cm
 from dass_mjx import reference as ref_lib
-from dass_mjx import xla_cpu  # noqa: F401  (CPU Cholesky without LAPACK's deadlock-prone thread pool)
 from dass_mjx import rewards as rewards_lib
 from dass_mjx.geometry import quat_mul, rotate_z, yaw_quat
 
 PHASES = ref_lib.CYCLE_PHASES
 HALF = PHASES // 2
-OBS_SIZE = 85
-ROBOT_OBS_SIZE = 46
-# Reference part of the observation: qpos without pelvis x/y, and qvel, at the robot's observed joints.
+# The observation's blocks and sizes are cassie_model.policy_layout's; the env builds them in its order.
+OBS_SIZE = cm.OBS_SIZE
+ROBOT_OBS_SIZE = cm.ROBOT_OBS_SIZE
 _L = cm.layout()
-REF_QPOS_OBS = np.concatenate([[2, 3, 4, 5, 6], *[np.r_[_L.motor_qpos[5 * s : 5 * s + 4], _L.passive_qpos[3 * s : 3 * s + 3]] for s in (0, 1)]])
-REF_QVEL_OBS = np.concatenate([np.arange(6), *[np.r_[_L.motor_qvel[5 * s : 5 * s + 4], _L.passive_qvel[3 * s : 3 * s + 3]] for s in (0, 1)]])
-assert len(REF_QPOS_OBS) + len(REF_QVEL_OBS) == OBS_SIZE - ROBOT_OBS_SIZE
+
+
+def _reference_joints(motor_addr, passive_addr) -> np.ndarray:
+    """qpos or qvel addresses of cm.REFERENCE_JOINT_PARTS, per leg."""
+    per_motor, per_passive = len(cm.MOTOR_PARTS), len(cm.OBSERVED_PASSIVE_PARTS)
+    motors = np.array([i for i, p in enumerate(cm.MOTOR_PARTS) if p not in cm.OBSERVED_PASSIVE_PARTS])
+    return np.concatenate([np.r_[motor_addr[per_motor * s + motors],
+                                 passive_addr[per_passive * s : per_passive * (s + 1)]]
+                           for s in range(len(cm.SIDES))])
+
+
+# Reference part of the observation, as (q)pos/(q)vel addresses per block: qpos without pelvis x/y,
+# and qvel, at the reference joints.
+_REF_ADDRESSES = {
+    "ref_pelvis_height": np.array([2]), "ref_pelvis_orientation": np.arange(3, 7),
+    "ref_joint_pos": _reference_joints(_L.motor_qpos, _L.passive_qpos),
+    "ref_pelvis_lin_vel": np.arange(0, 3), "ref_pelvis_ang_vel": np.arange(3, 6),
+    "ref_joint_vel": _reference_joints(_L.motor_qvel, _L.passive_qvel),
+}
+assert [(n, len(_REF_ADDRESSES[n])) for n, _ in cm.REFERENCE_OBS_BLOCKS] == list(cm.REFERENCE_OBS_BLOCKS)
+_REF_NAMES = [n for n, _ in cm.REFERENCE_OBS_BLOCKS]
+REF_QPOS_OBS = np.concatenate([_REF_ADDRESSES[n] for n in _REF_NAMES if n in cm.REFERENCE_QPOS_BLOCKS])
+REF_QVEL_OBS = np.concatenate([_REF_ADDRESSES[n] for n in _REF_NAMES if n not in cm.REFERENCE_QPOS_BLOCKS])
 
 
 class ConfigError(ValueError):
@@ -160,7 +179,7 @@ class EnvParams:
 @struct.dataclass
 class EnvState:
     data: mjx.Data
-    obs: jax.Array  # (85,) what the policy sees (mirrored in the second half cycle)
+    obs: jax.Array  # (OBS_SIZE,) what the policy sees (mirrored in the second half cycle)
     reward: jax.Array
     done: jax.Array  # episode ended on this step (fall, low reward, time limit or NaN)
     truncated: jax.Array  # ended by the time limit only (for value bootstrapping)
@@ -266,19 +285,42 @@ def reference_state(params: EnvParams, speed, phase, cycle, yaw, origin):
 # shin, tarsus and foot from the joint encoders.
 
 
+def _in_layout_order(blocks: dict, layout) -> jax.Array:
+    """The blocks concatenated in the layout's order; fails (at trace time) unless they are exactly
+    the layout's blocks with its sizes."""
+    sizes = [(n, int(np.prod(np.shape(b)))) for n, b in blocks.items()]
+    if sorted(sizes) != sorted(layout):
+        raise AssertionError(f"observation blocks {sizes} are not the layout's {layout}")
+    return jp.concatenate([blocks[n] for n, _ in layout])
+
+
 def robot_observation(qpos, qvel, accel, yaw):
-    quat = quat_mul(yaw_quat(-yaw), qpos[3:7])  # orientation relative to the target heading
-    lin_vel = rotate_z(qvel[0:3], -yaw)  # world velocity in the heading frame
-    return jp.concatenate([qpos[2:3], quat, qpos[_L.motor_qpos], lin_vel, qvel[3:6], qvel[_L.motor_qvel], accel,
-                           qpos[_L.passive_qpos], qvel[_L.passive_qvel]])
+    return _in_layout_order({
+        "pelvis_height": qpos[2:3],
+        "pelvis_orientation": quat_mul(yaw_quat(-yaw), qpos[3:7]),  # relative to the target heading
+        "motor_pos": qpos[_L.motor_qpos],
+        "pelvis_lin_vel": rotate_z(qvel[0:3], -yaw),  # world velocity in the heading frame
+        "pelvis_ang_vel": qvel[3:6],
+        "motor_vel": qvel[_L.motor_qvel],
+        "pelvis_accel": accel,
+        "passive_pos": qpos[_L.passive_qpos],
+        "passive_vel": qvel[_L.passive_qvel],
+    }, cm.ROBOT_OBS_BLOCKS)
 
 
 def mirror_robot_observation(o):
-    quat = o[1:5] * jp.array([1.0, -1.0, 1.0, -1.0])
-    motors, lin_vel, ang_vel = cm.mirror_motor(o[5:15]), o[15:18] * jp.array([1.0, -1.0, 1.0]), o[18:21] * jp.array([-1.0, 1.0, -1.0])
-    motor_vel, accel = cm.mirror_motor(o[21:31]), o[31:34] * jp.array([1.0, -1.0, 1.0])
-    passive_q, passive_v = o[34:40][cm.MIRROR_PASSIVE_PERM], o[40:46][cm.MIRROR_PASSIVE_PERM]
-    return jp.concatenate([o[0:1], quat, motors, lin_vel, ang_vel, motor_vel, accel, passive_q, passive_v])
+    b = {name: o[cm.ROBOT_OBS_SLICES[name]] for name, _ in cm.ROBOT_OBS_BLOCKS}
+    return _in_layout_order({
+        "pelvis_height": b["pelvis_height"],
+        "pelvis_orientation": b["pelvis_orientation"] * jp.array([1.0, -1.0, 1.0, -1.0]),
+        "motor_pos": cm.mirror_motor(b["motor_pos"]),
+        "pelvis_lin_vel": b["pelvis_lin_vel"] * jp.array([1.0, -1.0, 1.0]),
+        "pelvis_ang_vel": b["pelvis_ang_vel"] * jp.array([-1.0, 1.0, -1.0]),
+        "motor_vel": cm.mirror_motor(b["motor_vel"]),
+        "pelvis_accel": b["pelvis_accel"] * jp.array([1.0, -1.0, 1.0]),
+        "passive_pos": b["passive_pos"][cm.MIRROR_PASSIVE_PERM],
+        "passive_vel": b["passive_vel"][cm.MIRROR_PASSIVE_PERM],
+    }, cm.ROBOT_OBS_BLOCKS)
 
 
 def reference_observation(ref_qpos, ref_qvel, yaw, mirrored):
@@ -295,7 +337,7 @@ def is_mirrored(params: EnvParams, phase):
 
 
 def observe(params, robot_obs, phase, cycle, yaw, origin, speed):
-    """Full 85-number observation: robot values and the reference at the next phase."""
+    """The full observation (cm.OBS_BLOCKS): robot values and the reference at the next phase."""
     mirrored = is_mirrored(params, phase)
     nphase, ncycle = next_phase(phase, cycle)
     rq, rv = reference_state(params, speed, nphase, ncycle, yaw, origin)

@@ -2,13 +2,15 @@
 deployment file that dass_mjx.runtime runs with numpy alone.
 
 The file holds everything the robot side needs and nothing it must look up elsewhere: the MLP
-weights, the observation normalizer, the action scaling, the observation/action layout versions,
-the mirror tables, control period, PD gains and motor limits, and the reference gait tables of the
-gaits the policy was trained on, plus a checksum and the schema "dass-mjx-deploy/1".
+weights, the observation normalizer, the action scaling, the observation/action layout versions and
+the observation's block list (obs_blocks: [[name, size], ...], checked by the runtime), the mirror
+tables, control period, PD gains and motor limits, and the reference gait tables of the gaits the
+policy was trained on, plus a checksum and the schema "dass-mjx-deploy/1".
 
-Every table is read from its single home (cassie_model for the robot's numbers, dass_mjx.env for
-the observation layout and mirroring, dass_mjx.reference for the gaits), and the mirror tables of
-the observation are read off env's own mirror functions, so the runtime cannot drift from the env.
+Every table is read from its single home (cassie_model for the robot's numbers and the observation
+layout, dass_mjx.env for the observation's joint addresses and mirroring, dass_mjx.reference for the
+gaits), and the mirror tables of the observation are read off env's own mirror functions, so the
+runtime cannot drift from the env.
 """
 
 from __future__ import annotations
@@ -44,10 +46,11 @@ def signed_permutation(linear_map, size: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def reference_mirror_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Mirror of the 39 reference values, as a signed permutation of the unmirrored ones. At yaw 0
+    """Mirror of the reference values, as a signed permutation of the unmirrored ones. At yaw 0
     env.reference_observation is a selection of (qpos, qvel), so both variants are linear maps."""
     nq, nv = cm.layout().nq, cm.layout().nv
-    size = len(env_lib.REF_QPOS_OBS) + len(env_lib.REF_QVEL_OBS)
+    size = cm.REFERENCE_OBS_SIZE
+    assert len(env_lib.REF_QPOS_OBS) + len(env_lib.REF_QVEL_OBS) == size
     # Place a reference-observation vector back into (qpos, qvel) at its observed entries.
     def lift(ref_obs):
         q = jp.zeros(nq).at[env_lib.REF_QPOS_OBS].set(ref_obs[: len(env_lib.REF_QPOS_OBS)])
@@ -63,7 +66,7 @@ def reference_mirror_tables() -> tuple[np.ndarray, np.ndarray]:
 
 def layout_tables() -> dict[str, np.ndarray]:
     L = cm.layout()
-    robot_perm, robot_sign = signed_permutation(env_lib.mirror_robot_observation, env_lib.ROBOT_OBS_SIZE)
+    robot_perm, robot_sign = signed_permutation(env_lib.mirror_robot_observation, cm.ROBOT_OBS_SIZE)
     ref_perm, ref_sign = reference_mirror_tables()
     i32 = lambda a: np.asarray(a, dtype=np.int32)  # noqa: E731
     return {
@@ -94,7 +97,7 @@ def network_arrays(policy: networks.Policy) -> tuple[dict[str, np.ndarray], dict
     arrays["obs_mean"] = np.asarray(policy.normalizer.mean, np.float32)
     arrays["obs_std"] = np.asarray(policy.normalizer.std, np.float32)
     # The env adds the tanh output directly to the reference motor positions (scale 1 rad).
-    arrays["action_scale"] = np.ones(runtime.ACTION_SIZE, np.float32)
+    arrays["action_scale"] = np.ones(cm.ACTION_SIZE, np.float32)
     info = {"hidden": list(policy.hidden), "num_layers": len(names), "activation": "relu", "output": "tanh"}
     return arrays, info
 
@@ -125,19 +128,20 @@ def export_policy(policy_path, out_path) -> Path:
     if Path(out_path).resolve() == Path(policy_path).resolve():
         raise ValueError(f"export to {out_path} would replace the policy file it reads; write to another path")
     policy, policy_header = networks.load_policy(policy_path)
-    if policy_header.get("obs_size") != runtime.OBS_SIZE or policy_header.get("action_size") != runtime.ACTION_SIZE:
+    if policy_header.get("obs_size") != cm.OBS_SIZE or policy_header.get("action_size") != cm.ACTION_SIZE:
         raise networks.PolicyFileError(f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
-                                       f"{policy_header.get('action_size')}, expected {runtime.OBS_SIZE}/"
-                                       f"{runtime.ACTION_SIZE}")
+                                       f"{policy_header.get('action_size')}, expected {cm.OBS_SIZE}/"
+                                       f"{cm.ACTION_SIZE}")
     train_env = training_env_config(policy_header)
     net_arrays, net_info = network_arrays(policy)
     gait_arrays, gait_info = gait_tables(train_env["gaits"], train_env["control_dt"])
     L = cm.layout()
     header = {
-        "obs_layout": runtime.OBS_LAYOUT,
-        "action_layout": runtime.ACTION_LAYOUT,
-        "obs_size": runtime.OBS_SIZE,
-        "action_size": runtime.ACTION_SIZE,
+        "obs_layout": cm.OBS_LAYOUT,
+        "action_layout": cm.ACTION_LAYOUT,
+        "obs_size": cm.OBS_SIZE,
+        "action_size": cm.ACTION_SIZE,
+        "obs_blocks": cm.obs_blocks_record(),
         "network": net_info,
         "obs_clip": float(policy_header.get("obs_clip", networks.OBS_CLIP)),
         "control_dt": float(train_env["control_dt"]),

@@ -19,6 +19,7 @@ import numpy as np
 from brax.training.acme import running_statistics
 from flax import struct
 
+import cassie_model as cm
 from dass_mjx import npzfile
 
 # Schema 2: the checksum covers the behaviour fields of the header too (see behaviour_fields);
@@ -42,7 +43,7 @@ class MLP(nn.Module):
         return jp.tanh(x) if self.out_tanh else x
 
 
-def actor_net(hidden: Sequence[int], action_size: int = 10) -> MLP:
+def actor_net(hidden: Sequence[int], action_size: int = cm.ACTION_SIZE) -> MLP:
     # tanh bounds the mean action (a PD-target offset, in rad) to +-1.
     return MLP(tuple(hidden), action_size, out_tanh=True)
 
@@ -59,7 +60,7 @@ def normalize(obs, normalizer):
 class Policy:
     actor: Any  # flax params of actor_net(hidden)
     normalizer: running_statistics.RunningStatisticsState
-    log_std: jax.Array  # (10,)
+    log_std: jax.Array  # (cm.ACTION_SIZE,)
     hidden: tuple[int, ...] = struct.field(pytree_node=False)
 
     def mean_action(self, obs):

@@ -24,9 +24,10 @@ phase's reference motor positions to get PD targets, advance the phase clock, an
 at the servo rate (pd_torque). The ONNX file holds no gaits, mirror tables or gains.
 
 metadata_props (all strings): schema (dass-mjx-onnx/1), obs_size, action_size, obs_layout,
-action_layout, obs_clip, hidden (JSON), input, output, covers, policy_file, policy_schema and
-policy_checksum (the source policy's; a deployment file of the same policy holds the same
-checksum in header.source.policy_checksum), and the exporter's versions.
+obs_blocks (JSON [[name, size], ...], cassie_model.policy_layout's), action_layout, obs_clip, hidden
+(JSON), input, output, covers, policy_file, policy_schema and policy_checksum (the source policy's;
+a deployment file of the same policy holds the same checksum in header.source.policy_checksum), and
+the exporter's versions.
 
 The onnx package is an optional extra (pip install -e ".[onnx]"); it is imported only inside the
 functions here, so importing dass_mjx never needs it.
@@ -109,22 +110,24 @@ def export_onnx(policy_path, out_path) -> Path:
     if Path(out_path).resolve() == Path(policy_path).resolve():
         raise ValueError(f"export to {out_path} would replace the policy file it reads; write to another path")
     _import_onnx()  # fail before loading JAX and the policy when the extra is missing
-    from dass_mjx import export, networks, runtime
+    from cassie_model import policy_layout as layout
+    from dass_mjx import export, networks
 
     policy, policy_header = networks.load_policy(policy_path)
     sizes = (policy_header.get("obs_size"), policy_header.get("action_size"))
-    if sizes != (runtime.OBS_SIZE, runtime.ACTION_SIZE):
+    if sizes != (layout.OBS_SIZE, layout.ACTION_SIZE):
         raise networks.PolicyFileError(f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
-                                       f"{policy_header.get('action_size')}, expected {runtime.OBS_SIZE}/"
-                                       f"{runtime.ACTION_SIZE}")
+                                       f"{policy_header.get('action_size')}, expected {layout.OBS_SIZE}/"
+                                       f"{layout.ACTION_SIZE}")
     net_arrays, net_info = export.network_arrays(policy)  # the deployment file's arrays, one source
     obs_clip = float(policy_header.get("obs_clip", networks.OBS_CLIP))
     metadata = {
         "schema": ONNX_SCHEMA,
-        "obs_size": runtime.OBS_SIZE,
-        "action_size": runtime.ACTION_SIZE,
-        "obs_layout": runtime.OBS_LAYOUT,
-        "action_layout": runtime.ACTION_LAYOUT,
+        "obs_size": layout.OBS_SIZE,
+        "action_size": layout.ACTION_SIZE,
+        "obs_layout": layout.OBS_LAYOUT,
+        "obs_blocks": json.dumps(layout.obs_blocks_record()),
+        "action_layout": layout.ACTION_LAYOUT,
         "obs_clip": repr(obs_clip),
         "hidden": json.dumps(net_info["hidden"]),
         "input": INPUT_NAME,

@@ -23,6 +23,7 @@ import optax
 from brax.training.acme import running_statistics
 from flax import struct
 
+import cassie_model as cm
 from dass_mjx import env as env_lib
 from dass_mjx import networks
 
@@ -129,8 +130,8 @@ class DassData:
     (at least MIN_DASS_CAPACITY), so guides of different sizes, and a guide that grows between
     relabelling rounds, share one compiled iteration."""
 
-    obs: jax.Array  # (capacity, 85)
-    action: jax.Array  # (capacity, 10)
+    obs: jax.Array  # (capacity, cm.OBS_SIZE)
+    action: jax.Array  # (capacity, cm.ACTION_SIZE)
     count: jax.Array  # int32: valid rows at the front
 
     @staticmethod
@@ -146,7 +147,7 @@ class DassData:
         return DassData(pad(obs), pad(action), jp.int32(n))
 
     @staticmethod
-    def empty(obs_size: int = env_lib.OBS_SIZE, action_size: int = 10) -> "DassData":
+    def empty(obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE) -> "DassData":
         # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
         return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
 
@@ -184,15 +185,15 @@ def _optimizers(hp: "HParams | PPOConfig"):
 
 def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
-    dummy = jp.zeros((1, env_lib.OBS_SIZE))
+    dummy = jp.zeros((1, cm.OBS_SIZE))
     actor = networks.actor_net(cfg.actor_hidden).init(k_actor, dummy)
     critic = networks.critic_net(cfg.critic_hidden).init(k_critic, dummy)
-    log_std = jp.full((10,), cfg.log_std, jp.float32)
+    log_std = jp.full((cm.ACTION_SIZE,), cfg.log_std, jp.float32)
     actor_tx, critic_tx = _optimizers(cfg)
     env_state = _reset_batch(env_params, jax.random.split(k_env, cfg.num_envs))
     ts = TrainState(
         actor=actor, critic=critic, log_std=log_std, actor_opt=actor_tx.init((actor, log_std)),
-        critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(env_lib.OBS_SIZE),
+        critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(cm.OBS_SIZE),
         env_state=env_state, rng=k_next, iteration=jp.int32(0), env_steps=jp.int32(0),
     )
     return strong_types(ts)

@@ -23,6 +23,7 @@ TABLE1 = "docs/table1/results.json"
 FIGURE4 = "docs/table1/figure4.json"
 DISTILL = "docs/distill/results.json"
 PIPELINE = "docs/pipeline-gpu/report/results.json"
+ACCEL = "docs/pipeline-gpu/accel.json"  # experiments.stage_report --measures accel, over E's range
 CONDITIONS = ("no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N")
 PERTURBED = CONDITIONS[1:]
 COND = {"no_noise": "no_noise", "action_noise_0.1": "noise", "pelvis_mass_+20%": "mass", "push_50N": "push"}
@@ -256,6 +257,17 @@ def _apex(src: Sources) -> dict[str, float]:
     return out
 
 
+def _accel_over_speeds(src: Sources) -> dict[str, float]:
+    speeds = sorted(src.read(ACCEL)["stages"]["E"]["motor_accel_rms"], key=float)
+    return {f"{stage}_accel_{_speed_key(v)}": src.get(ACCEL, "stages", stage, "motor_accel_rms", v)
+            for v in speeds for stage in ("D", "E")}
+
+
+def _accel_threshold(src: Sources) -> str:
+    speeds = sorted(src.read(ACCEL)["stages"]["E"]["motor_accel_rms"], key=float)
+    return " and ".join(f"E_accel_{k} <= 0.85 * D_accel_{k}" for k in map(_speed_key, speeds))
+
+
 def _figure4(src: Sources) -> dict[str, float]:
     return {"dass_knee_std_rad": src.get(FIGURE4, "dass", "angle_std_rad"),
             "bc_knee_std_rad": src.get(FIGURE4, "bc", "angle_std_rad")}
@@ -322,6 +334,10 @@ CLAIMS: tuple[Claim, ...] = (
           (PIPELINE,), lambda src: {"D_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "D"),
                                     "E_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "E")},
           note="RMS motor acceleration at 0 m/s"),
+    Claim("E-softer-over-its-range", "E's lower joint accelerations hold over its speed range, not at 0 m/s alone",
+          "Fig. 6 (shown stepping in place); E is one policy for -0.4 to 1.2 m/s", _accel_threshold,
+          (ACCEL,), _accel_over_speeds,
+          note="RMS motor acceleration of the deterministic policy at each speed, the 0 m/s test at every one"),
     Claim("F-higher-feet", "A foot-clearance reward guided by E's tuples lifts the feet to about 20 cm (F)",
           "F: feet lifted up to 20 cm (from 10 cm), good walking kept",
           "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05", (PIPELINE,), _apex,
@@ -384,6 +400,29 @@ def markdown(table: dict) -> str:
             lines.append(f"- note: {r['note']}")
         lines.append("")
     return "\n".join(lines)
+
+
+README_START, README_END = "<!-- claims:start (python -m experiments.reproduction) -->", "<!-- claims:end -->"
+
+
+def readme_block(table: dict) -> str:
+    """The README's short table of what holds (the full one is docs/reproduction.md)."""
+    verdict = {True: "holds", False: "**does not hold**", None: "not measured"}
+    rows = table["claims"]
+    lines = [f"{sum(r['holds'] is True for r in rows)} of {len(rows)} of the paper's claims hold here; each row's "
+             "figures, test and source file: [docs/reproduction.md](docs/reproduction.md).", "",
+             "| claim | verdict |", "|---|---|"]
+    lines += [f"| {r['claim']} | {verdict[r['holds']]} |" for r in rows]
+    return "\n".join(lines)
+
+
+def with_readme_block(text: str, table: dict) -> str:
+    """README text with its claims block replaced (an error if the markers are missing)."""
+    if README_START not in text or README_END not in text:
+        raise ReproductionError(f"README: no claims markers {README_START!r} ... {README_END!r}")
+    head, rest = text.split(README_START, 1)
+    tail = rest.split(README_END, 1)[1]
+    return f"{head}{README_START}\n{readme_block(table)}\n{README_END}{tail}"
 
 
 def check_table(table: dict, root: Path = ROOT) -> list[str]:

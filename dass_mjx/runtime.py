@@ -6,9 +6,11 @@
     target = ctrl.act(qpos, qvel, accel)                    # every 30 ms: PD targets (10,)
     torque = policy.pd_torque(target, motor_pos, motor_vel) # every sim/servo tick: motor ctrl
 
-This file needs only numpy and the standard library: it carries its own quaternion helpers and
-reads every number (layout, mirror tables, gains, reference gaits) from the deployment file, so it
-can be copied alone onto the robot. It must never import jax (a test checks).
+This file needs only numpy, the standard library and cassie_model/policy_layout.py (the names and
+sizes of the observation's blocks, itself standard library only): it carries its own quaternion
+helpers and reads every number (joint addresses, mirror tables, gains, reference gaits) from the
+deployment file, so it can be copied onto the robot with cassie_model/__init__.py and
+policy_layout.py beside it. It must never import jax (a test checks).
 
 Conventions, identical to dass_mjx.env (tests compare both):
   * qpos (35) / qvel (32) are MuJoCo's Cassie layout; the pelvis angular velocity in qvel[3:6] is
@@ -36,12 +38,22 @@ from pathlib import Path
 
 import numpy as np
 
+from cassie_model import policy_layout as layout
+
 DEPLOY_SCHEMA = "dass-mjx-deploy/1"
-OBS_LAYOUT = "cassie-obs/1"  # 46 robot values + 19 reference qpos + 20 reference qvel
-ACTION_LAYOUT = "cassie-pd-offset/1"  # 10 PD-target offsets (rad), left leg then right leg
-OBS_SIZE = 85
-ROBOT_OBS_SIZE = 46
-ACTION_SIZE = 10
+# The observation's blocks (robot values, then the reference's qpos and qvel) and the action (PD-target
+# offsets in rad, left leg then right leg) are cassie_model.policy_layout's. A deployment file carries
+# the block list as obs_blocks (files written before it was added carry none: their obs_layout
+# names the same blocks).
+OBS_LAYOUT = layout.OBS_LAYOUT
+ACTION_LAYOUT = layout.ACTION_LAYOUT
+OBS_SIZE = layout.OBS_SIZE
+ROBOT_OBS_SIZE = layout.ROBOT_OBS_SIZE
+REFERENCE_OBS_SIZE = layout.REFERENCE_OBS_SIZE
+ACTION_SIZE = layout.ACTION_SIZE
+# Where the heading rotation acts in the robot values: the pelvis quaternion, the x, y of its velocity.
+_QUAT = layout.ROBOT_OBS_SLICES["pelvis_orientation"]
+_VXY = slice(layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start, layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start + 2)
 SPEED_TOLERANCE = 1e-6  # m/s, slack on a gait's speed range (as the env allows)
 
 
@@ -103,8 +115,22 @@ def read_deploy_file(path) -> tuple[dict[str, np.ndarray], dict]:
     for key, expected in (("obs_layout", OBS_LAYOUT), ("action_layout", ACTION_LAYOUT)):
         if header.get(key) != expected:
             raise DeployFileError(f"{path}: {key} {header.get(key)!r}, this runtime expects {expected!r}")
+    check_layout(path, header)
     check_arrays(path, arrays, header)
     return arrays, header
+
+
+def check_layout(path, header: dict) -> None:
+    """The header's observation blocks and sizes are this runtime's (cassie_model.policy_layout);
+    DeployFileError names what differs. A file without obs_blocks (written before the field) is
+    taken at its obs_layout, which check_arrays then holds to the sizes."""
+    if "obs_blocks" in header:
+        mismatch = layout.obs_blocks_mismatch(header["obs_blocks"])
+        if mismatch:
+            raise DeployFileError(f"{path}: obs_blocks: {mismatch}")
+    for key, expected in (("obs_size", OBS_SIZE), ("action_size", ACTION_SIZE)):
+        if key in header and header[key] != expected:
+            raise DeployFileError(f"{path}: {key} {header[key]!r}, this runtime expects {expected}")
 
 
 def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
@@ -123,7 +149,7 @@ def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
     shapes.update({name: (ACTION_SIZE,) for name in per_motor})
     shapes.update(obs_mean=(OBS_SIZE,), obs_std=(OBS_SIZE,),
                   robot_obs_mirror_perm=(ROBOT_OBS_SIZE,), robot_obs_mirror_sign=(ROBOT_OBS_SIZE,),
-                  ref_obs_mirror_perm=(OBS_SIZE - ROBOT_OBS_SIZE,), ref_obs_mirror_sign=(OBS_SIZE - ROBOT_OBS_SIZE,),
+                  ref_obs_mirror_perm=(REFERENCE_OBS_SIZE,), ref_obs_mirror_sign=(REFERENCE_OBS_SIZE,),
                   qpos_mirror_perm=(nq,), qpos_mirror_sign=(nq,), qvel_mirror_perm=(nv,), qvel_mirror_sign=(nv,))
     return shapes
 
@@ -214,7 +240,7 @@ class DeployedPolicy:
     obs_mean: np.ndarray
     obs_std: np.ndarray
     obs_clip: float
-    action_scale: np.ndarray  # (10,) multiplies the network output
+    action_scale: np.ndarray  # (ACTION_SIZE,) multiplies the network output
     gaits: list  # [Gait], in the order the env picks them (first whose range holds the speed)
     tables: dict = field(repr=False)  # index, sign and gain arrays by name
 
@@ -308,7 +334,7 @@ class DeployedPolicy:
     # the robot computer calls observation() every 30 ms, so it gathers with precomputed indices.
 
     def reference_observation(self, ref_qpos, ref_qvel, yaw: float, mirrored: bool) -> np.ndarray:
-        """The 39 reference values: qpos without pelvis x/y, qvel, in the heading frame."""
+        """The reference values (REFERENCE_OBS_SIZE): qpos without pelvis x/y, qvel, in the heading frame."""
         t = self.tables
         q = ref_qpos.copy()
         q[3:7] = quat_mul(yaw_quat(-yaw), ref_qpos[3:7])
@@ -323,11 +349,11 @@ class DeployedPolicy:
 
         In the heading frame the yaw cancels (the reference is rotated by yaw, then back), the
         origin and the cycle only move x/y (not observed), and the speed scaling only multiplies
-        the forward velocity: so the 39 values are affine in scale = speed / design speed."""
+        the forward velocity: so the reference values are affine in scale = speed / design speed."""
         tables = {}
         for g in self.gaits:
-            base = np.zeros((2, self.phases, 39))
-            slope = np.zeros((2, self.phases, 39))
+            base = np.zeros((2, self.phases, REFERENCE_OBS_SIZE))
+            slope = np.zeros((2, self.phases, REFERENCE_OBS_SIZE))
             for mirrored in (0, 1):
                 for p in range(self.phases):
                     q0, v0 = _scaled_reference(g, p, 0.0, self.cycle_time, 0.0, 0, 0.0, np.zeros(2))
@@ -339,15 +365,21 @@ class DeployedPolicy:
 
     @functools.cached_property
     def _robot_gather(self) -> np.ndarray:
-        """Indices into concat(qpos, qvel, accel) of the 46 robot values (before the heading
-        rotation), in env.robot_observation's order."""
+        """Indices into concat(qpos, qvel, accel) of the robot values (before the heading
+        rotation), in the layout's (and env.robot_observation's) order."""
         t, nq, nv = self.tables, self.header["nq"], self.header["nv"]
-        return np.concatenate([[2, 3, 4, 5, 6], t["motor_qpos"], nq + np.arange(6), nq + t["motor_qvel"],
-                               nq + nv + np.arange(3), t["passive_qpos"], nq + t["passive_qvel"]]).astype(np.intp)
+        blocks = {"pelvis_height": [2], "pelvis_orientation": [3, 4, 5, 6], "motor_pos": t["motor_qpos"],
+                  "pelvis_lin_vel": nq + np.arange(3), "pelvis_ang_vel": nq + np.arange(3, 6),
+                  "motor_vel": nq + t["motor_qvel"], "pelvis_accel": nq + nv + np.arange(3),
+                  "passive_pos": t["passive_qpos"], "passive_vel": nq + t["passive_qvel"]}
+        if [(n, len(blocks.get(n, ()))) for n, _ in layout.ROBOT_OBS_BLOCKS] != list(layout.ROBOT_OBS_BLOCKS):
+            raise DeployFileError(f"robot observation tables {[(n, len(b)) for n, b in blocks.items()]} do not "
+                                  f"match the layout {layout.ROBOT_OBS_BLOCKS}")
+        return np.concatenate([blocks[n] for n, _ in layout.ROBOT_OBS_BLOCKS]).astype(np.intp)
 
     def robot_observation(self, qpos, qvel, accel, yaw: float) -> np.ndarray:
-        """The 46 robot values, in the heading frame, not mirrored. Raises ObservationError for a
-        wrong size or a non-finite value."""
+        """The robot values (ROBOT_OBS_SIZE), in the heading frame, not mirrored. Raises
+        ObservationError for a wrong size or a non-finite value."""
         inputs = {"qpos": _checked(qpos, "qpos", self.header["nq"]), "qvel": _checked(qvel, "qvel", self.header["nv"]),
                   "accel": _checked(accel, "accel", 3)}
         raw = np.concatenate(tuple(inputs.values()))
@@ -357,19 +389,19 @@ class DeployedPolicy:
         o = raw[self._robot_gather]
         # Orientation relative to the heading: yaw_quat(-yaw) * q, written out (x=y=0 in yaw_quat).
         c, s = math.cos(yaw / 2), math.sin(yaw / 2)
-        w, x, y, z = o[1:5].tolist()
-        o[1:5] = (c * w + s * z, c * x + s * y, c * y - s * x, c * z - s * w)
-        # World linear velocity in the heading frame: rotate by -yaw.
+        w, x, y, z = o[_QUAT].tolist()
+        o[_QUAT] = (c * w + s * z, c * x + s * y, c * y - s * x, c * z - s * w)
+        # World linear velocity in the heading frame: rotate x, y by -yaw.
         c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy = o[15:17].tolist()
-        o[15:17] = (c * vx + s * vy, c * vy - s * vx)
+        vx, vy = o[_VXY].tolist()
+        o[_VXY] = (c * vx + s * vy, c * vy - s * vx)
         return o
 
     def _scale(self, g: Gait, speed: float) -> float:
         return speed / g.design_speed if abs(g.design_speed) > 1e-6 else 0.0
 
     def observation(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
-        """The policy's 85 inputs, exactly as dass_mjx.env.observe builds them. (cycle and origin
+        """The policy's OBS_SIZE inputs, exactly as dass_mjx.env.observe builds them. (cycle and origin
         do not enter: the observation holds no world x/y; they are kept for one signature.)"""
         t = self.tables
         mirrored = self.is_mirrored(phase)
@@ -385,7 +417,7 @@ class DeployedPolicy:
     # -- network --------------------------------------------------------------------------------
 
     def mean_action(self, obs) -> np.ndarray:
-        """The deterministic action for one raw observation (85,), in the policy's (possibly
+        """The deterministic action for one raw observation (OBS_SIZE,), in the policy's (possibly
         mirrored) frame: z-score, clip, relu MLP, tanh, action scale."""
         obs = np.asarray(obs)
         if obs.shape != (OBS_SIZE,):
@@ -406,7 +438,7 @@ class DeployedPolicy:
         return t["motor_mirror_sign"] * action[t["motor_mirror_perm"]] if self.is_mirrored(phase) else action
 
     def pd_targets(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
-        """Joint-side PD targets (10,) for the control period that starts now: action (back in the
+        """Joint-side PD targets (ACTION_SIZE,) for the control period that starts now: action (back in the
         robot's frame) plus the next phase's reference motor positions (which no speed, heading
         or origin changes)."""
         obs = self.observation(qpos, qvel, accel, phase, cycle, yaw, origin, speed)

@@ -24,7 +24,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, ppo, provenance
+from dass_mjx import distributed, networks, ppo, provenance
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -48,7 +48,7 @@ class TrainConfig:
     # The guide weight w goes linearly from ppo.dass_weight at the first iteration to this at the
     # last (None: constant, the paper's w). Traced: a schedule compiles nothing new.
     dass_weight_final: float | None = None
-    num_devices: int | None = None  # None: all local devices
+    num_devices: int | None = None  # None: all devices (every process's, in a run of several: distributed.py)
     time_budget_s: float | None = None  # stop (with a checkpoint) once this much wall-clock has passed
     # False: checkpoints leave out the env state (MBs instead of ~30 KB per env), so they can be
     # carried between machines; a resume from one restarts the episodes (RSI), so it is not exact.
@@ -56,9 +56,12 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         self.env.validate()
-        devices = self.num_devices or jax.local_device_count()
+        devices = self.num_devices or jax.device_count()
         if devices > jax.device_count():
             raise ppo.ConfigError(f"num_devices {devices} > the {jax.device_count()} devices present")
+        if jax.process_count() > 1 and devices != jax.device_count():
+            raise ppo.ConfigError(f"a run of {jax.process_count()} processes trains on all their "
+                                  f"{jax.device_count()} devices; leave num_devices unset")
         self.ppo.validate(devices)
         for name in ("iterations", "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -96,7 +99,7 @@ class TrainingDiverged(RuntimeError):
 
 
 def make_mesh(num_devices: int | None) -> Mesh:
-    devices = jax.devices()[: num_devices or jax.local_device_count()]
+    devices = jax.devices()[: num_devices or jax.device_count()]
     return Mesh(np.array(devices), ("batch",))
 
 
@@ -104,9 +107,25 @@ def shard_train_state(ts: ppo.TrainState, mesh: Mesh) -> ppo.TrainState:
     """Envs sharded over the mesh's batch axis, everything else replicated."""
     replicated = NamedSharding(mesh, P())
     batched = NamedSharding(mesh, P("batch"))
-    env_state = jax.device_put(ts.env_state, batched)
-    rest = jax.device_put(ts.replace(env_state=None), replicated)
+    env_state = put(ts.env_state, batched)
+    rest = put(ts.replace(env_state=None), replicated)
     return rest.replace(env_state=env_state)
+
+
+def put(tree, sharding: NamedSharding):
+    """jax.device_put(tree, sharding), for a mesh over several processes too: there each process
+    holds the whole value (the same in every process: the same seed, config and checkpoint) and
+    puts its own devices' slices of it."""
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: _global_array(x, sharding), tree)
+
+
+def _global_array(x, sharding: NamedSharding) -> jax.Array:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:  # global already (a checkpoint's)
+        return jax.device_put(x, sharding)
+    value = np.asarray(x)
+    return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
 
 
 def _comparable(cfg_json: dict) -> dict:
@@ -150,7 +169,9 @@ class AheadEvaluator:
 
 
 class Run:
-    """A run directory: config.json, metrics.jsonl, TensorBoard events, orbax checkpoints."""
+    """A run directory: config.json, metrics.jsonl, TensorBoard events, orbax checkpoints. In a run
+    of several processes, process 0 writes the files and every process takes part in the
+    checkpoints (orbax coordinates them)."""
 
     def __init__(self, cfg: TrainConfig, out_dir: str | Path, resume: bool):
         self.cfg, self.dir = cfg, Path(out_dir).resolve()
@@ -163,16 +184,21 @@ class Run:
                                          f"same config. Differences: {_diff(saved, cfg.to_json())}")
         if not resume and _checkpoint_steps(self.dir / CHECKPOINTS):
             raise CheckpointMismatch(f"{self.dir} already holds checkpoints; pass --resume to continue")
-        provenance.write_text_atomic(cfg_path, json.dumps(cfg.to_json(), indent=1))  # a kill leaves the old one
+        self.main = distributed.is_main()
+        if self.main:
+            provenance.write_text_atomic(cfg_path, json.dumps(cfg.to_json(), indent=1))  # a kill leaves the old one
         self.manager = ocp.CheckpointManager(self.dir / CHECKPOINTS,
                                              options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
                                                                                   cleanup_tmp_directories=True))
         self.metrics_file = self.dir / METRICS_FILE
-        from tensorboardX import SummaryWriter
+        if self.main:
+            from tensorboardX import SummaryWriter
 
-        self.tb = SummaryWriter(str(self.dir / "tb"))
+            self.tb = SummaryWriter(str(self.dir / "tb"))
 
     def log(self, record: dict):
+        if not self.main:
+            return
         with self.metrics_file.open("a") as f:
             f.write(json.dumps(record) + "\n")
         for k, v in record.items():
@@ -212,16 +238,19 @@ class Run:
 
     def _set_aside(self, steps: list[int]) -> str:
         aside = self.dir / DAMAGED_CHECKPOINTS
-        aside.mkdir(exist_ok=True)
         moved = []
-        for step in steps:
+        for step in steps if self.main else ():  # process 0 moves them, the others wait for it
+            aside.mkdir(exist_ok=True)
             target = aside / str(step)
             n = 1
             while target.exists():
                 target, n = aside / f"{step}.{n}", n + 1
             shutil.move(str(self.dir / CHECKPOINTS / str(step)), str(target))
             moved.append(str(target))
+        distributed.barrier("dass_mjx.set_aside")
         self.manager.reload()
+        if not self.main:
+            return f"process 0 moved the damaged ones to {aside}"
         return f"the damaged one{'s' if len(moved) > 1 else ''} moved to {', '.join(moved)}"
 
     def _fit(self, saved: dict, step: int, template: ppo.TrainState) -> ppo.TrainState:
@@ -247,14 +276,14 @@ class Run:
         else:
             kept, lost = _kept_records(read_metrics(self.metrics_file, text), iteration)
         new_text = "".join(json.dumps(r) + "\n" for r in kept)
-        if new_text != text:
+        if new_text != text and self.main:
             if lost:
                 start = (f"iteration {iteration}, the checkpoint this run resumes from" if iteration > 0 else
                          "the start: no checkpoint was left, training starts from scratch")
                 print(f"note: {self.metrics_file}: dropped {len(lost)} record(s) of lost iterations, after {start}",
                       file=sys.stderr, flush=True)
             provenance.write_text_atomic(self.metrics_file, new_text)  # a kill leaves the old log
-        if iteration > 0 and (not kept or kept[-1]["iteration"] != iteration):
+        if iteration > 0 and (not kept or kept[-1]["iteration"] != iteration) and self.main:
             print(f"warning: {self.metrics_file} holds no record of iteration {iteration}, the checkpoint's; "
                   f"the log has a gap", file=sys.stderr, flush=True)
         return kept
@@ -401,10 +430,10 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
     wall_before = float(before.get("wall_s") or 0.0)
     replicated = NamedSharding(mesh, P())
     dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
-    env_params = jax.device_put(env_params, replicated)  # replicated, like the parameters
+    env_params = put(env_params, replicated)  # replicated, like the parameters
     iteration = jitted_iteration(cfg.ppo, mesh)
-    hparams = lambda it: jax.device_put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
-    eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+    hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
+    eval_key = put(jax.random.PRNGKey(cfg.seed + 1_000_003), replicated)  # on the mesh, like the policy
     evaluator = None
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
@@ -449,11 +478,12 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
         history.append(record)
         bar(it, record)
         out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
-        stop = out_of_time or (stop_when is not None and bool(stop_when(record)))
+        # Every process stops at the same iteration: process 0's clock decides.
+        stop = distributed.agree(out_of_time or (stop_when is not None and bool(stop_when(record))))
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
             run.save(ts)
             last_good = it
-            if on_checkpoint is not None:
+            if on_checkpoint is not None and run.main:  # it writes files (policies): process 0's
                 on_checkpoint(ts, history)
         if stop:
             break
@@ -478,7 +508,7 @@ def _as_buffer(dass: ppo.DassData, sharding, capacity: int | None = None) -> ppo
             raise ppo.ConfigError(f"the guide grew to {count} tuples, past its buffer of {capacity}; make the "
                                   f"first guide with ppo.DassData.padded(..., capacity=...)")
         dass = ppo.DassData.padded(dass.obs[:count], dass.action[:count], capacity)
-    return jax.device_put(dass, sharding)
+    return put(dass, sharding)
 
 
 def restore_for_training(run: Run, template: ppo.TrainState) -> ppo.TrainState | None:

@@ -1,4 +1,16 @@
-"""A workaround for a deadlock of JAX's CPU backend on small machines; imported by dass_mjx.env.
+"""JAX's CPU settings for MJX, applied by one explicit call at the start of every entry point:
+
+    from dass_mjx import xla_cpu
+    xla_cpu.configure()   # before the first JAX computation (experiments.parse_cli, benchmarks, tests)
+
+Importing dass_mjx changes nothing: no environment variable, no JAX lowering. configure() does two
+things, both workarounds for deadlocks of JAX's CPU backend on small machines (seen here on 2
+cores: block_until_ready never returns, every thread idle); GPU kernels use neither.
+
+  * XLA_FLAGS gets --xla_cpu_multi_thread_eigen=false, unless the caller's XLA_FLAGS set the
+    option already. XLA reads its flags when JAX starts its backends, so this only takes effect
+    before that (configure() warns when it comes too late); subprocesses inherit it.
+  * batched CPU Cholesky is lowered without LAPACK's thread pool (use_sequential_cholesky_on_cpu):
 
 MJX factorizes its mass matrix and Newton Hessian with jax.scipy.linalg.cho_factor. On CPU, a
 batched Cholesky (one per env, under vmap) lowers to LAPACK potrf through jaxlib's FFI, which
@@ -20,9 +32,49 @@ GPUs are untouched (cuSOLVER).
 
 from __future__ import annotations
 
+import os
+import sys
 import warnings
 
 _applied = False
+# Turned off on CPU by configure(): XLA's multi-threaded Eigen can deadlock MJX programs on small
+# machines (all threads idle); it only concerns the CPU backend.
+CPU_FLAGS = (("xla_cpu_multi_thread_eigen", "false"),)
+
+
+def set_default_xla_flag(option: str, value: str) -> None:
+    """Add --option=value to XLA_FLAGS unless the caller's XLA_FLAGS already set the option. XLA
+    reads the flags when JAX starts its backends, so this must run before that."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if f"--{option}" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --{option}={value}".strip()
+
+
+def backends_started() -> bool:
+    """Whether JAX has started its backends (after which XLA_FLAGS no longer take effect)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # private JAX API; assume the worst
+        return True
+
+
+def configure() -> bool:
+    """The CPU settings above (a second call changes nothing): the XLA flag defaults if JAX's
+    backends have not started (else a RuntimeWarning, for a flag not set already), and the
+    sequential CPU Cholesky lowering. Starts no backend. True if the lowering is in place."""
+    missing = [(o, v) for o, v in CPU_FLAGS if f"--{o}" not in os.environ.get("XLA_FLAGS", "")]
+    if missing and backends_started():
+        warnings.warn(f"dass_mjx.xla_cpu.configure() after JAX started its backends: XLA flags "
+                      f"{[f'--{o}={v}' for o, v in missing]} cannot take effect in this process; call it "
+                      "before the first JAX computation", RuntimeWarning, stacklevel=2)
+    else:
+        for option, value in missing:
+            set_default_xla_flag(option, value)
+    return use_sequential_cholesky_on_cpu()
 
 
 def _one_at_a_time(x):
@@ -60,6 +112,3 @@ def use_sequential_cholesky_on_cpu() -> bool:
         return False
     _applied = True
     return True
-
-
-use_sequential_cholesky_on_cpu()

@@ -7,10 +7,12 @@ quiet.install()  # no "Failed to import warp" from mujoco.mjx, no MUJOCO_LOG.TXT
 
 def parse_cli(args_type):
     """The command line parsed into args_type (tyro: the dataclass's fields are the flags), with
-    the persistent compilation cache turned on first (dass_mjx.compile_cache)."""
+    JAX's CPU settings applied (dass_mjx.xla_cpu.configure: before the first computation) and the
+    persistent compilation cache turned on first (dass_mjx.compile_cache)."""
     import tyro
 
-    from dass_mjx import compile_cache
+    from dass_mjx import compile_cache, xla_cpu
 
+    xla_cpu.configure()
     compile_cache.enable()
     return tyro.cli(args_type)

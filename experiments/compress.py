@@ -382,9 +382,9 @@ def plot_table(per_seed: list[dict], preset: Preset, path: Path) -> Path:
 
 
 def main(args: Args) -> dict:
-    from benchmarks.common import configure_xla
+    from dass_mjx import xla_cpu
 
-    configure_xla()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
+    xla_cpu.configure()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
     preset = preset_of(args.preset, PRESETS)
     overrides = {k: getattr(args, k) for k in ("relabel_rounds", "relabel_tuples") if getattr(args, k) is not None}
     preset = dataclasses.replace(preset, **overrides)
@@ -428,11 +428,10 @@ def main(args: Args) -> dict:
     if args.figure4:
         from experiments import dass_figure
 
-        dass_figure.plot_knee(
-            dass.load_dataset(out / "dass-seed0.npz"),
-            dass.load_dataset(out / "bc-seed0.npz"),
-            out / "figure4.png",
-        )
+        sets = {name: dass.load_dataset(out / f"{name}-seed0.npz") for name in ("dass", "bc")}
+        dass_figure.plot_knee(sets["dass"], sets["bc"], out / "figure4.png")
+        # the figure's claim in numbers: how far each dataset's states lie from the limit cycle
+        write_json(out / "figure4.json", {name: dass_figure.spread_around_cycle(s) for name, s in sets.items()})
     print(header_line + table, flush=True)
     print(f"wrote {out}/table.md, results.json, table.png, config.json ({time.perf_counter() - start:.0f} s)")
     return {"per_seed": per_seed, "table": table}

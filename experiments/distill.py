@@ -237,9 +237,9 @@ def plot_tracking(per_seed: list[dict], grids: dict, path: Path) -> Path:
 
 
 def main(args: Args) -> dict:
-    from benchmarks.common import configure_xla
+    from dass_mjx import xla_cpu
 
-    configure_xla()
+    xla_cpu.configure()  # before the first computation (XLA's CPU thread-pool wedge on big vmaps)
     preset = preset_of(args.preset, PRESETS)
     seeds = preset.seeds if args.seeds is None else args.seeds
     max_iterations = preset.max_iterations if args.max_iterations is None else args.max_iterations

@@ -347,9 +347,9 @@ def check_args(args: Args) -> None:
 def main(argv=None) -> dict:
     args = parse(argv)
     check_args(args)
-    from benchmarks.common import configure_xla
+    from dass_mjx import xla_cpu
 
-    configure_xla()  # before the first computation (XLA's CPU thread-pool wedge on big vmaps)
+    xla_cpu.configure()  # before the first computation (XLA's CPU thread-pool wedge on big vmaps)
     compile_cache.enable()
     summary = run(args)
     print(report(summary), flush=True)

@@ -63,6 +63,7 @@ from typing import Literal
 
 import numpy as np
 
+import cassie_model as cm
 from dass_mjx import dass, design, networks, ppo, provenance, reference, supervised, train
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
@@ -76,6 +77,7 @@ FAST_ABOVE = reference.GAITS["fast"].speed_range[0]  # m/s: the fast gait (and s
 # the stable-pelvis term's 0.75. (5 x foot_clearance, about 0.05 per step, and blind to lifts below
 # 3 cm, left the gpu run's apex where E had it: docs/pipeline-gpu/F-touchdown.)
 F_LIFT_WEIGHT = 20.0
+ANGVEL = cm.OBS_SLICES["pelvis_ang_vel"]  # of the observation: the pelvis angular velocity (figure)
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
 REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
                    "D_sparse", "E_rl", "E", "F")
@@ -285,7 +287,8 @@ class Pipeline:
     def fit(self, stage_dir, train_set, val, hidden, seed, extra) -> dict:
         cfg = supervised.SupervisedConfig(hidden=tuple(hidden), max_iterations=self.p.sup_max_iterations,
                                           window=self.p.sup_window, seed=seed)
-        student, fit = supervised.train_on_dataset(train_set, cfg, validation=val, log_std=-2.0 * np.ones(10))
+        student, fit = supervised.train_on_dataset(train_set, cfg, validation=val,
+                                                   log_std=-2.0 * np.ones(cm.ACTION_SIZE))
         dass.save_dataset(stage_dir / "dataset.npz", train_set)
         supervised.save_student(stage_dir / "policy.npz", student, fit, cfg, train_set.checksum(), self.command, extra)
         return {"outputs": ["policy.npz"], "datasets": ["dataset.npz"], "tuples": len(train_set), "train_loss": fit.train_loss,
@@ -496,7 +499,8 @@ class Pipeline:
         its policies are measured (all of them, in the report stage)."""
         d.mkdir(parents=True, exist_ok=True)
         stepping, tracking, apex, states = m["stepping"], m["tracking"], m["apex"], m["states"]
-        angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, 18:21], axis=1), states[r].phase)
+        angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, ANGVEL], axis=1),
+                                                      states[r].phase)
                   for r in ("expert:in_place", "B") if r in states}
         portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
                      for r in ("D", "E") if r in states}
@@ -600,11 +604,11 @@ TOO_SMALL_TO_WALK = {"cpu-smoke": "cpu-smoke checks that every stage runs; its p
 
 
 def setup_jax() -> None:
-    """Before the first computation: XLA's CPU flags, and a persistent compilation cache, so a
-    rerun (or a changed stage) does not compile the MJX programs again."""
-    from benchmarks.common import configure_xla
+    """Before the first computation: XLA's CPU settings (dass_mjx.xla_cpu), and a persistent
+    compilation cache, so a rerun (or a changed stage) does not compile the MJX programs again."""
+    from dass_mjx import xla_cpu
 
-    configure_xla()
+    xla_cpu.configure()
     from dass_mjx import compile_cache
 
     compile_cache.enable()

@@ -1,6 +1,6 @@
 """The table of the paper's claims, from the committed results (dass_mjx.reproduction).
 
-    python -m experiments.reproduction            # writes docs/reproduction.json and .md
+    python -m experiments.reproduction            # docs/reproduction.json and .md, README's block
     python -m experiments.reproduction --check    # exit 1 where the committed table differs
 
 Reads only committed JSON files: run it after a result under docs/ changes.
@@ -19,6 +19,7 @@ from dass_mjx import reproduction
 class Args:
     out: Path = Path("docs/reproduction.json")  # the .md is written beside it
     check: bool = False  # compare the committed table with its sources instead of writing
+    readme: Path | None = Path("README.md")  # its claims block is rewritten (None: leave it)
 
 
 def main(args: Args) -> int:
@@ -31,6 +32,8 @@ def main(args: Args) -> int:
     table = reproduction.build()
     provenance.write_text_atomic(args.out, json.dumps(table, indent=1) + "\n")
     provenance.write_text_atomic(args.out.with_suffix(".md"), reproduction.markdown(table) + "\n")
+    if args.readme is not None:
+        provenance.write_text_atomic(args.readme, reproduction.with_readme_block(args.readme.read_text(), table))
     held = sum(r["holds"] is True for r in table["claims"])
     print(f"wrote {args.out} and {args.out.with_suffix('.md')}: {held} of {len(table['claims'])} claims hold")
     return 0

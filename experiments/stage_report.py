@@ -9,7 +9,13 @@ pipeline's stages or an expert, since it decides the speeds.
 For each stage (or 'expert:NAME'), at the speeds it was trained on, the report's two measures: the
 gait (foot lift per gait cycle, pelvis angular velocity, falls, speed, tracking; 4 x episodes robots
 at once, as the report's stepping measure) and the robustness row (Table I's four conditions,
-`episodes` each). Prints JSON; --json-out also writes it, with the command.
+`episodes` each). --accel-speeds adds the RMS motor acceleration of the deterministic policy at
+each of those speeds (what E rewards; the report has it at 0 m/s):
+
+    python -m experiments.stage_report --out docs/pipeline-gpu --stages D E --measures accel \
+        --accel-speeds -0.4 0 0.4 0.8 1.2
+
+Prints JSON; --json-out also writes it, with the command.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dass_mjx import design, networks, provenance
-from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_positive
 from experiments import pipeline as pl
 
 
@@ -34,16 +40,35 @@ class Args:
     preset: str = "gpu"
     episodes: int = 16  # per robustness condition
     json_out: Path | None = None
+    measures: tuple[str, ...] = ("gait", "robustness")  # any of gait, robustness, accel
+    accel_speeds: tuple[float, ...] = (0.0,)  # m/s, for the accel measure
 
 
-def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None) -> dict:
+MEASURES = ("gait", "robustness", "accel")
+
+
+def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None,
+            measures=("gait", "robustness"), accel_speeds=(0.0,)) -> dict:
     """Stage or expert NAME at its speeds; its policy read from PATH when given."""
     policy = policy_of(run, name, path)
     speeds = run.speeds_of(name)
     batch, steps = 4 * episodes, run.p.eval_steps
-    gait = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
-    return {"speeds": list(speeds), "gait": gait,
-            "robustness": design.robustness_row(run.probe, policy, episodes, steps, speeds)}
+    out = {"speeds": list(speeds)}
+    if "gait" in measures:
+        out["gait"] = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
+    if "robustness" in measures:
+        out["robustness"] = design.robustness_row(run.probe, policy, episodes, steps, speeds)
+    if "accel" in measures:
+        out["motor_accel_rms"] = {str(float(s)): motor_accel_at(run, policy, s) for s in accel_speeds}
+    return out
+
+
+def motor_accel_at(run: pl.Pipeline, policy: networks.Policy, speed: float) -> float:
+    """RMS motor acceleration (rad/s^2) of the deterministic policy's states at one speed command,
+    collected as the report collects its state sets."""
+    states = design.collect_grid(run.probe, lambda s: policy, (float(speed),), run.p.collection.per_call,
+                                 run.p.collection, 99, action_std=0.0)
+    return design.motor_accel_rms(states, run.probe.cfg.control_dt)
 
 
 def policy_of(run: pl.Pipeline, name: str, path: Path | None) -> networks.Policy:
@@ -84,6 +109,10 @@ def policy_files(stages) -> dict[str, Path]:
 
 def main(args: Args) -> dict:
     require_positive("--episodes", args.episodes)
+    bad = [m for m in args.measures if m not in MEASURES]
+    if bad or not args.measures:
+        raise SystemExit(f"--measures {' '.join(args.measures)}: expected some of {' '.join(MEASURES)}")
+    require_finite("--accel-speeds", *args.accel_speeds)
     refuse_overwriting_inputs({"--json-out": args.json_out}, policy_files(args.stages))
     unknown = [ref for ref in args.stages if not pl.is_policy_ref(_parse(ref)[0])]
     if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
@@ -91,9 +120,9 @@ def main(args: Args) -> dict:
                          f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz")
     run, refs = open_run(args.out, args.stages, args.preset)
     result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
-              "episodes": args.episodes, "eval_steps": run.p.eval_steps}
-    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path),
-                        args.json_out)
+              "episodes": args.episodes, "eval_steps": run.p.eval_steps, "device": provenance.device_description()}
+    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path, args.measures,
+                                                                 args.accel_speeds), args.json_out)
 
 
 def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | None], dict],

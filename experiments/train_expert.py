@@ -1,7 +1,7 @@
 """Train a tracking expert with PPO: python -m experiments.train_expert --expert forward --preset gpu
 
 Presets name the scale: `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run.
-Each expert is the paper's: a reference gait and the speed range it tracks.
+Each expert is the paper's: a reference gait and the speed range it tracks (dass_mjx.presets).
 """
 
 from __future__ import annotations
@@ -12,37 +12,8 @@ import sys
 from pathlib import Path
 
 
-from dass_mjx import env as env_lib
 from dass_mjx import ppo, train
-
-EXPERTS = {
-    "in_place": env_lib.EnvConfig(gaits=("in_place",)),
-    "forward": env_lib.EnvConfig(gaits=("forward",)),
-    # Tracking alone left the backward expert stepping almost in place (-0.045 m/s for -0.245):
-    # its pelvis-position term fades once the robot lags its reference by a metre, so a speed
-    # term keeps pulling it backward.
-    "backward": env_lib.EnvConfig(gaits=("backward",), reward=(("tracking", 0.75), ("speed", 0.25))),
-    "fast": env_lib.EnvConfig(gaits=("fast",)),
-}
-
-PRESETS = {
-    "cpu-smoke": dict(ppo=ppo.PPOConfig(num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2,
-                                        actor_hidden=(64, 64), critic_hidden=(64, 64)),
-                      iterations=6, checkpoint_every=3, eval_every=3, eval_envs=8),
-    "gpu": dict(ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
-                iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
-    # Half the envs, the same minibatch size: about as much progress per iteration at half its cost.
-    "gpu-small": dict(ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
-                      iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
-}
-
-
-def preset_config(expert: str, preset: str, **overrides) -> train.TrainConfig:
-    if expert not in EXPERTS:
-        raise ppo.ConfigError(f"unknown expert {expert!r}; expected one of {sorted(EXPERTS)}")
-    if preset not in PRESETS:
-        raise ppo.ConfigError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
-    return dataclasses.replace(train.TrainConfig(env=EXPERTS[expert], **PRESETS[preset]), **overrides)
+from dass_mjx.presets import EXPERTS, PRESETS, preset_config  # noqa: F401  (the experts and their scales)
 
 
 @dataclasses.dataclass

@@ -4,13 +4,19 @@ optimization level 0: the tests run small batches for a few steps, so compile ti
 time, and level 0 cuts their compiles by about 30 % (an env-step test: 140 s -> 100 s cold).
 Same HLO; XLA_FLAGS enter the cache key, so these programs never mix with optimized ones.
 Subprocesses (the benchmark smoke runs, the multi-device test) inherit the flag. Set before JAX
-starts its backends."""
+starts its backends.
+
+The CPU settings every entry point applies (dass_mjx.xla_cpu.configure: XLA's multi-threaded
+Eigen off, the sequential CPU Cholesky lowering) are applied here too, before any test runs: on a
+small CPU, MJX programs can hang without them. A test's own subprocess that runs MJX calls
+configure() itself (the XLA flags it inherits, the lowering it does not)."""
 
 import os
 
-import dass_mjx  # imports no JAX: the flag below is set before JAX starts its backends
+from dass_mjx import xla_cpu  # imports no JAX: the flags below are set before JAX starts its backends
 
-dass_mjx.set_default_xla_flag("xla_backend_optimization_level", "0")
+xla_cpu.set_default_xla_flag("xla_backend_optimization_level", "0")
+xla_cpu.configure()
 
 from dass_mjx import quiet  # noqa: E402
 

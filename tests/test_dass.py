@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from npz_edit import rewrite
 
+import cassie_model as cm
 from dass_mjx import dass, networks, supervised
 from dass_mjx import env as E
 from dass_mjx import evaluate as ev
@@ -197,6 +198,10 @@ BAD_FILES = {
         "observation size",
     ),
     "layout": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
+    "layout_version": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_layout": "cassie-obs/0"}, f)),
+                       "observation layout 'cassie-obs/0'"),
+    "blocks": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_blocks": h["obs_blocks"][::-1]}, f)),
+               "observation blocks differ from cassie_model.policy_layout's: block 0 is 'ref_joint_vel'"),
     "lengths": (
         lambda p: rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})),
         "mismatched array lengths",
@@ -206,6 +211,16 @@ BAD_FILES = {
         "missing arrays",
     ),
 }
+
+
+def test_a_dataset_file_of_before_the_shared_layout_names_loads(tmp_path):
+    """Files written before cassie_model.policy_layout: the same blocks, called dass-mjx-obs/1, no obs_blocks."""
+    path = dass.save_dataset(tmp_path / "d.npz", synthetic())
+    assert dass.dataset_header(path)["obs_blocks"] == [list(b) for b in cm.OBS_BLOCKS]
+    assert dass.dataset_header(path)["obs_layout"] == cm.OBS_LAYOUT == dass.OBS_LAYOUT
+    rewrite(path, lambda h, f: ({**{k: v for k, v in h.items() if k != "obs_blocks"}, "obs_layout": "dass-mjx-obs/1"},
+                                f))
+    assert dass.load_dataset(path).checksum() == synthetic().checksum()
 
 
 @pytest.mark.parametrize("case", sorted(BAD_FILES))

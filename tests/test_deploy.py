@@ -175,6 +175,52 @@ def test_wrong_schema_and_layout_are_named(deploy_path, tmp_path):
         R.DeployedPolicy.load(tmp_path / "missing.npz")
 
 
+def test_obs_blocks_are_written_and_checked_and_older_files_without_them_load(deploy_path, deployed, tmp_path):
+    assert deployed.header["obs_blocks"] == [[name, size] for name, size in cm.OBS_BLOCKS]
+    assert (deployed.header["obs_size"], deployed.header["action_size"]) == (cm.OBS_SIZE, cm.ACTION_SIZE)
+
+    def swapped(h):
+        b = h["obs_blocks"]
+        b[2], b[3] = b[3], b[2]
+
+    bad = _rewrite(deploy_path, tmp_path / "b.npz", edit_header=swapped, fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match=r"obs_blocks: block 2 is 'pelvis_lin_vel' of size 3, this layout "
+                                                r"has 'motor_pos' of size 10"):
+        R.DeployedPolicy.load(bad)
+    bad = _rewrite(deploy_path, tmp_path / "n.npz", edit_header=lambda h: h["obs_blocks"].pop(), fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match=r"obs_blocks: 14 blocks, this layout has 15 \(the file lacks "
+                                                r"\['ref_joint_vel'\]\)"):
+        R.DeployedPolicy.load(bad)
+    bad = _rewrite(deploy_path, tmp_path / "s.npz", edit_header=lambda h: h.update(obs_size=84), fix_checksum=True)
+    with pytest.raises(R.DeployFileError, match="obs_size 84, this runtime expects 85"):
+        R.DeployedPolicy.load(bad)
+    # A file written before obs_blocks existed (same schema, same obs_layout) loads and acts the same.
+    old = R.DeployedPolicy.load(_rewrite(deploy_path, tmp_path / "old.npz", edit_header=lambda h: h.pop("obs_blocks"),
+                                         fix_checksum=True))
+    assert "obs_blocks" not in old.header
+    rng = np.random.default_rng(0)
+    qpos, qvel, accel = _random_state(deployed, rng, 17)
+    np.testing.assert_array_equal(old.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4),
+                                  deployed.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4))
+
+
+def test_observation_blocks_hold_what_their_names_say(deployed):
+    """The layout's slices pick the named quantities out of the runtime's observation (robot part
+    unmirrored, at phase 0)."""
+    rng = np.random.default_rng(3)
+    qpos, qvel, accel = _random_state(deployed, rng, 0)
+    obs = deployed.observation(qpos, qvel, accel, 0, 0, 0.0, np.zeros(2), 0.4)
+    s = cm.OBS_SLICES
+    np.testing.assert_allclose(obs[s["pelvis_height"]], qpos[2:3])
+    np.testing.assert_allclose(obs[s["motor_pos"]], qpos[L.motor_qpos])
+    np.testing.assert_allclose(obs[s["motor_vel"]], qvel[L.motor_qvel])
+    np.testing.assert_allclose(obs[s["pelvis_ang_vel"]], qvel[3:6])
+    np.testing.assert_allclose(obs[s["pelvis_accel"]], accel)
+    np.testing.assert_allclose(obs[s["passive_pos"]], qpos[L.passive_qpos])
+    assert obs.shape == (cm.OBS_SIZE,) and s["reference"].stop == cm.OBS_SIZE == len(E.REF_QPOS_OBS) + \
+        len(E.REF_QVEL_OBS) + cm.ROBOT_OBS_SIZE
+
+
 def test_wrong_input_sizes_and_speeds_are_named(deployed):
     with pytest.raises(R.ObservationError, match=r"observation must have shape \(85,\), got \(84,\)"):
         deployed.mean_action(np.zeros(84))
@@ -187,6 +233,10 @@ def test_wrong_input_sizes_and_speeds_are_named(deployed):
 def test_runtime_and_sim2sim_import_without_jax():
     code = ("import sys; import dass_mjx.runtime, dass_mjx.sim2sim; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax')]; assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
+    # The runtime alone (the robot computer's side) needs numpy only: no MuJoCo either.
+    code = ("import sys; import dass_mjx.runtime; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'mujoco')]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
 
 

@@ -14,6 +14,8 @@ import textwrap
 from pathlib import Path
 
 SCRIPT = textwrap.dedent("""
+    from dass_mjx import xla_cpu
+    xla_cpu.configure()  # as every entry point: the CPU Cholesky lowering (the flags come from the env below)
     import json, jax, numpy as np
     from jax.sharding import NamedSharding, PartitionSpec as P
     from dass_mjx import env as env_lib, ppo, train

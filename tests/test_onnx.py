@@ -15,6 +15,7 @@ import pytest
 onnx = pytest.importorskip("onnx", reason='the onnx extra: pip install -e ".[onnx]"')
 ort = pytest.importorskip("onnxruntime", reason='the onnx extra: pip install -e ".[onnx]"')
 
+import cassie_model as cm
 from dass_mjx import export, networks, onnx_export
 from dass_mjx import runtime as R
 from experiments import export as export_cli
@@ -89,6 +90,7 @@ def test_graph_io_metadata_and_checker(exported):
     assert meta["policy_checksum"] == header["checksum"] == deployed.header["source"]["policy_checksum"]
     assert meta["policy_schema"] == header["schema"] and meta["policy_file"] == Path(policy).name
     assert meta["obs_layout"] == R.OBS_LAYOUT and meta["action_layout"] == R.ACTION_LAYOUT
+    assert json.loads(meta["obs_blocks"]) == deployed.header["obs_blocks"] == [list(b) for b in cm.OBS_BLOCKS]
     assert float(meta["obs_clip"]) == deployed.obs_clip and json.loads(meta["hidden"]) == list(header["hidden"])
     assert (meta["input"], meta["output"]) == ("obs", "action")
 

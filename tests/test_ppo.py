@@ -97,12 +97,14 @@ def test_bad_hyperparameters_fail_before_compile(change, match):
 
 
 def test_unknown_preset_and_expert():
+    from dass_mjx import presets
     from experiments import train_expert
 
     with pytest.raises(ppo.ConfigError, match="unknown preset"):
-        train_expert.preset_config("forward", "tpu-giant")
+        presets.preset_config("forward", "tpu-giant")
     with pytest.raises(ppo.ConfigError, match="unknown expert"):
-        train_expert.preset_config("sideways", "cpu-smoke")
+        presets.preset_config("sideways", "cpu-smoke")
+    assert train_expert.preset_config is presets.preset_config  # the CLI trains the library's presets
 
 
 TINY = train.TrainConfig(

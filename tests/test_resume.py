@@ -256,6 +256,8 @@ def test_atomic_writes_remove_the_temporary_files_of_killed_writes(tmp_path):
 
 CHILD = textwrap.dedent("""
     import dataclasses, sys, time
+    from dass_mjx import xla_cpu
+    xla_cpu.configure()  # as every entry point (conftest's flags are inherited, its Cholesky lowering is not)
     import jax
     jax.config.update("jax_compilation_cache_dir", sys.argv[2])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

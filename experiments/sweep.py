@@ -1,0 +1,128 @@
+"""A sweep of PPO settings trained side by side in one program (dass_mjx.population): every
+combination of --seeds, --actor-lr and --speed-weight is a member; then each member's deterministic
+policy is evaluated (all members in one stacked rollout) against the time-to-walk goal.
+
+    python -m experiments.sweep --expert forward --preset gpu-small --seeds 7 8 \
+        --actor-lr 2e-4 6e-4 --speed-weight 0 0.25 --iterations 60 --out results/sweep
+
+--speed-weight w trains on (1 - w) x the expert's reward + w x the speed term (the backward
+expert's is 0.25). Writes --out/results.json (members, final training metrics, evaluation,
+goal met) and each member's policy (member-K.npz, with its provenance). Members share the
+preset's program shapes (envs, networks, epochs): a sweep of 8 members at 1024 envs costs about
+what one run at 8192 does, and one compile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from dass_mjx import cli_checks, networks, population, presets, provenance
+from dass_mjx import env as env_lib
+from dass_mjx import evaluate as eval_lib
+
+
+@dataclasses.dataclass
+class Args:
+    expert: str = "forward"
+    preset: str = "cpu-smoke"
+    out: Path = Path("results/sweep")
+    seeds: tuple[int, ...] = (0,)
+    actor_lr: tuple[float, ...] = ()  # () : the preset's
+    speed_weight: tuple[float, ...] = ()  # () : the expert's own reward
+    iterations: int | None = None  # None: the preset's
+    num_envs: int | None = None  # per member; None: the preset's
+    eval_envs: int | None = None  # episodes per member; None: the preset's
+
+
+def members_of(args: Args, base_reward) -> list[population.Member]:
+    lrs = [(("actor_lr", lr),) for lr in args.actor_lr] or [()]
+    rewards = [(("reward", reward_with_speed(base_reward, w)),) for w in args.speed_weight] or [()]
+    return [population.Member(seed=s, hparams=lr, env=r) for s, lr, r in itertools.product(args.seeds, lrs, rewards)]
+
+
+def reward_with_speed(reward, w: float) -> tuple[tuple[str, float], ...]:
+    """(1 - w) x the reward's terms + w x the speed term."""
+    terms = {name: (1.0 - w) * weight for name, weight in reward}
+    terms["speed"] = terms.get("speed", 0.0) + w
+    return tuple((name, weight) for name, weight in terms.items() if weight > 0)
+
+
+def check_args(args: Args) -> None:
+    """Every flag, before anything compiles."""
+    for flag, value in (("--iterations", args.iterations), ("--num-envs", args.num_envs),
+                        ("--eval-envs", args.eval_envs)):
+        if value is not None:
+            cli_checks.require_positive(flag, value)
+    cli_checks.require_not_empty("--seeds", args.seeds)
+    for lr in args.actor_lr:
+        cli_checks.require_positive("--actor-lr", lr)
+    for w in args.speed_weight:
+        cli_checks.require_range("--speed-weight", (0.0, w))
+        if w > 1.0:
+            raise SystemExit(f"--speed-weight must be within [0, 1], got {w!r}")
+
+
+def main(args: Args) -> dict:
+    check_args(args)
+    cfg = presets.preset_config(args.expert, args.preset, eval_every=0)
+    if args.iterations is not None:
+        cfg = dataclasses.replace(cfg, iterations=args.iterations)
+    if args.num_envs is not None:
+        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, num_envs=args.num_envs))
+    eval_envs = args.eval_envs or cfg.eval_envs
+    members = population.check_members(members_of(args, cfg.env.reward))
+    cfg.validate()
+    command = " ".join(["python -m experiments.sweep", *sys.argv[1:]])
+    print(f"{len(members)} members x {cfg.ppo.num_envs} envs, {cfg.iterations} iterations", flush=True)
+
+    def log(it, records):
+        best = max(r["tracking"] for r in records)
+        print(f"iteration {it}: {records[0]['iteration_s']:.2f} s, best rollout tracking {best:.3f}", flush=True)
+
+    t0 = time.perf_counter()
+    ts, histories = population.train(cfg, members, log=log)
+    train_s = time.perf_counter() - t0
+    policies = [population.member(ts, i).policy(cfg.ppo.actor_hidden) for i in range(len(members))]
+
+    # every member judged on the expert's goal, in one stacked rollout (the same robots for each)
+    t1 = time.perf_counter()
+    ep = eval_lib.run_episodes(env_lib.make_params(cfg.env), networks.stack_policies(policies),
+                               jax.random.PRNGKey(1), eval_envs * len(members))
+    summaries = [eval_lib.summarize(g) for g in eval_lib.split_groups(ep, len(members))]
+    eval_s = time.perf_counter() - t1
+    goal = eval_lib.GoalCheck()
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i, (m, history, summary) in enumerate(zip(members, histories, summaries)):
+        member_cfg = dataclasses.replace(cfg, seed=m.seed, env=dataclasses.replace(cfg.env, **dict(m.env)),
+                                         ppo=dataclasses.replace(cfg.ppo, **dict(m.hparams)))
+        path = provenance.save_trained_policy(args.out / f"member-{i}.npz", policies[i], member_cfg, history,
+                                              command, extra={"sweep_member": i})
+        rows.append({"member": i, "label": m.label(), "seed": m.seed, "hparams": dict(m.hparams),
+                     "env": {k: v for k, v in m.env}, "policy": path.name, "diverged": history[-1]["diverged"],
+                     "final": {k: history[-1][k] for k in ("reward", "tracking", "episode_length", "loss")},
+                     "evaluation": summary, "goal_met": goal.passed(summary)})
+        print(f"member {i} ({m.label()}): falls {summary['fall_rate']:.2f}, tracking "
+              f"{summary['mean_step_tracking_reward']:.3f}, speed error {summary['mean_speed_error']:.3f}"
+              f"{'  goal met' if rows[-1]['goal_met'] else ''}", flush=True)
+    result = {"command": command, "device": provenance.device_description(), "expert": args.expert,
+              "preset": args.preset, "iterations": cfg.iterations, "num_envs_per_member": cfg.ppo.num_envs,
+              "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size, "train_s": train_s, "eval_s": eval_s,
+              "first_iteration_s": histories[0][0]["iteration_s"], "members": rows}
+    provenance.write_text_atomic(args.out / "results.json", json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}/results.json and {len(rows)} policies ({train_s:.0f} s training, {eval_s:.0f} s evaluation)")
+    return result
+
+
+if __name__ == "__main__":
+    from experiments import parse_cli
+
+    main(parse_cli(Args))
