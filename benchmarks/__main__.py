@@ -66,7 +66,9 @@ def run_dass(quick: bool):
 
     args = dass.Args()
     if quick:
-        args = dass.Args(batch_sizes=(2,), steps=4, speeds=(0.4,), compress_tuples=8, max_iterations=50, repeats=1)
+        args = dass.Args(
+            batch_sizes=(2,), steps=4, speeds=(0.4,), compress_tuples=8, max_iterations=50, repeats=1
+        )
     return dass.main(args)
 
 
@@ -75,8 +77,13 @@ def run_policy_latency(quick: bool):
     subprocess.run(cmd, check=True, env=os.environ.copy())  # results dir travels in the environment
 
 
-RUNNERS = {"physics": run_physics, "env_overhead": run_env_overhead, "training": run_training, "dass": run_dass,
-           "policy_latency": run_policy_latency}
+RUNNERS = {
+    "physics": run_physics,
+    "env_overhead": run_env_overhead,
+    "training": run_training,
+    "dass": run_dass,
+    "policy_latency": run_policy_latency,
+}
 
 
 def cache_compiles() -> None:
@@ -87,13 +94,19 @@ def cache_compiles() -> None:
 
     if jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return
-    jax.config.update("jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache"))
+    jax.config.update(
+        "jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache")
+    )
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks that every benchmark still runs")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="tiny sizes: checks that every benchmark still runs"
+    )
     parser.add_argument("--results-dir", type=Path, default=None, help="default benchmarks/results")
     parser.add_argument("--only", nargs="+", choices=SUITE, default=list(SUITE))
     return parser.parse_args(argv)
@@ -105,8 +118,10 @@ def smoke_results_dir(results_dir: Path | None) -> Path:
     if results_dir is None:
         return Path(tempfile.mkdtemp(prefix="dass-mjx-bench-quick-"))
     if results_dir.resolve() == common.RESULTS_DIR.resolve():
-        raise SystemExit(f"--results-dir {results_dir} with --quick: a smoke run would overwrite the committed "
-                         "results there; give another folder or leave --results-dir out (a temporary folder)")
+        raise SystemExit(
+            f"--results-dir {results_dir} with --quick: a smoke run would overwrite the committed "
+            "results there; give another folder or leave --results-dir out (a temporary folder)"
+        )
     return results_dir
 
 

@@ -65,8 +65,9 @@ def _cpu_model() -> str:
 
 def _git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_DIR, capture_output=True,
-                             text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO_DIR, capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
@@ -93,7 +94,8 @@ def device_info() -> dict:
         "git_commit": _git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         # Set: compile times may be persistent-cache hits rather than compiles.
-        "compilation_cache": jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR"),
+        "compilation_cache": jax.config.jax_compilation_cache_dir
+        or os.environ.get("JAX_COMPILATION_CACHE_DIR"),
     }
 
 
@@ -107,8 +109,11 @@ def device_slug(info: dict | None = None) -> str:
 
 def print_device() -> dict:
     info = device_info()
-    print(f"device: {info['backend']} {info['device_kind']} x{info['device_count']} | cpu: {info['cpu']} "
-          f"({info['cpu_cores']} cores) | jax {info['jax']} mujoco {info['mujoco']}", flush=True)
+    print(
+        f"device: {info['backend']} {info['device_kind']} x{info['device_count']} | cpu: {info['cpu']} "
+        f"({info['cpu_cores']} cores) | jax {info['jax']} mujoco {info['mujoco']}",
+        flush=True,
+    )
     return info
 
 
@@ -143,7 +148,7 @@ def write_result(name: str, payload: dict) -> Path:
     info = device_info()
     record = {
         "name": name,
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "timestamp": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "device": info,
         **payload,
     }
@@ -209,7 +214,9 @@ def simulate(model: mujoco.MjModel, seconds: float, pd_hold: bool, settle_s: flo
     finite = True
     for i in range(nstep):
         if pd_hold:
-            data.ctrl[:] = robot.pd_motor_command(target, data.qpos[lay.motor_qpos], data.qvel[lay.motor_qvel])
+            data.ctrl[:] = robot.pd_motor_command(
+                target, data.qpos[lay.motor_qpos], data.qvel[lay.motor_qvel]
+            )
         mujoco.mj_step(model, data)
         if not is_finite(data):
             finite = False

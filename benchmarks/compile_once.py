@@ -27,13 +27,17 @@ import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 TAG = "COMPILE_ONCE "
-QUICK_PPO = dict(num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,))
+QUICK_PPO = dict(
+    num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,)
+)
 # Phase 2 changes what a reward-design iteration changes: the reward terms and a learning rate.
 OTHER_REWARD = (("tracking", 0.75), ("speed", 0.25))
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--iterations", type=int, default=6, help="iterations of the cold run")
     parser.add_argument("--cache", type=Path, default=None, help="persistent cache folder (emptied first)")
@@ -47,8 +51,14 @@ def parse_args(argv=None):
 def config(args, **env_changes):
     from dass_mjx import presets
 
-    cfg = presets.preset_config("forward", "cpu-smoke" if args.quick else "gpu", iterations=args.iterations,
-                                eval_every=3, checkpoint_every=10**9, checkpoint_env_state=False)
+    cfg = presets.preset_config(
+        "forward",
+        "cpu-smoke" if args.quick else "gpu",
+        iterations=args.iterations,
+        eval_every=3,
+        checkpoint_every=10**9,
+        checkpoint_env_state=False,
+    )
     if args.quick:
         cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=2)
     return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, **env_changes))
@@ -65,9 +75,13 @@ def timed_run(cfg, out: Path) -> dict:
         return False
 
     _, hist = train.train(cfg, out, progress=False, stop_when=note_first)
-    return {"iteration_s": [h["iteration_s"] for h in hist], "eval_s": [h["eval_s"] for h in hist if "eval_s" in h],
-            "wall_s": time.perf_counter() - t0, "first_iteration_since_process_start_s": first["since_process_start_s"],
-            "steps_per_s_last": hist[-1]["steps_per_s"]}
+    return {
+        "iteration_s": [h["iteration_s"] for h in hist],
+        "eval_s": [h["eval_s"] for h in hist if "eval_s" in h],
+        "wall_s": time.perf_counter() - t0,
+        "first_iteration_since_process_start_s": first["since_process_start_s"],
+        "steps_per_s_last": hist[-1]["steps_per_s"],
+    }
 
 
 def phase(args) -> dict:
@@ -83,14 +97,22 @@ def phase(args) -> dict:
 
 
 def run_phase(args, name: str, cache: Path) -> dict:
-    cmd = [sys.executable, "-m", "benchmarks.compile_once", "--phase", name, "--iterations", str(args.iterations)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks.compile_once",
+        "--phase",
+        name,
+        "--iterations",
+        str(args.iterations),
+    ]
     cmd += ["--quick"] if args.quick else []
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
     proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
     if proc.returncode or not lines:
         raise RuntimeError(f"compile_once phase {name} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}")
-    return json.loads(lines[-1][len(TAG):])
+    return json.loads(lines[-1][len(TAG) :])
 
 
 def main(argv=None) -> dict:
@@ -110,13 +132,16 @@ def main(argv=None) -> dict:
     result = {**run_phase(args, "cold", cache), **run_phase(args, "warm", cache)}
     cold = result["cold"]
     result["summary"] = {
-        "first_iteration_s": cold["iteration_s"][0], "second_iteration_s": cold["iteration_s"][1],
+        "first_iteration_s": cold["iteration_s"][0],
+        "second_iteration_s": cold["iteration_s"][1],
         "third_iteration_s": cold["iteration_s"][2],
         "second_over_third": cold["iteration_s"][1] / cold["iteration_s"][2],
         "first_eval_s": cold["eval_s"][0] if cold["eval_s"] else None,
         "later_eval_s": cold["eval_s"][1:],
         "other_reward_first_iteration_s": result["same_process_other_reward"]["iteration_s"][0],
-        "warm_process_first_iteration_since_start_s": result["warm_process"]["first_iteration_since_process_start_s"],
+        "warm_process_first_iteration_since_start_s": result["warm_process"][
+            "first_iteration_since_process_start_s"
+        ],
     }
     for k, v in result["summary"].items():
         print(f"{k}: {v}", flush=True)

@@ -93,8 +93,10 @@ def check(args: Args) -> None:
     if not args.batch_sizes or min(args.batch_sizes) < 1:
         raise ValueError(f"--batch-sizes needs at least one size >= 1, got {args.batch_sizes}")
     if args.steps < 1 or args.repeats < 1 or args.compress_tuples < 1:
-        raise ValueError(f"--steps, --repeats and --compress-tuples must be >= 1, got {args.steps}, "
-                         f"{args.repeats}, {args.compress_tuples}")
+        raise ValueError(
+            f"--steps, --repeats and --compress-tuples must be >= 1, got {args.steps}, "
+            f"{args.repeats}, {args.compress_tuples}"
+        )
     if not args.speeds:
         raise ValueError("--speeds needs at least one speed")
 

@@ -28,17 +28,24 @@ CPU_BATCH_SIZES = (16, 64)
 def parse_args(argv=None):
     import jax
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="batch 2, 2 control steps, 5 repeats")
     parser.add_argument("--batch-sizes", type=int, nargs="+", help="default: GPU 1024 4096 16384, CPU 16 64")
     parser.add_argument("--control-steps", type=int, default=10, help="control steps per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--actions", choices=("zero", "policy"), default="zero")
-    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256], help="actor for --actions policy")
+    parser.add_argument(
+        "--hidden", type=int, nargs="+", default=[256, 256], help="actor for --actions policy"
+    )
     parser.add_argument("--gait", default="forward")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--append", action="store_true",
-                        help="merge into the existing result file (rows of the same batch size are replaced)")
+    parser.add_argument(
+        "--append",
+        action="store_true",
+        help="merge into the existing result file (rows of the same batch size are replaced)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.batch_sizes = args.batch_sizes or [2]
@@ -86,13 +93,20 @@ def time_env(params, batch: int, control_steps: int, repeats: int, kind: str, hi
 
     from dass_mjx import env as env_lib
 
-    states = jax.jit(jax.vmap(env_lib.reset, in_axes=(None, 0)))(params, jax.random.split(jax.random.PRNGKey(seed), batch))
+    states = jax.jit(jax.vmap(env_lib.reset, in_axes=(None, 0)))(
+        params, jax.random.split(jax.random.PRNGKey(seed), batch)
+    )
     actor, act = actions_fn(kind, hidden)
     # min: the least disturbed run, on a shared machine
-    compile_s, run_s, out = common.time_compiled(make_env_rollout(control_steps, act), lambda s: (params, s, actor),
-                                                 states, repeats, stat=np.min)
-    return {"compile_s": compile_s, "run_s": run_s, "control_steps_per_s": batch * control_steps / run_s,
-            "fell_fraction": float(np.mean(np.asarray(out.data.qpos[:, 2]) < params.cfg.min_height))}
+    compile_s, run_s, out = common.time_compiled(
+        make_env_rollout(control_steps, act), lambda s: (params, s, actor), states, repeats, stat=np.min
+    )
+    return {
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "control_steps_per_s": batch * control_steps / run_s,
+        "fell_fraction": float(np.mean(np.asarray(out.data.qpos[:, 2]) < params.cfg.min_height)),
+    }
 
 
 def time_raw(mj_model, mx, batch: int, nsteps: int, repeats: int, seed: int) -> dict:
@@ -110,14 +124,26 @@ def measure(params, mj_model, batch: int, args) -> dict:
     env = time_env(params, batch, args.control_steps, args.repeats, args.actions, args.hidden, args.seed)
     raw = time_raw(mj_model, params.model, batch, args.control_steps * sub, args.repeats, args.seed)
     physics_equiv = env["control_steps_per_s"] * sub
-    row = {"batch": batch, "substeps": sub, "control_steps_per_s": env["control_steps_per_s"],
-           "env_physics_steps_per_s": physics_equiv, "raw_physics_steps_per_s": raw["steps_per_s"],
-           "ratio": physics_equiv / raw["steps_per_s"], "env_compile_s": env["compile_s"],
-           "raw_compile_s": raw["compile_s"], "env_run_s": env["run_s"], "raw_run_s": raw["run_s"],
-           "fell_fraction": env["fell_fraction"], **common.peak_memory()}
-    print(f"batch {batch:6d}: env {row['control_steps_per_s']:10.0f} control steps/s = {physics_equiv:11.0f} physics "
-          f"steps/s | raw {raw['steps_per_s']:11.0f} steps/s | ratio {row['ratio']:.3f} | compile env "
-          f"{env['compile_s']:.1f} s raw {raw['compile_s']:.1f} s", flush=True)
+    row = {
+        "batch": batch,
+        "substeps": sub,
+        "control_steps_per_s": env["control_steps_per_s"],
+        "env_physics_steps_per_s": physics_equiv,
+        "raw_physics_steps_per_s": raw["steps_per_s"],
+        "ratio": physics_equiv / raw["steps_per_s"],
+        "env_compile_s": env["compile_s"],
+        "raw_compile_s": raw["compile_s"],
+        "env_run_s": env["run_s"],
+        "raw_run_s": raw["run_s"],
+        "fell_fraction": env["fell_fraction"],
+        **common.peak_memory(),
+    }
+    print(
+        f"batch {batch:6d}: env {row['control_steps_per_s']:10.0f} control steps/s = {physics_equiv:11.0f} physics "
+        f"steps/s | raw {raw['steps_per_s']:11.0f} steps/s | ratio {row['ratio']:.3f} | compile env "
+        f"{env['compile_s']:.1f} s raw {raw['compile_s']:.1f} s",
+        flush=True,
+    )
     return row
 
 
@@ -131,10 +157,17 @@ def main(argv=None):
     env_cfg = env_lib.EnvConfig(gaits=(args.gait,))
     params = env_lib.make_params(env_cfg)
     mj_model = robot.load_mj_model(env_cfg.model_variant, env_cfg.sim_dt)  # the env's own model, in C
-    config = {**vars(args), "env": {"gaits": list(env_cfg.gaits), "control_dt": env_cfg.control_dt,
-                                    "sim_dt": params.sim_dt, "model_variant": env_cfg.model_variant},
-              "env_step": "jit(scan(vmap(dass_mjx.env.step))), no auto-reset",
-              "raw_step": "jit(scan(vmap(mjx.step))) with PD hold of home (benchmarks.physics)"}
+    config = {
+        **vars(args),
+        "env": {
+            "gaits": list(env_cfg.gaits),
+            "control_dt": env_cfg.control_dt,
+            "sim_dt": params.sim_dt,
+            "model_variant": env_cfg.model_variant,
+        },
+        "env_step": "jit(scan(vmap(dass_mjx.env.step))), no auto-reset",
+        "raw_step": "jit(scan(vmap(mjx.step))) with PD hold of home (benchmarks.physics)",
+    }
     name = "env-overhead-quick" if args.quick else "env-overhead"
     rows, path = [], None
     for batch in args.batch_sizes:  # written after each batch, so a run cut short keeps what it measured

@@ -45,8 +45,9 @@ def perturbed_starts(model: mujoco.MjModel, batch: int, seed: int, qpos_noise: f
 def batched_data(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray):
     """A batch of mjx.Data, one per row of qpos/qvel."""
     dx = mjx.put_data(model, home_data(model))
-    return jax.vmap(lambda q, v: dx.replace(qpos=q, qvel=v))(jnp.asarray(qpos, jnp.float32),
-                                                          jnp.asarray(qvel, jnp.float32))
+    return jax.vmap(lambda q, v: dx.replace(qpos=q, qvel=v))(
+        jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32)
+    )
 
 
 def make_rollout(nsteps: int, ctrl: str):
@@ -73,8 +74,15 @@ def time_mjx(mx, dx, nsteps: int, repeats: int, ctrl: str, stat=np.median) -> di
     compile_s, run_s, out = time_compiled(make_rollout(nsteps, ctrl), lambda d: (mx, d), dx, repeats, stat)
     batch = dx.qpos.shape[0]
     finite = np.isfinite(np.asarray(out.qpos)).all(axis=1) & np.isfinite(np.asarray(out.qvel)).all(axis=1)
-    return {"batch": batch, "nsteps": nsteps, "compile_s": compile_s, "run_s": run_s, "steps_per_s": batch * nsteps / run_s,
-            "nan_fraction": float(1.0 - finite.mean()), "final_qpos": np.asarray(out.qpos)}
+    return {
+        "batch": batch,
+        "nsteps": nsteps,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "steps_per_s": batch * nsteps / run_s,
+        "nan_fraction": float(1.0 - finite.mean()),
+        "final_qpos": np.asarray(out.qpos),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -91,8 +99,9 @@ def initial_states(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray) ->
     return states
 
 
-def time_native(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, nsteps: int, repeats: int,
-                nthread: int) -> dict:
+def time_native(
+    model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, nsteps: int, repeats: int, nthread: int
+) -> dict:
     """mujoco.rollout on nthread threads with ctrl 0 (rollout is open loop: no PD feedback)."""
     states = initial_states(model, qpos, qvel)
     datas = [mujoco.MjData(model) for _ in range(nthread)]
@@ -106,19 +115,28 @@ def time_native(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray, nstep
                 runner.rollout(model, datas, chunk, control, nstep=nsteps)
             times.append(time.perf_counter() - t0)
     run_s = float(np.median(times[1:]))
-    return {"batch": len(states), "run_s": run_s, "steps_per_s": len(states) * nsteps / run_s, "nthread": nthread}
+    return {
+        "batch": len(states),
+        "run_s": run_s,
+        "steps_per_s": len(states) * nsteps / run_s,
+        "nthread": nthread,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="batch 1 and 8, 20 steps, 1 repeat")
     parser.add_argument("--batch-sizes", type=int, nargs="+", help="default: GPU 1..16384, CPU 1 16 64")
     parser.add_argument("--nsteps", type=int, default=100, help="steps per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--ctrl", choices=("pd", "zero"), default="pd", help="MJX controls: PD hold of home, or 0")
+    parser.add_argument(
+        "--ctrl", choices=("pd", "zero"), default="pd", help="MJX controls: PD hold of home, or 0"
+    )
     parser.add_argument("--timestep", type=float, default=None, help="default: the model file's (0.002)")
     parser.add_argument("--qpos-noise", type=float, default=0.02, help="rad, uniform, motor joints")
     parser.add_argument("--qvel-noise", type=float, default=0.05, help="std, every dof")
@@ -141,13 +159,20 @@ def plot(results: dict, path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for key, label in (("mjx", f"MJX ({results['device_kind']})"),
-                       ("native", f"MuJoCo C rollout ({results['native_threads']} threads)")):
+    for key, label in (
+        ("mjx", f"MJX ({results['device_kind']})"),
+        ("native", f"MuJoCo C rollout ({results['native_threads']} threads)"),
+    ):
         rows = results[key]
         if rows:
             ax.plot([r["batch"] for r in rows], [r["steps_per_s"] for r in rows], "o-", label=label)
-    ax.set(xscale="log", yscale="log", xlabel="batch size", ylabel="physics steps / s",
-           title=f"Cassie physics, dt {results['timestep']} s")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="batch size",
+        ylabel="physics steps / s",
+        title=f"Cassie physics, dt {results['timestep']} s",
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -161,23 +186,35 @@ def main(argv=None):
     args = parse_args(argv)
     model = robot.load_mj_model(timestep=args.timestep)
     mx = mjx.put_model(model)
-    starts = {b: perturbed_starts(model, b, args.seed, args.qpos_noise, args.qvel_noise) for b in args.batch_sizes}
+    starts = {
+        b: perturbed_starts(model, b, args.seed, args.qpos_noise, args.qvel_noise) for b in args.batch_sizes
+    }
     mjx_rows, native_rows = [], []
     for batch, (qpos, qvel) in starts.items():
         row = time_mjx(mx, batched_data(model, qpos, qvel), args.nsteps, args.repeats, args.ctrl)
         row.pop("final_qpos")
         mjx_rows.append(row)
-        print(f"mjx    batch {batch:6d}: {row['steps_per_s']:12.0f} steps/s  compile {row['compile_s']:.1f} s  "
-              f"nan {row['nan_fraction']:.3f}", flush=True)
+        print(
+            f"mjx    batch {batch:6d}: {row['steps_per_s']:12.0f} steps/s  compile {row['compile_s']:.1f} s  "
+            f"nan {row['nan_fraction']:.3f}",
+            flush=True,
+        )
     # Native runs after all MJX runs, so that MuJoCo's thread pool never competes with XLA's.
     for batch, (qpos, qvel) in ({} if args.no_native else starts).items():
         nat = time_native(model, qpos, qvel, args.nsteps, args.repeats, args.native_threads)
         native_rows.append(nat)
         print(f"native batch {batch:6d}: {nat['steps_per_s']:12.0f} steps/s", flush=True)
     config = vars(args)
-    results = {"timestep": model.opt.timestep, "solver": "Newton", "iterations": int(model.opt.iterations),
-               "device_kind": info["device_kind"], "native_threads": args.native_threads,
-               "native_ctrl": "zero (rollout is open loop)", "mjx": mjx_rows, "native": native_rows}
+    results = {
+        "timestep": model.opt.timestep,
+        "solver": "Newton",
+        "iterations": int(model.opt.iterations),
+        "device_kind": info["device_kind"],
+        "native_threads": args.native_threads,
+        "native_ctrl": "zero (rollout is open loop)",
+        "mjx": mjx_rows,
+        "native": native_rows,
+    }
     name = "physics-quick" if args.quick else "physics"  # a smoke run never overwrites the real one
     path = write_result(name, {"config": config, "results": results})
     plot(results, path.with_suffix(".png"))

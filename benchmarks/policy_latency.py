@@ -53,9 +53,11 @@ def random_deploy_file(hidden, workdir: Path, seed: int = 0) -> Path:
     n = cm.OBS_SIZE
     actor = networks.actor_net(hidden).init(k_actor, jax.numpy.zeros(n))
     normalizer = networks.init_normalizer(n).replace(
-        mean=jax.random.normal(k_mean, (n,)), std=jax.random.uniform(k_std, (n,), minval=0.5, maxval=2.0))
-    policy = networks.Policy(actor=actor, normalizer=normalizer, log_std=jax.numpy.full(cm.ACTION_SIZE, -2.0),
-                             hidden=tuple(hidden))
+        mean=jax.random.normal(k_mean, (n,)), std=jax.random.uniform(k_std, (n,), minval=0.5, maxval=2.0)
+    )
+    policy = networks.Policy(
+        actor=actor, normalizer=normalizer, log_std=jax.numpy.full(cm.ACTION_SIZE, -2.0), hidden=tuple(hidden)
+    )
     name = "x".join(map(str, hidden))
     src = networks.save_policy(workdir / f"policy-{name}.npz", policy, {"purpose": "latency benchmark"})
     return export.export_policy(src, workdir / f"deploy-{name}.npz")
@@ -77,8 +79,14 @@ def time_calls(fn, calls: int, repeats: int) -> dict:
         t0 = time.perf_counter_ns()
         fn()
         single[i] = (time.perf_counter_ns() - t0) / 1e3
-    return {"median_us": statistics.median(batch_us), "min_us": min(batch_us), "max_us": max(batch_us),
-            "p99_single_us": float(np.percentile(single, 99)), "calls": calls, "repeats": repeats}
+    return {
+        "median_us": statistics.median(batch_us),
+        "min_us": min(batch_us),
+        "max_us": max(batch_us),
+        "p99_single_us": float(np.percentile(single, 99)),
+        "calls": calls,
+        "repeats": repeats,
+    }
 
 
 def robot_state(policy, rng):
@@ -129,9 +137,16 @@ def main() -> None:
             print(f"{name}: per call (us, median) {parts}", flush=True)
             results[name]["meets_goal"] = full <= GOAL_US
     payload = {
-        "config": {"sizes": [list(s) for s in SIZES], "calls": calls, "repeats": repeats, "pinned_core": core,
-                   "threads": 1, "goal_us": GOAL_US, "numpy": np.__version__,
-                   "call": "DeployedPolicy.pd_targets: observation + mirror + MLP + unmirror + reference"},
+        "config": {
+            "sizes": [list(s) for s in SIZES],
+            "calls": calls,
+            "repeats": repeats,
+            "pinned_core": core,
+            "threads": 1,
+            "goal_us": GOAL_US,
+            "numpy": np.__version__,
+            "call": "DeployedPolicy.pd_targets: observation + mirror + MLP + unmirror + reference",
+        },
         "results": results,
         "cpu": info["cpu"],
         # The machine is shared: its load during the run says how much other work competed.

@@ -37,7 +37,9 @@ SETTINGS = (
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="2 envs, 1 control step, 1 repeat, two settings")
     parser.add_argument("--batch", type=int, default=8192)
     parser.add_argument("--control-steps", type=int, default=10, help="control steps per timed scan")
@@ -66,12 +68,19 @@ def measure_setting(name, iterations, ls_iterations, timestep, precision, args) 
     cfg = env_lib.EnvConfig(gaits=("forward",), sim_dt=timestep)
     mj = model_with(cfg.model_variant, iterations, ls_iterations, timestep)
     params = env_lib.make_params(cfg).replace(model=mjx.put_model(mj))
-    ns = argparse.Namespace(control_steps=args.control_steps, repeats=args.repeats, actions="zero",
-                            hidden=[256, 256], seed=0)
+    ns = argparse.Namespace(
+        control_steps=args.control_steps, repeats=args.repeats, actions="zero", hidden=[256, 256], seed=0
+    )
     with jax.default_matmul_precision(None if precision == "default" else precision):
         row = env_overhead.measure(params, mj, args.batch, ns)
-    return {"setting": name, "newton_iterations": iterations, "ls_iterations": ls_iterations, "timestep": timestep,
-            "matmul_precision": precision, **row}
+    return {
+        "setting": name,
+        "newton_iterations": iterations,
+        "ls_iterations": ls_iterations,
+        "timestep": timestep,
+        "matmul_precision": precision,
+        **row,
+    }
 
 
 def main(argv=None) -> dict:
@@ -83,13 +92,22 @@ def main(argv=None) -> dict:
     for setting in settings:  # the result is written after each row: a run cut short keeps its rows
         r = measure_setting(*setting, args)
         r["control_steps_per_s_vs_model"] = r["control_steps_per_s"] / (rows or [r])[0]["control_steps_per_s"]
-        r["raw_physics_steps_per_s_vs_model"] = r["raw_physics_steps_per_s"] / (rows or [r])[0]["raw_physics_steps_per_s"]
+        r["raw_physics_steps_per_s_vs_model"] = (
+            r["raw_physics_steps_per_s"] / (rows or [r])[0]["raw_physics_steps_per_s"]
+        )
         rows.append(r)
-        print(f"{r['setting']:32s} env {r['control_steps_per_s']:10.0f} control steps/s "
-              f"({r['control_steps_per_s_vs_model']:.2f}x), raw physics {r['raw_physics_steps_per_s_vs_model']:.2f}x, "
-              f"fell {r['fell_fraction']:.2f}", flush=True)
-        record = {"config": vars(args), "rows": rows, "adopted": None,
-                  "note": "speed only; a setting is adopted only after experts trained with it pass sim2sim"}
+        print(
+            f"{r['setting']:32s} env {r['control_steps_per_s']:10.0f} control steps/s "
+            f"({r['control_steps_per_s_vs_model']:.2f}x), raw physics {r['raw_physics_steps_per_s_vs_model']:.2f}x, "
+            f"fell {r['fell_fraction']:.2f}",
+            flush=True,
+        )
+        record = {
+            "config": vars(args),
+            "rows": rows,
+            "adopted": None,
+            "note": "speed only; a setting is adopted only after experts trained with it pass sim2sim",
+        }
         common.write_result("solver-settings" + ("-smoke" if args.quick else ""), record)
     return record
 

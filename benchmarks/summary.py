@@ -37,26 +37,48 @@ def _device(rec: dict) -> str:
 
 
 def _origin(rec: dict) -> str:
-    return rec.get("source") or f"measured {rec.get('timestamp', '?')} (commit {rec.get('device', {}).get('git_commit')})"
+    return (
+        rec.get("source")
+        or f"measured {rec.get('timestamp', '?')} (commit {rec.get('device', {}).get('git_commit')})"
+    )
 
 
 def physics(rec: dict) -> list[str]:
     res = rec["results"]
     native = {r["batch"]: r["steps_per_s"] for r in res.get("native", [])}
-    rows = [[r["batch"], _num(r["steps_per_s"]), _num(native.get(r["batch"])), _num(r.get("compile_s"), 1)]
-            for r in res["mjx"]]
+    rows = [
+        [r["batch"], _num(r["steps_per_s"]), _num(native.get(r["batch"])), _num(r.get("compile_s"), 1)]
+        for r in res["mjx"]
+    ]
     head = f"dt {res['timestep']} s, {res['solver']} x{res['iterations']}, native on {res['native_threads']} threads"
     return [head, ""] + _table(["batch", "MJX steps/s", "native MuJoCo steps/s", "MJX compile s"], rows)
 
 
 def env_overhead(rec: dict) -> list[str]:
-    rows = [[r["batch"], _num(r["control_steps_per_s"]), _num(r["env_physics_steps_per_s"]),
-             _num(r["raw_physics_steps_per_s"]), _num(r["ratio"], 3), f"{_num(r['env_compile_s'], 1)} / "
-             f"{_num(r['raw_compile_s'], 1)}"] for r in rec["results"]]
+    rows = [
+        [
+            r["batch"],
+            _num(r["control_steps_per_s"]),
+            _num(r["env_physics_steps_per_s"]),
+            _num(r["raw_physics_steps_per_s"]),
+            _num(r["ratio"], 3),
+            f"{_num(r['env_compile_s'], 1)} / {_num(r['raw_compile_s'], 1)}",
+        ]
+        for r in rec["results"]
+    ]
     cfg = rec["config"]
     head = f"{cfg['actions']} actions, {rec['results'][0]['substeps']} substeps per control step, {cfg['control_steps']} control steps per scan"
-    return [head, ""] + _table(["envs", "control steps/s", "= physics steps/s", "raw mjx.step steps/s",
-                                "ratio", "compile s env / raw"], rows)
+    return [head, ""] + _table(
+        [
+            "envs",
+            "control steps/s",
+            "= physics steps/s",
+            "raw mjx.step steps/s",
+            "ratio",
+            "compile s env / raw",
+        ],
+        rows,
+    )
 
 
 def _peak(r: dict) -> str:
@@ -67,24 +89,57 @@ def _peak(r: dict) -> str:
 
 def training(rec: dict) -> list[str]:
     ok = [r for r in rec["results"] if "error" not in r]
-    failed = [f"{r['impl']} at {r['num_envs']} envs failed: {r['error'][:160]}" for r in rec["results"] if "error" in r]
-    rows = [[r.get("impl", "ours"), r.get("expert", "-"), r["num_envs"], "x".join(map(str, r["hidden"])),
-             f"{r['unroll']}/{r['minibatches']}/{r['epochs']}", _num(r["steps_per_s"]),
-             _num(r.get("rollout_ratio"), 2), _num(r.get("compile_s", r.get("first_iteration_s")), 1), _peak(r)]
-            for r in ok]
-    out = _table(["impl", "expert", "envs", "hidden", "unroll/minibatches/epochs", "env steps/s incl. learning",
-                  "/ rollout-only env steps/s", "compile s (or first iteration)", "peak memory"], rows)
+    failed = [
+        f"{r['impl']} at {r['num_envs']} envs failed: {r['error'][:160]}"
+        for r in rec["results"]
+        if "error" in r
+    ]
+    rows = [
+        [
+            r.get("impl", "ours"),
+            r.get("expert", "-"),
+            r["num_envs"],
+            "x".join(map(str, r["hidden"])),
+            f"{r['unroll']}/{r['minibatches']}/{r['epochs']}",
+            _num(r["steps_per_s"]),
+            _num(r.get("rollout_ratio"), 2),
+            _num(r.get("compile_s", r.get("first_iteration_s")), 1),
+            _peak(r),
+        ]
+        for r in ok
+    ]
+    out = _table(
+        [
+            "impl",
+            "expert",
+            "envs",
+            "hidden",
+            "unroll/minibatches/epochs",
+            "env steps/s incl. learning",
+            "/ rollout-only env steps/s",
+            "compile s (or first iteration)",
+            "peak memory",
+        ],
+        rows,
+    )
     out += [""] + failed if failed else []
     if any("rollout_ratio" in r for r in ok):
-        out += ["", "/ rollout-only: divided by env-overhead's control steps/s at the same envs on the same card "
-                "(a separate run; `-` where env-overhead has no such case)."]
+        out += [
+            "",
+            "/ rollout-only: divided by env-overhead's control steps/s at the same envs on the same card "
+            "(a separate run; `-` where env-overhead has no such case).",
+        ]
     return out + _notes(rec)
 
 
 def _notes(rec: dict) -> list[str]:
     """A result file's note and what it left unmeasured, as paragraphs under its table."""
-    return [line for key, label in (("note", "Note"), ("not_measured", "Not measured")) if rec.get(key)
-            for line in ("", f"{label}: {rec[key]}")]
+    return [
+        line
+        for key, label in (("note", "Note"), ("not_measured", "Not measured"))
+        if rec.get(key)
+        for line in ("", f"{label}: {rec[key]}")
+    ]
 
 
 def _first_without_falls(run: dict) -> float | None:
@@ -93,52 +148,113 @@ def _first_without_falls(run: dict) -> float | None:
 
 
 def time_to_walk(rec: dict) -> list[str]:
-    rows = [[r["seed"], _num(r["goal_met"]), r["iterations"], f"{r['env_steps'] / 1e6:.1f} M",
-             _num(r["wall_s_to_goal"]), _num(_first_without_falls(r)), _num(r["first_iteration_s"]),
-             r.get("protocol", "evaluated every "
-             f"{rec['config']['eval_every']} iterations, stopped at the goal")] for r in rec["runs"]]
+    rows = [
+        [
+            r["seed"],
+            _num(r["goal_met"]),
+            r["iterations"],
+            f"{r['env_steps'] / 1e6:.1f} M",
+            _num(r["wall_s_to_goal"]),
+            _num(_first_without_falls(r)),
+            _num(r["first_iteration_s"]),
+            r.get(
+                "protocol", f"evaluated every {rec['config']['eval_every']} iterations, stopped at the goal"
+            ),
+        ]
+        for r in rec["runs"]
+    ]
     s = rec["results"]
-    spread = (f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
-              if "mean_s" in s else "no seed met the goal")
-    stopped = [f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s" for r in rec["runs"] if not r["goal_met"]]
+    spread = (
+        f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
+        if "mean_s" in s
+        else "no seed met the goal"
+    )
+    stopped = [
+        f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s"
+        for r in rec["runs"]
+        if not r["goal_met"]
+    ]
     if stopped and "mean_s" in s:  # censored seeds: their times are only known to be longer
-        spread += (f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
-                   "are longer than these)")
-    return _table(["seed", "goal met", "iterations", "env steps", "wall s to goal (cold)", "wall s to <= 5 % falls",
-                   "first iteration s", "protocol"], rows) + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."] + _notes(rec)
+        spread += (
+            f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
+            "are longer than these)"
+        )
+    return (
+        _table(
+            [
+                "seed",
+                "goal met",
+                "iterations",
+                "env steps",
+                "wall s to goal (cold)",
+                "wall s to <= 5 % falls",
+                "first iteration s",
+                "protocol",
+            ],
+            rows,
+        )
+        + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
+        + _notes(rec)
+    )
 
 
 def dass(rec: dict) -> list[str]:
-    rows = [[r["envs"], r["steps"], _num(r["tuples_per_s"]), _num(r["compile_and_first_s"], 1)] for r in rec["collection"]]
+    rows = [
+        [r["envs"], r["steps"], _num(r["tuples_per_s"]), _num(r["compile_and_first_s"], 1)]
+        for r in rec["collection"]
+    ]
     out = _table(["envs", "steps", "tuples/s", "compile + first s"], rows)
     c = rec.get("compression")
     if c:
-        out += ["", f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s "
-                f"incl. compile ({c['iterations']} iterations, {c['stopped_by']})."]
+        out += [
+            "",
+            f"Compression: {c['tuples']} tuples into {tuple(c['hidden'])} in {c['wall_s_incl_compile']:.1f} s "
+            f"incl. compile ({c['iterations']} iterations, {c['stopped_by']}).",
+        ]
     return out + _notes(rec)
 
 
 def policy_latency(rec: dict) -> list[str]:
-    rows = [[size, _num(r["pd_targets_mirrored_half"]["median_us"], 1), _num(r["mlp_mean_action"]["median_us"], 1),
-             _num(r.get("meets_goal"))] for size, r in rec["results"].items()]
-    return _table(["policy", "full call us (median)", "MLP alone us", f"<= {rec['config']['goal_us']} us"], rows)
+    rows = [
+        [
+            size,
+            _num(r["pd_targets_mirrored_half"]["median_us"], 1),
+            _num(r["mlp_mean_action"]["median_us"], 1),
+            _num(r.get("meets_goal")),
+        ]
+        for size, r in rec["results"].items()
+    ]
+    return _table(
+        ["policy", "full call us (median)", "MLP alone us", f"<= {rec['config']['goal_us']} us"], rows
+    )
 
 
 def timestep(rec: dict) -> list[str]:
     c = rec.get("chosen", {})
-    return [f"Chosen: dt {c.get('timestep')} s, {c.get('solver')} solver, {c.get('iterations')} iterations "
-            f"(largest passing dt {c.get('largest_passing_dt')})."]
+    return [
+        f"Chosen: dt {c.get('timestep')} s, {c.get('solver')} solver, {c.get('iterations')} iterations "
+        f"(largest passing dt {c.get('largest_passing_dt')})."
+    ]
 
 
-FORMATTERS = {"physics": physics, "env-overhead": env_overhead, "training": training, "time-to-walk": time_to_walk,
-              "dass": dass, "policy-latency": policy_latency, "timestep": timestep}
-TITLES = {"physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
-          "env-overhead": "Env overhead: env control steps vs raw physics steps",
-          "training": "Training throughput (PPO iteration incl. rollout and learning)",
-          "time-to-walk": "Time to walk (forward expert meets the issue-4 goal)",
-          "dass": "DASS collection and supervised compression",
-          "policy-latency": "Numpy policy latency (one core)",
-          "timestep": "Timestep study"}
+FORMATTERS = {
+    "physics": physics,
+    "env-overhead": env_overhead,
+    "training": training,
+    "time-to-walk": time_to_walk,
+    "dass": dass,
+    "policy-latency": policy_latency,
+    "timestep": timestep,
+}
+TITLES = {
+    "physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
+    "env-overhead": "Env overhead: env control steps vs raw physics steps",
+    "training": "Training throughput (PPO iteration incl. rollout and learning)",
+    "time-to-walk": "Time to walk (forward expert meets the issue-4 goal)",
+    "dass": "DASS collection and supervised compression",
+    "policy-latency": "Numpy policy latency (one core)",
+    "timestep": "Timestep study",
+}
 
 
 def load(results_dir: Path) -> list[tuple[Path, dict]]:
@@ -159,24 +275,39 @@ def with_rollout_ratios(records: list[tuple[Path, dict]]) -> list[tuple[Path, di
     """GPU training rows get `rollout_ratio`: their env steps/s over the env-overhead benchmark's
     rollout-only control steps/s at the same number of envs on the same card, where measured. Only on
     GPUs: the two come from separate runs, and on a shared CPU their loads differ too much to divide."""
-    rollout = {(_device(r), m["batch"]): m["control_steps_per_s"] for p, r in records
-               if _base_name(r, p) == "env-overhead" and r.get("device", {}).get("backend") == "gpu"
-               for m in r.get("results", [])}
+    rollout = {
+        (_device(r), m["batch"]): m["control_steps_per_s"]
+        for p, r in records
+        if _base_name(r, p) == "env-overhead" and r.get("device", {}).get("backend") == "gpu"
+        for m in r.get("results", [])
+    }
+
     def with_ratio(row: dict, device: str) -> dict:
         env_steps_per_s = rollout.get((device, row.get("num_envs")))
         if env_steps_per_s is None or "steps_per_s" not in row:
             return row
         return dict(row, rollout_ratio=row["steps_per_s"] / env_steps_per_s)
 
-    return [(path, dict(rec, results=[with_ratio(row, _device(rec)) for row in rec["results"]])
-             if _base_name(rec, path) == "training" else rec) for path, rec in records]
+    return [
+        (
+            path,
+            dict(rec, results=[with_ratio(row, _device(rec)) for row in rec["results"]])
+            if _base_name(rec, path) == "training"
+            else rec,
+        )
+        for path, rec in records
+    ]
 
 
 def render(records: list[tuple[Path, dict]]) -> str:
     records = with_rollout_ratios(records)
-    lines = ["# Benchmark summary", "",
-             "Generated by `python -m benchmarks.summary` from every JSON in this directory; "
-             "benchmarks/README.md says what each number means.", ""]
+    lines = [
+        "# Benchmark summary",
+        "",
+        "Generated by `python -m benchmarks.summary` from every JSON in this directory; "
+        "benchmarks/README.md says what each number means.",
+        "",
+    ]
     order = list(FORMATTERS) + sorted({_base_name(r, p) for p, r in records} - set(FORMATTERS))
     for name in order:
         group = [(p, r) for p, r in records if _base_name(r, p) == name]
@@ -212,19 +343,36 @@ def plot_scaling(records: list[tuple[Path, dict]], path: Path) -> Path | None:
         name = _short_device(rec)
         n = [r["batch"] for r in rows]
         left.plot(n, [r["control_steps_per_s"] for r in rows], "o-", label=f"env step, {name}")
-        left.plot(n, [r["raw_physics_steps_per_s"] / r["substeps"] for r in rows], "x--",
-                  label=f"raw mjx.step / substeps, {name}")
-    left.set(xscale="log", yscale="log", xlabel="envs", ylabel="control steps / s", title="Env rollout (no learning)")
+        left.plot(
+            n,
+            [r["raw_physics_steps_per_s"] / r["substeps"] for r in rows],
+            "x--",
+            label=f"raw mjx.step / substeps, {name}",
+        )
+    left.set(
+        xscale="log",
+        yscale="log",
+        xlabel="envs",
+        ylabel="control steps / s",
+        title="Env rollout (no learning)",
+    )
     for rec in training:
         name = _short_device(rec)
         for impl in ("ours", "brax"):
-            rows = sorted((r for r in rec["results"] if r["impl"] == impl and not r.get("expert")),
-                          key=lambda r: r["num_envs"])
+            rows = sorted(
+                (r for r in rec["results"] if r["impl"] == impl and not r.get("expert")),
+                key=lambda r: r["num_envs"],
+            )
             if rows:
-                right.plot([r["num_envs"] for r in rows], [r["steps_per_s"] for r in rows], "o-",
-                           label=f"{impl}, {name}")
-    right.set(xscale="log", yscale="log", xlabel="envs", ylabel="env steps / s incl. learning",
-              title="PPO training")
+                right.plot(
+                    [r["num_envs"] for r in rows],
+                    [r["steps_per_s"] for r in rows],
+                    "o-",
+                    label=f"{impl}, {name}",
+                )
+    right.set(
+        xscale="log", yscale="log", xlabel="envs", ylabel="env steps / s incl. learning", title="PPO training"
+    )
     for ax in (left, right):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
@@ -253,7 +401,10 @@ def write_summary(results_dir: Path | None = None) -> Path:
 # ---------------------------------------------------------------------------------------------
 # README's performance block: headline figures of one accelerator's results.
 
-README_START, README_END = "<!-- perf:start (python -m benchmarks.summary --readme README.md) -->", "<!-- perf:end -->"
+README_START, README_END = (
+    "<!-- perf:start (python -m benchmarks.summary --readme README.md) -->",
+    "<!-- perf:end -->",
+)
 
 
 def _k(x: float) -> str:
@@ -265,7 +416,9 @@ def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
     gpu = [(p, r) for p, r in records if r.get("device", {}).get("backend") == "gpu"]
     if not gpu:
         return ["(no GPU results yet)"]
-    devices = {r["device"]["device_kind"]: r["device"] for _, r in gpu}  # card -> its device record, file order
+    devices = {
+        r["device"]["device_kind"]: r["device"] for _, r in gpu
+    }  # card -> its device record, file order
     rows = []
     for card in devices:
         by = {_base_name(r, p): r for p, r in gpu if r["device"]["device_kind"] == card}
@@ -274,15 +427,19 @@ def readme_block(records: list[tuple[Path, dict]]) -> list[str]:
             if text:
                 rows.append((order, what + (f", {card}" if len(devices) > 1 else ""), text))
     files = ", ".join(f"`*-{common.device_slug(d)}.json` ({card})" for card, d in devices.items())
-    return [f"Generated from `benchmarks/results/` {files}; every table and its caveats: "
-            "`benchmarks/results/SUMMARY.md`.", ""] + _table(["what", "figure"], [r[1:] for r in sorted(rows)])
+    return [
+        f"Generated from `benchmarks/results/` {files}; every table and its caveats: "
+        "`benchmarks/results/SUMMARY.md`.",
+        "",
+    ] + _table(["what", "figure"], [r[1:] for r in sorted(rows)])
 
 
 def _physics_figure(rec: dict) -> str:
     r = rec["results"]
     native = max((n["steps_per_s"] for n in r.get("native", [])), default=None)
     return ", ".join(f"{_k(m['steps_per_s'])} at {m['batch']}" for m in r["mjx"]) + (
-        f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else "")
+        f" envs; native MuJoCo on {r.get('native_threads')} threads: {_k(native)}" if native else ""
+    )
 
 
 def _benchmark_rows(rec: dict) -> list[dict]:
@@ -291,8 +448,10 @@ def _benchmark_rows(rec: dict) -> list[dict]:
 
 def _training_figure(rec: dict) -> str:
     bench = [r for r in _benchmark_rows(rec) if tuple(r["hidden"]) == (256, 256)]
-    return ", ".join(f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
-                     for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"])))
+    return ", ".join(
+        f"{r['impl']} {_k(r['steps_per_s'])} at {r['num_envs']} ({_peak(r)})"
+        for r in sorted(bench, key=lambda r: (r["num_envs"], r["impl"]))
+    )
 
 
 def _width_figure(rec: dict) -> str | None:
@@ -304,7 +463,9 @@ def _width_figure(rec: dict) -> str | None:
         return None
     n = max(counts)
     rows = sorted((r for r in ours if r["num_envs"] == n), key=lambda r: r["hidden"])
-    return ", ".join(f"{'x'.join(map(str, r['hidden']))} {_k(r['steps_per_s'])}" for r in rows) + f" at {n} envs"
+    return (
+        ", ".join(f"{'x'.join(map(str, r['hidden']))} {_k(r['steps_per_s'])}" for r in rows) + f" at {n} envs"
+    )
 
 
 def _time_to_walk_figure(rec: dict) -> str:
@@ -313,28 +474,44 @@ def _time_to_walk_figure(rec: dict) -> str:
             last = r["evaluations"][-1]
             stable = _first_without_falls(r)
             head = f"seed {r['seed']}: not met by its last evaluation at {last['wall_s'] / 60:.1f} min"
-            return head + (f" (no falls from {stable / 60:.1f} min; then tracking {last['mean_step_tracking_reward']:.2f},"
-                           f" speed error {last['mean_speed_error']:.2f} m/s)" if stable else "")
+            return head + (
+                f" (no falls from {stable / 60:.1f} min; then tracking {last['mean_step_tracking_reward']:.2f},"
+                f" speed error {last['mean_speed_error']:.2f} m/s)"
+                if stable
+                else ""
+            )
         bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
         return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
+
     s = rec["results"]
-    spread = (f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the {s['seeds_meeting_goal']} seeds"
-              " that met it" if s["seeds_meeting_goal"] > 1 else "")
+    spread = (
+        f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the {s['seeds_meeting_goal']} seeds"
+        " that met it"
+        if s["seeds_meeting_goal"] > 1
+        else ""
+    )
     return ", ".join(one(r) for r in rec["runs"]) + spread
 
 
 def _dass_figure(rec: dict) -> str:
     c = rec["collection"]
     repeated = len({r["envs"] for r in c}) < len(c)  # repeat runs of one size: name each run
-    return ", ".join(f"{_k(r['tuples_per_s'])} at {r['envs']} envs" + (f" ({r['run']})" if repeated else "")
-                     for r in c)
+    return ", ".join(
+        f"{_k(r['tuples_per_s'])} at {r['envs']} envs" + (f" ({r['run']})" if repeated else "") for r in c
+    )
 
 
 # (benchmark name, README row label, figure from its record or None); the README table keeps this order
 _README_ROWS = [
     ("physics", "MJX physics steps/s (dt 0.002, Newton x4)", _physics_figure),
-    ("env-overhead", "env control steps/s (15 physics steps each) / raw physics", lambda rec: ", ".join(
-        f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}" for m in rec["results"])),
+    (
+        "env-overhead",
+        "env control steps/s (15 physics steps each) / raw physics",
+        lambda rec: ", ".join(
+            f"{_k(m['control_steps_per_s'])} = {m['ratio']:.2f} of raw at {m['batch']}"
+            for m in rec["results"]
+        ),
+    ),
     ("training", "PPO env steps/s incl. learning, (256, 256) (peak memory)", _training_figure),
     ("training", "PPO env steps/s incl. learning by network width (ours)", _width_figure),
     ("time-to-walk", "cold start to a forward expert that meets the goal", _time_to_walk_figure),
@@ -357,7 +534,9 @@ def write_readme(readme: Path, results_dir: Path | None = None) -> Path:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results-dir", type=Path, default=None)
-    parser.add_argument("--readme", type=Path, default=None, help="also rewrite this README's performance block")
+    parser.add_argument(
+        "--readme", type=Path, default=None, help="also rewrite this README's performance block"
+    )
     args = parser.parse_args(argv)
     path = write_summary(args.results_dir)
     if args.readme is not None:

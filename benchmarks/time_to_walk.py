@@ -31,9 +31,9 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import shutil  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -41,27 +41,47 @@ import numpy as np  # noqa: E402
 CASE_TAG = "TTW_RESULT "
 # The smoke run's learner: the smallest batch and nets that train, so its cold compiles stay short;
 # the env, evaluation and goal are the real ones.
-QUICK_PPO = dict(num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,))
+QUICK_PPO = dict(
+    num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,)
+)
 QUICK_EVAL_ENVS = 2
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--preset", default="gpu")
     parser.add_argument("--eval-every", type=int, default=20)
-    parser.add_argument("--eval-min-tracking", type=float, default=0.7,
-                        help="skip a scheduled evaluation while the training rollouts' step tracking is below "
-                             "this (0: evaluate every --eval-every); the goal asks 0.75 of the deterministic "
-                             "policy, which tracks no worse than its noisy rollouts")
+    parser.add_argument(
+        "--eval-min-tracking",
+        type=float,
+        default=0.7,
+        help="skip a scheduled evaluation while the training rollouts' step tracking is below "
+        "this (0: evaluate every --eval-every); the goal asks 0.75 of the deterministic "
+        "policy, which tracks no worse than its noisy rollouts",
+    )
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
-    parser.add_argument("--max-wall-s", type=float, default=900.0,
-                        help="give up on a seed after this long (its sittings together)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue each seed from its earlier sitting's checkpoint in --out (same machine)")
-    parser.add_argument("--quick", action="store_true",
-                        help="smoke run: cpu-smoke preset with a tiny learner, 2 iterations, one seed")
-    parser.add_argument("--out", type=Path, default=Path("runs/time-to-walk"), help="run folders (metrics.jsonl)")
+    parser.add_argument(
+        "--max-wall-s",
+        type=float,
+        default=900.0,
+        help="give up on a seed after this long (its sittings together)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue each seed from its earlier sitting's checkpoint in --out (same machine)",
+    )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke run: cpu-smoke preset with a tiny learner, 2 iterations, one seed",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path("runs/time-to-walk"), help="run folders (metrics.jsonl)"
+    )
     parser.add_argument("--seed-case", type=int, help=argparse.SUPPRESS)  # internal: one seed, here
     args = parser.parse_args(argv)
     if args.quick:
@@ -89,15 +109,27 @@ def run_seed(args) -> dict:
     imports_s = time.perf_counter() - T_PROCESS
 
     seed_dir = args.out / f"seed{args.seed_case}"
-    earlier = json.loads((seed_dir / SITTINGS_FILE).read_text()) if args.resume else {
-        "sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
+    earlier = (
+        json.loads((seed_dir / SITTINGS_FILE).read_text())
+        if args.resume
+        else {"sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
+    )
     offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
-    cfg = presets.preset_config("forward", args.preset, seed=args.seed_case, iterations=args.max_iterations,
-                                eval_every=args.eval_every, eval_min_tracking=args.eval_min_tracking,
-                                checkpoint_every=10**9,
-                                time_budget_s=args.max_wall_s - offset, checkpoint_env_state=False)
+    cfg = presets.preset_config(
+        "forward",
+        args.preset,
+        seed=args.seed_case,
+        iterations=args.max_iterations,
+        eval_every=args.eval_every,
+        eval_min_tracking=args.eval_min_tracking,
+        checkpoint_every=10**9,
+        time_budget_s=args.max_wall_s - offset,
+        checkpoint_env_state=False,
+    )
     if args.quick:
-        cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS)
+        cfg = dataclasses.replace(
+            cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS
+        )
     goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
 
     first_iteration_done = []
@@ -108,9 +140,17 @@ def run_seed(args) -> dict:
             return False
         summary = {k.removeprefix("eval/"): v for k, v in record.items() if k.startswith("eval/")}
         met = goal.passed(summary)
-        evals.append({"iteration": record["iteration"], "wall_s": offset + time.perf_counter() - T_PROCESS,
-                      "goal_met": met, **{k: summary[k] for k in ("episodes", "fall_rate",
-                                                                  "mean_step_tracking_reward", "mean_speed_error")}})
+        evals.append(
+            {
+                "iteration": record["iteration"],
+                "wall_s": offset + time.perf_counter() - T_PROCESS,
+                "goal_met": met,
+                **{
+                    k: summary[k]
+                    for k in ("episodes", "fall_rate", "mean_step_tracking_reward", "mean_speed_error")
+                },
+            }
+        )
         print(f"seed {args.seed_case} iteration {record['iteration']}: {evals[-1]}", flush=True)
         return met
 
@@ -119,24 +159,41 @@ def run_seed(args) -> dict:
     # A sitting's first iteration pays the compile (or the cache load): not a steady-state figure.
     rates = earlier["steps_per_s"] + [h["steps_per_s"] for h in history[1:]]
     first = earlier["first_iteration_s"] or history[0]["wall_s"]
-    sittings = {"sittings": earlier["sittings"] + 1, "wall_s": offset + time.perf_counter() - T_PROCESS,
-                "evaluations": evals, "steps_per_s": rates, "first_iteration_s": first}
+    sittings = {
+        "sittings": earlier["sittings"] + 1,
+        "wall_s": offset + time.perf_counter() - T_PROCESS,
+        "evaluations": evals,
+        "steps_per_s": rates,
+        "first_iteration_s": first,
+    }
     (seed_dir / SITTINGS_FILE).write_text(json.dumps(sittings))
     met = [e for e in evals if e["goal_met"]]
     last = met[0]["iteration"] if met else history[-1]["iteration"]
     # This sitting's parts (the records' totals run on across sittings).
-    breakdown = {"imports_s": imports_s,  # process start and imports
-                 "env_construction_and_init_s": first_iteration_done[0] - t_train - history[0]["iteration_s"],
-                 "first_iteration_compile_s": history[0]["iteration_s"],
-                 "train_s": sum(h["iteration_s"] for h in history[1:]),
-                 "evaluation_s": sum(h.get("eval_s", 0.0) for h in history),
-                 "evaluations": sum("eval_s" in h for h in history)}
-    breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(time.perf_counter() - T_PROCESS, 1e-9)
-    return {"seed": args.seed_case, "goal_met": bool(met), "wall_s_to_goal": met[0]["wall_s"] if met else None,
-            "breakdown_last_sitting": breakdown,
-            "iterations": last, "env_steps": last * cfg.ppo.batch_size, "sittings": sittings["sittings"],
-            "first_iteration_s": first, "median_steps_per_s": float(np.median(rates or [history[0]["steps_per_s"]])),
-            "evaluations": evals, "peak_memory": common.peak_memory()}
+    breakdown = {
+        "imports_s": imports_s,  # process start and imports
+        "env_construction_and_init_s": first_iteration_done[0] - t_train - history[0]["iteration_s"],
+        "first_iteration_compile_s": history[0]["iteration_s"],
+        "train_s": sum(h["iteration_s"] for h in history[1:]),
+        "evaluation_s": sum(h.get("eval_s", 0.0) for h in history),
+        "evaluations": sum("eval_s" in h for h in history),
+    }
+    breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(
+        time.perf_counter() - T_PROCESS, 1e-9
+    )
+    return {
+        "seed": args.seed_case,
+        "goal_met": bool(met),
+        "wall_s_to_goal": met[0]["wall_s"] if met else None,
+        "breakdown_last_sitting": breakdown,
+        "iterations": last,
+        "env_steps": last * cfg.ppo.batch_size,
+        "sittings": sittings["sittings"],
+        "first_iteration_s": first,
+        "median_steps_per_s": float(np.median(rates or [history[0]["steps_per_s"]])),
+        "evaluations": evals,
+        "peak_memory": common.peak_memory(),
+    }
 
 
 def check_resumable(seed: int, seed_dir: Path, max_wall_s: float) -> None:
@@ -147,16 +204,22 @@ def check_resumable(seed: int, seed_dir: Path, max_wall_s: float) -> None:
     if any(e["goal_met"] for e in earlier["evaluations"]):
         raise SystemExit(f"seed {seed} met the goal in an earlier sitting: nothing to resume")
     if earlier["wall_s"] >= max_wall_s:
-        raise SystemExit(f"seed {seed}: its sittings already took {earlier['wall_s']:.0f} s of --max-wall-s "
-                         f"{max_wall_s:.0f}; raise --max-wall-s to continue")
+        raise SystemExit(
+            f"seed {seed}: its sittings already took {earlier['wall_s']:.0f} s of --max-wall-s "
+            f"{max_wall_s:.0f}; raise --max-wall-s to continue"
+        )
 
 
 def summarize(runs: list[dict]) -> dict:
     walls = [r["wall_s_to_goal"] for r in runs if r["goal_met"]]
     out = {"seeds": len(runs), "seeds_meeting_goal": len(walls)}
     if walls:
-        out.update(mean_s=float(np.mean(walls)), std_s=float(np.std(walls)), min_s=float(min(walls)),
-                   max_s=float(max(walls)))
+        out.update(
+            mean_s=float(np.mean(walls)),
+            std_s=float(np.std(walls)),
+            min_s=float(min(walls)),
+            max_s=float(max(walls)),
+        )
     return out
 
 
@@ -173,7 +236,9 @@ def main(argv=None) -> dict:
     info = common.print_device()
     path = common.result_path("time-to-walk", info=info)
     old = json.loads(path.read_text()) if path.exists() and not args.quick else {}
-    runs = [r for r in old.get("runs", []) if r.get("seed") not in args.seeds and r.get("preset") == args.preset]
+    runs = [
+        r for r in old.get("runs", []) if r.get("seed") not in args.seeds and r.get("preset") == args.preset
+    ]
     for seed in args.seeds:
         seed_dir = args.out / f"seed{seed}"
         if args.resume:
@@ -183,33 +248,77 @@ def main(argv=None) -> dict:
         cache = seed_dir / "jax-cache"  # kept for the seed's later sittings
         cache.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
-        cmd = [sys.executable, "-m", "benchmarks.time_to_walk", "--seed-case", str(seed), "--preset", args.preset,
-               "--eval-every", str(args.eval_every), "--eval-min-tracking", str(args.eval_min_tracking),
-               "--max-iterations", str(args.max_iterations),
-               "--max-wall-s", str(args.max_wall_s), "--out", str(args.out)] + (["--resume"] if args.resume else []) + (
-            ["--quick"] if args.quick else [])
+        cmd = (
+            [
+                sys.executable,
+                "-m",
+                "benchmarks.time_to_walk",
+                "--seed-case",
+                str(seed),
+                "--preset",
+                args.preset,
+                "--eval-every",
+                str(args.eval_every),
+                "--eval-min-tracking",
+                str(args.eval_min_tracking),
+                "--max-iterations",
+                str(args.max_iterations),
+                "--max-wall-s",
+                str(args.max_wall_s),
+                "--out",
+                str(args.out),
+            ]
+            + (["--resume"] if args.resume else [])
+            + (["--quick"] if args.quick else [])
+        )
         lines = []
-        with subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) as proc:  # stderr passes through
+        with subprocess.Popen(
+            cmd, env=env, stdout=subprocess.PIPE, text=True
+        ) as proc:  # stderr passes through
             for line in proc.stdout:  # echoed as they come: a run cut short still shows its evaluations
                 print(line, end="", flush=True)
                 lines += [line] if line.startswith(CASE_TAG) else []
         if proc.returncode or not lines:
             raise RuntimeError(f"time-to-walk seed {seed} failed (rc {proc.returncode}); its output is above")
-        row = json.loads(lines[-1][len(CASE_TAG):])
-        stopped = "at the goal" if row["goal_met"] else f"by the {args.max_wall_s:.0f} s / {args.max_iterations} iteration cap"
-        parts = ("fresh process, empty compile cache" if row["sittings"] == 1 else f"{row['sittings']} sittings (fresh "
-                 "processes; the first with an empty compile cache, later ones resume its checkpoint with that cache; "
-                 "wall times summed: an upper bound on one process)")
-        runs.append({**row, "preset": args.preset, "protocol": f"{parts}; evaluated every {args.eval_every} "
-                     f"iterations; stopped {stopped}"})
+        row = json.loads(lines[-1][len(CASE_TAG) :])
+        stopped = (
+            "at the goal"
+            if row["goal_met"]
+            else f"by the {args.max_wall_s:.0f} s / {args.max_iterations} iteration cap"
+        )
+        parts = (
+            "fresh process, empty compile cache"
+            if row["sittings"] == 1
+            else f"{row['sittings']} sittings (fresh "
+            "processes; the first with an empty compile cache, later ones resume its checkpoint with that cache; "
+            "wall times summed: an upper bound on one process)"
+        )
+        runs.append(
+            {
+                **row,
+                "preset": args.preset,
+                "protocol": f"{parts}; evaluated every {args.eval_every} iterations; stopped {stopped}",
+            }
+        )
         runs.sort(key=lambda r: r["seed"])
-        record = {"config": {"expert": "forward", "preset": args.preset, "quick": args.quick,
-                             "eval_every": args.eval_every, "eval_min_tracking": args.eval_min_tracking,
-                             "max_iterations": args.max_iterations, "max_wall_s": args.max_wall_s,
-                             "goal": "<= 5 % falls, step tracking >= 0.75, speed error <= 0.1 m/s (issue 4)",
-                             "cold_start": "fresh process, empty persistent compilation cache"},
-                  "runs": runs, "results": summarize(runs)}
-        common.write_result("time-to-walk", record)  # after every seed: a lost machine keeps the finished ones
+        record = {
+            "config": {
+                "expert": "forward",
+                "preset": args.preset,
+                "quick": args.quick,
+                "eval_every": args.eval_every,
+                "eval_min_tracking": args.eval_min_tracking,
+                "max_iterations": args.max_iterations,
+                "max_wall_s": args.max_wall_s,
+                "goal": "<= 5 % falls, step tracking >= 0.75, speed error <= 0.1 m/s (issue 4)",
+                "cold_start": "fresh process, empty persistent compilation cache",
+            },
+            "runs": runs,
+            "results": summarize(runs),
+        }
+        common.write_result(
+            "time-to-walk", record
+        )  # after every seed: a lost machine keeps the finished ones
     return record
 
 

@@ -137,31 +137,44 @@ def choose(per_dt: dict, iterations: dict) -> dict:
     for dt, r in per_dt.items():
         failed = [k for k, ok in r["checks"].items() if not ok]
         c = r["c"]
-        lines.append(f"dt {dt}: drop closure {c['drop']['max_closure'] * 1e3:.2f} mm, hold settled closure "
-                     f"{c['hold']['settled_closure'] * 1e3:.2f} mm, motor error {c['hold']['motor_error']:.3f} rad, "
-                     f"final speed {c['hold']['final_speed']:.2g}, stand closure {c['stand']['max_closure'] * 1e3:.2f} mm, "
-                     f"hold drift vs smallest dt {r['agreement']['hold_qpos_diff']:.1e}"
-                     + (f", MJX {r['mjx']['sim_seconds_per_s']:.3g} sim-s/s, NaN {r['mjx']['nan_fraction']:.3f}"
-                        if r.get("mjx") else "")
-                     + (f" -> fails {failed}" if failed else " -> passes"))
+        lines.append(
+            f"dt {dt}: drop closure {c['drop']['max_closure'] * 1e3:.2f} mm, hold settled closure "
+            f"{c['hold']['settled_closure'] * 1e3:.2f} mm, motor error {c['hold']['motor_error']:.3f} rad, "
+            f"final speed {c['hold']['final_speed']:.2g}, stand closure {c['stand']['max_closure'] * 1e3:.2f} mm, "
+            f"hold drift vs smallest dt {r['agreement']['hold_qpos_diff']:.1e}"
+            + (
+                f", MJX {r['mjx']['sim_seconds_per_s']:.3g} sim-s/s, NaN {r['mjx']['nan_fraction']:.3f}"
+                if r.get("mjx")
+                else ""
+            )
+            + (f" -> fails {failed}" if failed else " -> passes")
+        )
     for it, row in iterations.items():
-        lines.append(f"MJX iterations {it} at dt {MODEL_CHOICE['timestep']}: NaN {row['nan_fraction']:.3f}, "
-                     f"closure {row['max_closure'] * 1e3:.2f} mm, Newton iterations mean "
-                     f"{row['solver_niter_mean']:.2f}, at the cap {row['solver_at_iteration_cap']:.0%} of sampled steps, "
-                     f"{row['steps_per_s']:.0f} steps/s")
+        lines.append(
+            f"MJX iterations {it} at dt {MODEL_CHOICE['timestep']}: NaN {row['nan_fraction']:.3f}, "
+            f"closure {row['max_closure'] * 1e3:.2f} mm, Newton iterations mean "
+            f"{row['solver_niter_mean']:.2f}, at the cap {row['solver_at_iteration_cap']:.0%} of sampled steps, "
+            f"{row['steps_per_s']:.0f} steps/s"
+        )
     # Fewest iterations that give no NaN, closed loops, and a Newton solve that converges before the cap.
-    it_ok = sorted(it for it, row in iterations.items()
-                   if row["nan_fraction"] == 0.0 and row["max_closure"] < MAX_DROP_CLOSURE
-                   and row["solver_at_iteration_cap"] <= MAX_AT_ITERATION_CAP)
+    it_ok = sorted(
+        it
+        for it, row in iterations.items()
+        if row["nan_fraction"] == 0.0
+        and row["max_closure"] < MAX_DROP_CLOSURE
+        and row["solver_at_iteration_cap"] <= MAX_AT_ITERATION_CAP
+    )
     fewest = it_ok[0] if it_ok else None
     return {
         **MODEL_CHOICE,
         "largest_passing_dt": best_dt,
         "fewest_passing_iterations": fewest,
-        "consistent_with_numbers": best_dt == MODEL_CHOICE["timestep"] and fewest == MODEL_CHOICE["iterations"],
-        "reason": "; ".join(lines) + f". Largest dt passing every check: {best_dt}. Fewest iterations without "
-                  f"NaN, with closure < {MAX_DROP_CLOSURE * 1e3:.0f} mm and converging before the cap in at least "
-                  f"{1 - MAX_AT_ITERATION_CAP:.0%} of sampled steps: {fewest}.",
+        "consistent_with_numbers": best_dt == MODEL_CHOICE["timestep"]
+        and fewest == MODEL_CHOICE["iterations"],
+        "reason": "; ".join(lines)
+        + f". Largest dt passing every check: {best_dt}. Fewest iterations without "
+        f"NaN, with closure < {MAX_DROP_CLOSURE * 1e3:.0f} mm and converging before the cap in at least "
+        f"{1 - MAX_AT_ITERATION_CAP:.0%} of sampled steps: {fewest}.",
     }
 
 
@@ -169,10 +182,14 @@ def choose(per_dt: dict, iterations: dict) -> dict:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--dts", type=float, nargs="+", default=list(DTS))
     parser.add_argument("--batch", type=int, default=None, help="MJX batch; default GPU 4096, CPU 16")
-    parser.add_argument("--mjx-seconds", type=float, default=None, help="sim time per MJX run; GPU 1.0, CPU 0.2")
+    parser.add_argument(
+        "--mjx-seconds", type=float, default=None, help="sim time per MJX run; GPU 1.0, CPU 0.2"
+    )
     parser.add_argument("--chunk", type=int, default=50, help="steps per jitted scan")
     parser.add_argument("--iterations", type=int, nargs="+", default=[2, 4])
     parser.add_argument("--qpos-noise", type=float, default=0.1, help="rad, uniform, motor joints")
@@ -204,8 +221,12 @@ def main(argv=None) -> None:
     for dt in args.dts:
         agree = compare_with_reference(c_runs[dt], ref)
         mjx_row = None if args.no_mjx else mjx_run(robot.load_mj_model(timestep=dt), rollout, starts, args)
-        per_dt[dt] = {"c": summarize_c(c_runs[dt]), "agreement": agree, "mjx": mjx_row,
-                      "checks": dt_passes(c_runs[dt], agree, mjx_row)}
+        per_dt[dt] = {
+            "c": summarize_c(c_runs[dt]),
+            "agreement": agree,
+            "mjx": mjx_row,
+            "checks": dt_passes(c_runs[dt], agree, mjx_row),
+        }
         print(f"dt {dt}: {per_dt[dt]['checks']}", flush=True)
 
     iterations = {}
@@ -218,13 +239,25 @@ def main(argv=None) -> None:
 
     chosen = choose(per_dt, iterations)
     print(chosen["reason"])
-    config = vars(args) | {"criteria": {"max_drop_closure": MAX_DROP_CLOSURE,
-                                        "max_settled_closure": MAX_SETTLED_CLOSURE,
-                                        "max_motor_error": MAX_MOTOR_ERROR, "max_hold_drift": MAX_HOLD_DRIFT,
-                                        "max_hold_speed": MAX_HOLD_SPEED,
-                                        "max_at_iteration_cap": MAX_AT_ITERATION_CAP}}
-    write_result("timestep", {"config": config, "per_dt": {str(k): v for k, v in per_dt.items()},
-                              "iterations": {str(k): v for k, v in iterations.items()}, "chosen": chosen})
+    config = vars(args) | {
+        "criteria": {
+            "max_drop_closure": MAX_DROP_CLOSURE,
+            "max_settled_closure": MAX_SETTLED_CLOSURE,
+            "max_motor_error": MAX_MOTOR_ERROR,
+            "max_hold_drift": MAX_HOLD_DRIFT,
+            "max_hold_speed": MAX_HOLD_SPEED,
+            "max_at_iteration_cap": MAX_AT_ITERATION_CAP,
+        }
+    }
+    write_result(
+        "timestep",
+        {
+            "config": config,
+            "per_dt": {str(k): v for k, v in per_dt.items()},
+            "iterations": {str(k): v for k, v in iterations.items()},
+            "chosen": chosen,
+        },
+    )
 
 
 if __name__ == "__main__":

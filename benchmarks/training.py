@@ -59,34 +59,75 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="2 envs, unroll 2, (16,) nets, ours only, 2 iterations")
-    parser.add_argument("--num-envs", type=int, nargs="+", help="env-count sweep; default GPU 4096 8192 16384, CPU 16")
-    parser.add_argument("--hidden", type=parse_hidden, default=None, help="width of the env sweep, e.g. 256x256")
-    parser.add_argument("--widths", type=parse_hidden, nargs="+", help="width sweep (ours), e.g. 64x64 256x256 512x512")
-    parser.add_argument("--width-envs", type=int, default=None, help="env count of the width sweep (default: 8192 / 16)")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="2 envs, unroll 2, (16,) nets, ours only, 2 iterations"
+    )
+    parser.add_argument(
+        "--num-envs", type=int, nargs="+", help="env-count sweep; default GPU 4096 8192 16384, CPU 16"
+    )
+    parser.add_argument(
+        "--hidden", type=parse_hidden, default=None, help="width of the env sweep, e.g. 256x256"
+    )
+    parser.add_argument(
+        "--widths", type=parse_hidden, nargs="+", help="width sweep (ours), e.g. 64x64 256x256 512x512"
+    )
+    parser.add_argument(
+        "--width-envs", type=int, default=None, help="env count of the width sweep (default: 8192 / 16)"
+    )
     parser.add_argument("--unroll", type=int, default=None, help="default GPU 20 (preset gpu), CPU 8")
     parser.add_argument("--minibatches", type=int, default=None, help="default GPU 16, CPU 2")
     parser.add_argument("--epochs", type=int, default=None, help="default GPU 4, CPU 2")
-    parser.add_argument("--iterations", type=int, default=None, help="timed iterations per case (Brax: per epoch)")
+    parser.add_argument(
+        "--iterations", type=int, default=None, help="timed iterations per case (Brax: per epoch)"
+    )
     parser.add_argument("--no-brax", action="store_true")
     parser.add_argument("--impls", nargs="+", choices=("ours", "brax"), default=["ours", "brax"])
-    parser.add_argument("--append", action="store_true",
-                        help="merge into the existing result file (rows of the same case are replaced)")
+    parser.add_argument(
+        "--append",
+        action="store_true",
+        help="merge into the existing result file (rows of the same case are replaced)",
+    )
     parser.add_argument("--in-process", action="store_true", help="run the cases here, not in subprocesses")
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: one case as JSON, run here
     args = parser.parse_args(argv)
     gpu = _backend() != "cpu"
     if args.quick:
-        defaults = dict(num_envs=[2], hidden=(16,), widths=[], width_envs=2, unroll=2, minibatches=1, epochs=1,
-                        iterations=2)
+        defaults = dict(
+            num_envs=[2],
+            hidden=(16,),
+            widths=[],
+            width_envs=2,
+            unroll=2,
+            minibatches=1,
+            epochs=1,
+            iterations=2,
+        )
         args.no_brax = True
     elif gpu:
-        defaults = dict(num_envs=[4096, 8192, 16384], hidden=(256, 256), widths=[(64, 64), (256, 256), (512, 512)],
-                        width_envs=8192, unroll=20, minibatches=16, epochs=4, iterations=5)
+        defaults = dict(
+            num_envs=[4096, 8192, 16384],
+            hidden=(256, 256),
+            widths=[(64, 64), (256, 256), (512, 512)],
+            width_envs=8192,
+            unroll=20,
+            minibatches=16,
+            epochs=4,
+            iterations=5,
+        )
     else:
-        defaults = dict(num_envs=[16], hidden=(64, 64), widths=[], width_envs=16, unroll=8, minibatches=2, epochs=2,
-                        iterations=3)
+        defaults = dict(
+            num_envs=[16],
+            hidden=(64, 64),
+            widths=[],
+            width_envs=16,
+            unroll=8,
+            minibatches=2,
+            epochs=2,
+            iterations=3,
+        )
     for key, value in defaults.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
@@ -101,8 +142,9 @@ def _backend() -> str:
 
 def cases(args) -> list[Case]:
     """Env sweep (ours, then Brax, at each count), then the width sweep (ours) where not yet run."""
-    make = functools.partial(Case, unroll=args.unroll, minibatches=args.minibatches, epochs=args.epochs,
-                             iterations=args.iterations)
+    make = functools.partial(
+        Case, unroll=args.unroll, minibatches=args.minibatches, epochs=args.epochs, iterations=args.iterations
+    )
     out = []
     for n in args.num_envs:
         out.append(make("ours", n, args.hidden))
@@ -130,8 +172,14 @@ def run_ours(case: Case) -> dict:
     from dass_mjx import env as env_lib
     from dass_mjx import ppo
 
-    cfg = ppo.PPOConfig(num_envs=case.num_envs, unroll_length=case.unroll, num_minibatches=case.minibatches,
-                        update_epochs=case.epochs, actor_hidden=case.hidden, critic_hidden=case.hidden).validate()
+    cfg = ppo.PPOConfig(
+        num_envs=case.num_envs,
+        unroll_length=case.unroll,
+        num_minibatches=case.minibatches,
+        update_epochs=case.epochs,
+        actor_hidden=case.hidden,
+        critic_hidden=case.hidden,
+    ).validate()
     env_params = env_lib.make_params(env_lib.EnvConfig(gaits=(case.gait,)))
     t0 = time.perf_counter()
     ts = jax.block_until_ready(ppo.init(cfg, env_params, jax.random.PRNGKey(case.seed)))
@@ -140,7 +188,9 @@ def run_ours(case: Case) -> dict:
     hp = ppo.HParams.of(cfg)
     t0 = time.perf_counter()
     # As dass_mjx.train: env params and hyperparameters first, the train state donated.
-    compiled = jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,)).lower(env_params, hp, ts, dass).compile()
+    compiled = (
+        jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,)).lower(env_params, hp, ts, dass).compile()
+    )
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(case.iterations + 1):  # the first run pays one-off transfers; not timed
@@ -149,9 +199,16 @@ def run_ours(case: Case) -> dict:
         loss = float(jax.device_get(metrics["loss"]))
         times.append(time.perf_counter() - t0)
     iteration_s = float(np.median(times[1:]))
-    return {"steps_per_s": cfg.batch_size / iteration_s, "iteration_s": iteration_s, "compile_s": compile_s,
-            "first_iteration_s": times[0], "env_init_s": init_s, "steps_per_iteration": cfg.batch_size,
-            "final_loss": loss, "loss_finite": bool(np.isfinite(loss))}
+    return {
+        "steps_per_s": cfg.batch_size / iteration_s,
+        "iteration_s": iteration_s,
+        "compile_s": compile_s,
+        "first_iteration_s": times[0],
+        "env_init_s": init_s,
+        "steps_per_iteration": cfg.batch_size,
+        "final_loss": loss,
+        "loss_finite": bool(np.isfinite(loss)),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -202,24 +259,46 @@ def run_brax(case: Case) -> dict:
     brax_ppo.train(
         environment=brax_env(env_cfg),
         num_timesteps=BRAX_EPOCHS * case.iterations * steps_per_iteration,  # epochs of `iterations` steps
-        num_evals=BRAX_EPOCHS + 1, run_evals=False, log_training_metrics=False,
-        num_envs=case.num_envs, episode_length=env_cfg.max_steps, unroll_length=case.unroll,
-        batch_size=case.num_envs // case.minibatches, num_minibatches=case.minibatches,  # one unroll per step
-        num_updates_per_batch=case.epochs, learning_rate=ours.actor_lr, entropy_cost=ours.ent_coef,
-        discounting=ours.gamma, gae_lambda=ours.gae_lambda, clipping_epsilon=ours.clip_eps,
-        max_grad_norm=ours.max_grad_norm, vf_loss_coefficient=ours.vf_coef, normalize_observations=True,
-        reward_scaling=ours.reward_scale, seed=case.seed, progress_fn=progress,
-        network_factory=functools.partial(brax_networks.make_ppo_networks, policy_hidden_layer_sizes=case.hidden,
-                                          value_hidden_layer_sizes=case.hidden),
+        num_evals=BRAX_EPOCHS + 1,
+        run_evals=False,
+        log_training_metrics=False,
+        num_envs=case.num_envs,
+        episode_length=env_cfg.max_steps,
+        unroll_length=case.unroll,
+        batch_size=case.num_envs // case.minibatches,
+        num_minibatches=case.minibatches,  # one unroll per step
+        num_updates_per_batch=case.epochs,
+        learning_rate=ours.actor_lr,
+        entropy_cost=ours.ent_coef,
+        discounting=ours.gamma,
+        gae_lambda=ours.gae_lambda,
+        clipping_epsilon=ours.clip_eps,
+        max_grad_norm=ours.max_grad_norm,
+        vf_loss_coefficient=ours.vf_coef,
+        normalize_observations=True,
+        reward_scaling=ours.reward_scale,
+        seed=case.seed,
+        progress_fn=progress,
+        network_factory=functools.partial(
+            brax_networks.make_ppo_networks,
+            policy_hidden_layer_sizes=case.hidden,
+            value_hidden_layer_sizes=case.hidden,
+        ),
     )
     total_s = time.perf_counter() - t0
     walls = np.diff([0.0] + [w for _, w in epochs])  # each epoch's own training time
     iteration_s = float(walls[-1]) / case.iterations
-    return {"steps_per_s": steps_per_iteration / iteration_s, "iteration_s": iteration_s,
-            "compile_s": float(walls[:-1].sum() - (len(walls) - 1) * walls[-1]), "first_epoch_s": float(walls[0]),
-            "train_call_s": total_s, "steps_per_iteration": steps_per_iteration, "epoch_walls_s": walls.tolist(),
-            # Epoch 2 has been seen to compile again (its inputs differ from epoch 1's), hence the sum.
-            "compile_note": f"epochs 1..{len(walls) - 1} minus {len(walls) - 1} x epoch {len(walls)} (run only)"}
+    return {
+        "steps_per_s": steps_per_iteration / iteration_s,
+        "iteration_s": iteration_s,
+        "compile_s": float(walls[:-1].sum() - (len(walls) - 1) * walls[-1]),
+        "first_epoch_s": float(walls[0]),
+        "train_call_s": total_s,
+        "steps_per_iteration": steps_per_iteration,
+        "epoch_walls_s": walls.tolist(),
+        # Epoch 2 has been seen to compile again (its inputs differ from epoch 1's), hence the sum.
+        "compile_note": f"epochs 1..{len(walls) - 1} minus {len(walls) - 1} x epoch {len(walls)} (run only)",
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -242,16 +321,18 @@ def run_case_subprocess(case: Case) -> dict:
         tail = [f"rc {out.returncode}"] + lines[-3:]
         print(f"case {case} failed (rc {out.returncode}):\n{out.stderr[-3000:]}", flush=True)
         return {**dataclasses.asdict(case), "hidden": list(case.hidden), "error": " | ".join(tail)}
-    return json.loads(lines[-1][len(CASE_TAG):])
+    return json.loads(lines[-1][len(CASE_TAG) :])
 
 
 def describe(row: dict) -> str:
     if "error" in row:
         return f"{row['impl']:4s} envs {row['num_envs']:6d}: FAILED {row['error'][:200]}"
     mem = row.get("device_peak_bytes", row["host_maxrss_bytes"]) / 2**30
-    return (f"{row['impl']:4s} envs {row['num_envs']:6d} hidden {'x'.join(map(str, row['hidden'])):8s}: "
-            f"{row['steps_per_s']:10.0f} steps/s  iteration {row['iteration_s']:.3f} s  compile {row['compile_s']:.1f} s  "
-            f"peak {mem:.2f} GiB")
+    return (
+        f"{row['impl']:4s} envs {row['num_envs']:6d} hidden {'x'.join(map(str, row['hidden'])):8s}: "
+        f"{row['steps_per_s']:10.0f} steps/s  iteration {row['iteration_s']:.3f} s  compile {row['compile_s']:.1f} s  "
+        f"peak {mem:.2f} GiB"
+    )
 
 
 def main(argv=None):

@@ -25,7 +25,10 @@ OBSERVED_PASSIVE_PARTS = ("shin", "tarsus", "foot")
 MOTOR_NAMES = tuple(f"{s}-{p}" for s in SIDES for p in MOTOR_PARTS)
 # Joints whose reference position and velocity the observation holds, per leg: the motors, then the
 # observed passive joints, each joint once (the foot motor drives the joint named "foot").
-REFERENCE_JOINT_PARTS = (*(p for p in MOTOR_PARTS if p not in OBSERVED_PASSIVE_PARTS), *OBSERVED_PASSIVE_PARTS)
+REFERENCE_JOINT_PARTS = (
+    *(p for p in MOTOR_PARTS if p not in OBSERVED_PASSIVE_PARTS),
+    *OBSERVED_PASSIVE_PARTS,
+)
 
 _MOTORS = len(MOTOR_NAMES)
 _PASSIVE = len(SIDES) * len(OBSERVED_PASSIVE_PARTS)
@@ -78,8 +81,10 @@ def _slices() -> dict[str, slice]:
 OBS_SLICES = _slices()
 # The same within the robot part (the first blocks) and within the reference part alone.
 ROBOT_OBS_SLICES = {name: OBS_SLICES[name] for name, _ in ROBOT_OBS_BLOCKS}
-REFERENCE_OBS_SLICES = {name: slice(OBS_SLICES[name].start - ROBOT_OBS_SIZE,
-                                    OBS_SLICES[name].stop - ROBOT_OBS_SIZE) for name, _ in REFERENCE_OBS_BLOCKS}
+REFERENCE_OBS_SLICES = {
+    name: slice(OBS_SLICES[name].start - ROBOT_OBS_SIZE, OBS_SLICES[name].stop - ROBOT_OBS_SIZE)
+    for name, _ in REFERENCE_OBS_BLOCKS
+}
 
 
 def obs_blocks_record() -> list[list]:
@@ -98,7 +103,7 @@ def obs_blocks_mismatch(blocks) -> str | None:
         if got != want:
             return f"block {i} is {got[0]!r} of size {got[1]}, this layout has {want[0]!r} of size {want[1]}"
     if len(theirs) != len(OBS_BLOCKS):
-        extra = theirs[len(OBS_BLOCKS):] or OBS_BLOCKS[len(theirs):]
+        extra = theirs[len(OBS_BLOCKS) :] or OBS_BLOCKS[len(theirs) :]
         which = "the file adds" if len(theirs) > len(OBS_BLOCKS) else "the file lacks"
         return f"{len(theirs)} blocks, this layout has {len(OBS_BLOCKS)} ({which} {[n for n, _ in extra]})"
     return None

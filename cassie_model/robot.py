@@ -79,8 +79,13 @@ def load_mj_model(
         # The weld's relative pose is taken from qpos0, i.e. from the pelvis body's position.
         spec.body("cassie-pelvis").pos = [0.0, 0.0, HOME_PELVIS_HEIGHT + HOLD_LIFT]
         spec.key("home").qpos[2] = HOME_PELVIS_HEIGHT + HOLD_LIFT
-        spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name1="cassie-pelvis", objtype=mujoco.mjtObj.mjOBJ_BODY,
-                          name="pelvis-hold", solref=[0.005, 1.0])
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_WELD,
+            name1="cassie-pelvis",
+            objtype=mujoco.mjtObj.mjOBJ_BODY,
+            name="pelvis-hold",
+            solref=[0.005, 1.0],
+        )
     if timestep is not None:
         if not timestep > 0:
             raise ModelError(f"timestep must be > 0, got {timestep}")
@@ -123,8 +128,12 @@ def _check_layout(model: mujoco.MjModel, path: Path) -> None:
         raise ModelError(f"{path}: expected {len(MOTOR_NAMES)} actuators, found {model.nu}")
 
 
-def load_mjx_model(variant: str = "feet", timestep: float | None = None, xml_path: Path | str | None = None,
-                   hold_pelvis: bool = False):
+def load_mjx_model(
+    variant: str = "feet",
+    timestep: float | None = None,
+    xml_path: Path | str | None = None,
+    hold_pelvis: bool = False,
+):
     """MJX model built from the same MuJoCo C model (one source for both engines)."""
     from mujoco import mjx
 
@@ -226,8 +235,14 @@ def _mirror_tables():
         qa, qb, va, vb = model.jnt_qposadr[j], model.jnt_qposadr[k], model.jnt_dofadr[j], model.jnt_dofadr[k]
         nq_j = 4 if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL else 1
         nv_j = 3 if nq_j == 4 else 1
-        qpos_perm[qa : qa + nq_j], qpos_perm[qb : qb + nq_j] = np.arange(qb, qb + nq_j), np.arange(qa, qa + nq_j)
-        qvel_perm[va : va + nv_j], qvel_perm[vb : vb + nv_j] = np.arange(vb, vb + nv_j), np.arange(va, va + nv_j)
+        qpos_perm[qa : qa + nq_j], qpos_perm[qb : qb + nq_j] = (
+            np.arange(qb, qb + nq_j),
+            np.arange(qa, qa + nq_j),
+        )
+        qvel_perm[va : va + nv_j], qvel_perm[vb : vb + nv_j] = (
+            np.arange(vb, vb + nv_j),
+            np.arange(va, va + nv_j),
+        )
         part = name[5:]
         if part in ("hip-roll", "hip-yaw"):
             qpos_sign[[qa, qb]] = qvel_sign[[va, vb]] = -1.0

@@ -18,12 +18,18 @@ from dass_mjx import env as env_lib
 
 
 class CassieBraxEnv(Env):
-    def __init__(self, cfg: env_lib.EnvConfig = env_lib.EnvConfig()):
-        self.params = env_lib.make_params(cfg)
+    def __init__(self, cfg: env_lib.EnvConfig | None = None):
+        self.params = env_lib.make_params(cfg or env_lib.EnvConfig())
 
     def _wrap(self, s: env_lib.EnvState, metrics: dict) -> State:
-        return State(pipeline_state=s, obs=s.obs, reward=s.reward, done=s.done.astype(jp.float32), metrics=metrics,
-                     info={"truncation": s.truncated.astype(jp.float32)})
+        return State(
+            pipeline_state=s,
+            obs=s.obs,
+            reward=s.reward,
+            done=s.done.astype(jp.float32),
+            metrics=metrics,
+            info={"truncation": s.truncated.astype(jp.float32)},
+        )
 
     def reset(self, rng) -> State:
         s = env_lib.reset(self.params, rng)

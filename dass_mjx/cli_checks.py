@@ -47,8 +47,10 @@ def refuse_overwriting_inputs(outputs: dict[str, Path | None], inputs: dict[str,
             continue
         clash = [flag for flag, p in given.items() if p == Path(out).resolve()]
         if clash:
-            raise SystemExit(f"{out_flag} {out} is the file given as {clash[0]}: the command would overwrite its "
-                             "own input; write to another path")
+            raise SystemExit(
+                f"{out_flag} {out} is the file given as {clash[0]}: the command would overwrite its "
+                "own input; write to another path"
+            )
 
 
 def _is_number(value) -> bool:

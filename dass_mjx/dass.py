@@ -35,8 +35,8 @@ import dataclasses
 import functools
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jp
@@ -89,7 +89,7 @@ class CollectConfig:
     # evenly across; () : the env config's own settings for every robot.
     conditions: tuple[str, ...] = ()
 
-    def validate(self, env_params: env_lib.EnvParams | None = None) -> "CollectConfig":
+    def validate(self, env_params: env_lib.EnvParams | None = None) -> CollectConfig:
         if not self.speeds:
             raise CollectionError("speeds: at least one speed is needed")
         if len(set(self.speeds)) != len(self.speeds):
@@ -106,11 +106,15 @@ class CollectConfig:
             raise CollectionError(f"action_std must be >= 0 or None, got {self.action_std}")
         unknown = [c for c in self.conditions if c not in eval_lib.ROBUSTNESS_CONDITIONS]
         if unknown or len(set(self.conditions)) != len(self.conditions):
-            raise CollectionError(f"conditions must be distinct names of {list(eval_lib.ROBUSTNESS_CONDITIONS)}, "
-                                  f"got {list(self.conditions)}")
+            raise CollectionError(
+                f"conditions must be distinct names of {list(eval_lib.ROBUSTNESS_CONDITIONS)}, "
+                f"got {list(self.conditions)}"
+            )
         if self.conditions and self.envs_per_speed % len(self.conditions):
-            raise CollectionError(f"envs_per_speed {self.envs_per_speed} does not split evenly across the "
-                                  f"{len(self.conditions)} conditions {list(self.conditions)}")
+            raise CollectionError(
+                f"envs_per_speed {self.envs_per_speed} does not split evenly across the "
+                f"{len(self.conditions)} conditions {list(self.conditions)}"
+            )
         if env_params is not None:
             if env_params.cfg.action_noise != 0:
                 raise CollectionError(
@@ -151,7 +155,7 @@ class Dataset:
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in TUPLE_FIELDS}
 
-    def validate(self, where: str = "dataset") -> "Dataset":
+    def validate(self, where: str = "dataset") -> Dataset:
         n = len(self)
         for name, (dtype, tail) in TUPLE_FIELDS.items():
             a = getattr(self, name)
@@ -173,7 +177,7 @@ class Dataset:
             raise DatasetError(f"{where}: non-finite observations or actions")
         return self
 
-    def take(self, index) -> "Dataset":
+    def take(self, index) -> Dataset:
         index = np.asarray(index)
         return dataclasses.replace(self, **{k: v[index] for k, v in self.arrays().items()})
 
@@ -294,8 +298,10 @@ def _pool_survivors(rollouts: list[dict], n: int, seed: int) -> dict:
     keep = ~joined["episode_fell"]
     rng = np.random.default_rng([seed, len(rollouts)])
     index = np.stack([np.sort(rng.choice(np.flatnonzero(row), n, replace=False)) for row in keep])
-    return {k: np.take_along_axis(v, index.reshape(index.shape + (1,) * (v.ndim - 2)), axis=1)
-            for k, v in joined.items()}
+    return {
+        k: np.take_along_axis(v, index.reshape(index.shape + (1,) * (v.ndim - 2)), axis=1)
+        for k, v in joined.items()
+    }
 
 
 def _speed_set_axes(env_params: env_lib.EnvParams):
@@ -392,7 +398,7 @@ class Relabelling:
     tuples_per_speed: int = 600  # per round, at each speed of the grid
     perturbed: bool = False  # the learner visits its states under the four robustness conditions
 
-    def validate(self) -> "Relabelling":
+    def validate(self) -> Relabelling:
         if int(self.rounds) < 0:
             raise CollectionError(f"relabelling rounds must be >= 0, got {self.rounds}")
         if int(self.tuples_per_speed) < 1:
@@ -407,8 +413,14 @@ class Relabelling:
         """Round k's collection: visit's speeds, robots and horizon, this config's tuples and
         conditions, the learner's own action std, a seed of its own. Every visited state counts,
         falls included: the states before a fall are where the learner needs the guide most."""
-        return dataclasses.replace(visit, tuples_per_speed=self.tuples_per_speed, conditions=self.conditions,
-                                   action_std=None, survived_only=False, seed=visit.seed + 1000 * round_index)
+        return dataclasses.replace(
+            visit,
+            tuples_per_speed=self.tuples_per_speed,
+            conditions=self.conditions,
+            action_std=None,
+            survived_only=False,
+            seed=visit.seed + 1000 * round_index,
+        )
 
 
 def relabel(
@@ -425,8 +437,13 @@ def relabel(
     unless cfg.action_std says otherwise, under cfg.conditions), labelled with the guide's mean
     action. Its sources say whose states, whose labels, and the round."""
     visited = collect(env_params, learner, cfg, max_rollouts=max_rollouts)
-    marks = {"mode": "relabelled", "visit_mode": cfg.mode, "states_of": states_of, "labels_of": labels_of,
-             "round": int(round_index)}
+    marks = {
+        "mode": "relabelled",
+        "visit_mode": cfg.mode,
+        "states_of": states_of,
+        "labels_of": labels_of,
+        "round": int(round_index),
+    }
     return relabelled(visited, guide, marks)
 
 
@@ -508,8 +525,9 @@ def save_dataset(path: str | Path, dataset: Dataset, metadata: dict | None = Non
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    flat, header = npzfile.read(path, schema=DATASET_SCHEMA, checksum=networks.checksum,
-                                error=DatasetError, what="dataset file")
+    flat, header = npzfile.read(
+        path, schema=DATASET_SCHEMA, checksum=networks.checksum, error=DatasetError, what="dataset file"
+    )
     layout_ok = header.get("obs_layout") in (OBS_LAYOUT, *LEGACY_OBS_LAYOUTS)
     if not layout_ok or header.get("obs_size") != cm.OBS_SIZE:
         raise DatasetError(

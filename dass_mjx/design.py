@@ -35,20 +35,24 @@ import hashlib
 import json
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jp
 import numpy as np
 
 import cassie_model as cm
-from dass_mjx import dass
+from dass_mjx import dass, networks, ppo, provenance, train
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, ppo, provenance, train
 
-ALL_GAITS = ("in_place", "backward", "forward", "fast")  # env.gait_index: first gait whose range holds the speed
+ALL_GAITS = (
+    "in_place",
+    "backward",
+    "forward",
+    "fast",
+)  # env.gait_index: first gait whose range holds the speed
 STAGE_FILE = "stage.json"
 PENDING_FILE = "pending.json"
 CYCLE = env_lib.PHASES  # control steps per gait cycle
@@ -73,7 +77,9 @@ def read_record(path: Path) -> dict:
     try:
         record = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise StageChanged(f"{path}: not a readable stage record ({err}); move it away or use another --out") from err
+        raise StageChanged(
+            f"{path}: not a readable stage record ({err}); move it away or use another --out"
+        ) from err
     if not isinstance(record, dict):
         raise StageChanged(f"{path}: a stage record is a JSON object, found {type(record).__name__}")
     return record
@@ -101,8 +107,11 @@ def saved_config(stage_dir: Path) -> dict | None:
 def config_diff(old, new, prefix: str = "") -> list[str]:
     """Dotted paths where two JSON configs differ."""
     if isinstance(old, dict) and isinstance(new, dict):
-        return [d for k in sorted(set(old) | set(new), key=str)
-                for d in config_diff(old.get(k), new.get(k), f"{prefix}{k}.")]
+        return [
+            d
+            for k in sorted(set(old) | set(new), key=str)
+            for d in config_diff(old.get(k), new.get(k), f"{prefix}{k}.")
+        ]
     return [] if old == new else [prefix.rstrip(".") or "(the whole config)"]
 
 
@@ -115,8 +124,9 @@ def set_aside(stage_dir: Path) -> Path:
     return aside
 
 
-def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print,
-              rerun_changed: bool = False) -> dict:
+def run_stage(
+    root: Path, name: str, config: dict, fn: Callable[[Path], dict], log=print, rerun_changed: bool = False
+) -> dict:
     """Run fn(stage_dir) -> {"outputs": [file names], "datasets": [file names] (optional), ...summary}
     unless the stage is current.
 
@@ -133,20 +143,30 @@ def run_stage(root: Path, name: str, config: dict, fn: Callable[[Path], dict], l
     pending = stage_dir / PENDING_FILE
     saved = saved_config(stage_dir) if stage_dir.exists() else None
     if stage_dir.exists() and _jsonable(saved) != _jsonable(config):
-        why = (f"it was made with another config (differs in {', '.join(config_diff(saved, _jsonable(config))[:6])})"
-               if saved is not None else "it holds files no stage recorded")
+        why = (
+            f"it was made with another config (differs in {', '.join(config_diff(saved, _jsonable(config))[:6])})"
+            if saved is not None
+            else "it holds files no stage recorded"
+        )
         if not rerun_changed:
-            raise StageChanged(f"stage {name}: {stage_dir} is not this run's: {why}. Pass --rerun-changed to run it "
-                               f"again (its folder is moved aside, not deleted), or use another --out")
+            raise StageChanged(
+                f"stage {name}: {stage_dir} is not this run's: {why}. Pass --rerun-changed to run it "
+                f"again (its folder is moved aside, not deleted), or use another --out"
+            )
         log(f"[{name}] {why}: moved to {set_aside(stage_dir)}")
     stage_dir.mkdir(parents=True, exist_ok=True)
     provenance.write_text_atomic(pending, json.dumps(_jsonable(config), indent=1))
     log(f"[{name}] running")
     start = time.perf_counter()
     result = fn(stage_dir)
-    record = {"config": _jsonable(config), "outputs": list(result.pop("outputs")),
-              "datasets": list(result.pop("datasets", ())), "summary": _jsonable(result),
-              "wall_s": time.perf_counter() - start, "device": provenance.device_description()}
+    record = {
+        "config": _jsonable(config),
+        "outputs": list(result.pop("outputs")),
+        "datasets": list(result.pop("datasets", ())),
+        "summary": _jsonable(result),
+        "wall_s": time.perf_counter() - start,
+        "device": provenance.device_description(),
+    }
     missing = [o for o in record["outputs"] + record["datasets"] if not (stage_dir / o).exists()]
     if missing:
         raise RuntimeError(f"stage {name} did not write the files it named: {missing}")
@@ -191,8 +211,16 @@ def speed_grid(lo: float, hi: float, step: float) -> tuple[float, ...]:
     return tuple(round(lo + i * step, 3) for i in range(int(round((hi - lo) / step)) + 1))
 
 
-def collect_grid(env_params, policies: Callable[[float], networks.Policy], speeds, keep: int, c: Collection,
-                 seed: int, action_std: float | None = None, source: dict | None = None) -> dass.Dataset:
+def collect_grid(
+    env_params,
+    policies: Callable[[float], networks.Policy],
+    speeds,
+    keep: int,
+    c: Collection,
+    seed: int,
+    action_std: float | None = None,
+    source: dict | None = None,
+) -> dass.Dataset:
     """`keep` DASS tuples per speed, one dass.collect call per speed (one compiled program).
 
     policies: speed -> padded policy (several experts may cover one grid, e.g. in place at 0 m/s)."""
@@ -200,8 +228,15 @@ def collect_grid(env_params, policies: Callable[[float], networks.Policy], speed
         raise ValueError(f"{keep} tuples per speed asked, the collection gives {c.per_call}")
     sets = []
     for i, s in enumerate(speeds):
-        cfg = dass.CollectConfig(speeds=(float(s),), tuples_per_speed=c.per_call, envs_per_speed=c.envs_per_speed,
-                                 steps=c.steps, action_std=action_std, survived_only=c.survived_only, seed=seed + i)
+        cfg = dass.CollectConfig(
+            speeds=(float(s),),
+            tuples_per_speed=c.per_call,
+            envs_per_speed=c.envs_per_speed,
+            steps=c.steps,
+            action_std=action_std,
+            survived_only=c.survived_only,
+            seed=seed + i,
+        )
         data = dass.collect(env_params, policies(float(s)), cfg, source, max_rollouts=MAX_ROLLOUTS)
         sets.append(dass.subset(data, keep, seed + i))
     return dass.union(sets)
@@ -214,7 +249,9 @@ def episodes_at(env_params, policy, speeds, batch: int, steps: int, seed: int = 
     parts = []
     for i in range(0, len(padded), batch):
         tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(padded[i : i + batch]))
-        parts.append(eval_lib.run_episodes(env_params, policy, jax.random.PRNGKey(seed + i), batch, steps, tasks))
+        parts.append(
+            eval_lib.run_episodes(env_params, policy, jax.random.PRNGKey(seed + i), batch, steps, tasks)
+        )
     joined = {k: np.concatenate([p[k] for p in parts], axis=1 if k == "foot_height" else 0) for k in parts[0]}
     n = len(speeds)
     return {k: (v[:, :n] if k == "foot_height" else v[:n]) for k, v in joined.items()}
@@ -239,13 +276,19 @@ def foot_lift_per_cycle(foot_height: np.ndarray, steps_alive: np.ndarray) -> np.
 
 def gait_measures(ep: dict) -> dict:
     lift = foot_lift_per_cycle(ep["foot_height"], ep["steps"])
-    return {"foot_lift_per_cycle_m": float(np.nanmean(lift)) if np.isfinite(lift).any() else 0.0,
-            "pelvis_angvel": float(np.mean(ep["pelvis_angvel"])), "fall_rate": float(np.mean(ep["fell"])),
-            "mean_speed": float(np.mean(ep["mean_speed"])), "mean_tracking": float(np.mean(ep["mean_tracking"]))}
+    return {
+        "foot_lift_per_cycle_m": float(np.nanmean(lift)) if np.isfinite(lift).any() else 0.0,
+        "pelvis_angvel": float(np.mean(ep["pelvis_angvel"])),
+        "fall_rate": float(np.mean(ep["fell"])),
+        "mean_speed": float(np.mean(ep["mean_speed"])),
+        "mean_tracking": float(np.mean(ep["mean_tracking"])),
+    }
 
 
 def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: int = 0) -> dict:
-    r = eval_lib.robustness(env_params, policy, jax.random.PRNGKey(7000 + seed), episodes, speeds=speeds, steps=steps)
+    r = eval_lib.robustness(
+        env_params, policy, jax.random.PRNGKey(7000 + seed), episodes, speeds=speeds, steps=steps
+    )
     return {name: {"mean": v["mean"], "std": v["std"], "fall_rate": v["fall_rate"]} for name, v in r.items()}
 
 
@@ -306,14 +349,21 @@ class Iteration:
     dass_weight_final: float | None = None
 
     def env_config(self) -> env_lib.EnvConfig:
-        return env_lib.EnvConfig(gaits=ALL_GAITS, speed_range=tuple(self.speed_range), reward=tuple(self.reward),
-                                 min_reward=self.min_reward)
+        return env_lib.EnvConfig(
+            gaits=ALL_GAITS,
+            speed_range=tuple(self.speed_range),
+            reward=tuple(self.reward),
+            min_reward=self.min_reward,
+        )
 
     def spec(self) -> dict:
         """The iteration as a stage config. Fields beyond the paper's method appear only when set, so
         a stage of the paper's method keeps the config it was made with, and stays current."""
         out = dataclasses.asdict(self)
-        beyond_paper = {"relabelling": self.relabelling.rounds == 0, "dass_weight_final": self.dass_weight_final is None}
+        beyond_paper = {
+            "relabelling": self.relabelling.rounds == 0,
+            "dass_weight_final": self.dass_weight_final is None,
+        }
         return {k: v for k, v in out.items() if not beyond_paper.get(k, False)}
 
 
@@ -337,15 +387,32 @@ def guide_speeds(dataset: dass.Dataset) -> tuple[float, ...]:
     return tuple(sorted({round(float(s), 3) for s in np.unique(dataset.speed)}))
 
 
-def relabel_grid(r: Relabeller, learner: networks.Policy, speeds, keep: int, round_index: int, seed: int,
-                 states_of: str, conditions: tuple[str, ...] = ()) -> dass.Dataset:
+def relabel_grid(
+    r: Relabeller,
+    learner: networks.Policy,
+    speeds,
+    keep: int,
+    round_index: int,
+    seed: int,
+    states_of: str,
+    conditions: tuple[str, ...] = (),
+) -> dass.Dataset:
     """One round: `keep` of the learner's states per speed, labelled by that speed's guide (one
     dass.relabel per speed at the collection's shape, so guide collection and rounds share a program)."""
     c, sets = r.collection, []
     for i, s in enumerate(speeds):
-        cfg = dass.CollectConfig(speeds=(float(s),), tuples_per_speed=c.per_call, envs_per_speed=c.envs_per_speed,
-                                 steps=c.steps, survived_only=False, conditions=conditions, seed=seed + i)
-        data = dass.relabel(r.env_params, learner, r.guides(float(s)), cfg, round_index, states_of, r.names(float(s)))
+        cfg = dass.CollectConfig(
+            speeds=(float(s),),
+            tuples_per_speed=c.per_call,
+            envs_per_speed=c.envs_per_speed,
+            steps=c.steps,
+            survived_only=False,
+            conditions=conditions,
+            seed=seed + i,
+        )
+        data = dass.relabel(
+            r.env_params, learner, r.guides(float(s)), cfg, round_index, states_of, r.names(float(s))
+        )
         sets.append(dass.subset(data, keep, seed + i))
     return dass.union(sets)
 
@@ -356,18 +423,26 @@ def check_relabelling(it: Iteration, iterations: int, relabeller: Relabeller | N
     if not rl.rounds:
         return
     if it.fine_tune or it.dass_weight <= 0:
-        raise ValueError("relabelling.rounds > 0 needs a DASS-guided iteration (dass_weight > 0, no fine_tune)")
+        raise ValueError(
+            "relabelling.rounds > 0 needs a DASS-guided iteration (dass_weight > 0, no fine_tune)"
+        )
     if relabeller is None:
         raise ValueError("relabelling.rounds > 0 needs a Relabeller: who labels the learner's states")
     if iterations < rl.rounds + 1:
-        raise ValueError(f"relabelling.rounds {rl.rounds} needs at least rounds + 1 = {rl.rounds + 1} PPO "
-                         f"iterations, got {iterations}")
+        raise ValueError(
+            f"relabelling.rounds {rl.rounds} needs at least rounds + 1 = {rl.rounds + 1} PPO "
+            f"iterations, got {iterations}"
+        )
     if rl.tuples_per_speed > relabeller.collection.per_call:
-        raise ValueError(f"relabelling.tuples_per_speed {rl.tuples_per_speed} exceeds the collection's per_call "
-                         f"{relabeller.collection.per_call}")
+        raise ValueError(
+            f"relabelling.tuples_per_speed {rl.tuples_per_speed} exceeds the collection's per_call "
+            f"{relabeller.collection.per_call}"
+        )
     if rl.perturbed and relabeller.collection.envs_per_speed % len(rl.conditions):
-        raise ValueError(f"relabelling.perturbed: the collection's envs_per_speed "
-                         f"{relabeller.collection.envs_per_speed} does not split across {len(rl.conditions)} conditions")
+        raise ValueError(
+            f"relabelling.perturbed: the collection's envs_per_speed "
+            f"{relabeller.collection.envs_per_speed} does not split across {len(rl.conditions)} conditions"
+        )
 
 
 def round_path(run_dir: Path, k: int) -> Path:
@@ -383,8 +458,10 @@ def saved_rounds(run_dir: Path, boundaries: tuple[int, ...], upto: int) -> int:
             break
         saved = dass.dataset_header(round_path(run_dir, k)).get("metadata", {}).get("boundary")
         if saved != b:
-            raise ValueError(f"{round_path(run_dir, k)} is round {k} of a run split at PPO iteration {saved}, "
-                             f"this run's round {k} is at {b}: use another run folder")
+            raise ValueError(
+                f"{round_path(run_dir, k)} is round {k} of a run split at PPO iteration {saved}, "
+                f"this run's round {k} is at {b}: use another run folder"
+            )
         done = k
     return done
 
@@ -402,8 +479,15 @@ def latest_checkpoint(run_dir: Path) -> int:
     return max(steps, default=0)
 
 
-def relabel_hook(it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path, r: Relabeller,
-                 capacity: int, done: int):
+def relabel_hook(
+    it: Iteration,
+    cfg: train.TrainConfig,
+    base: dass.Dataset,
+    run_dir: Path,
+    r: Relabeller,
+    capacity: int,
+    done: int,
+):
     """train.train's dass_hook: once a round boundary is passed, relabel the learner's states (or read
     back the saved round) and return the grown guide, in the fixed-capacity buffer; None otherwise.
     `done`: the rounds already in the guide the run starts with."""
@@ -420,32 +504,56 @@ def relabel_hook(it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_
         for k in range(state["done"] + 1, due + 1):
             if saved_rounds(run_dir, boundaries, boundaries[k - 1]) < k:
                 learner = ts.policy(cfg.ppo.actor_hidden)
-                more = relabel_grid(r, learner, speeds, rl.tuples_per_speed, k, cfg.seed + 1000 * k,
-                                    f"learner at PPO iteration {record['iteration']} of {run_dir}", rl.conditions)
+                more = relabel_grid(
+                    r,
+                    learner,
+                    speeds,
+                    rl.tuples_per_speed,
+                    k,
+                    cfg.seed + 1000 * k,
+                    f"learner at PPO iteration {record['iteration']} of {run_dir}",
+                    rl.conditions,
+                )
                 round_path(run_dir, k).parent.mkdir(parents=True, exist_ok=True)
-                dass.save_dataset(round_path(run_dir, k), more,
-                                  {"round": k, "boundary": boundaries[k - 1], "iteration": record["iteration"]})
+                dass.save_dataset(
+                    round_path(run_dir, k),
+                    more,
+                    {"round": k, "boundary": boundaries[k - 1], "iteration": record["iteration"]},
+                )
         state["done"] = due
         return dass.to_dass_data(guide_after(base, run_dir, due), capacity)
 
     return hook
 
 
-def iteration_train_config(it: Iteration, base: train.TrainConfig, init_hidden: tuple[int, ...] | None) -> train.TrainConfig:
+def iteration_train_config(
+    it: Iteration, base: train.TrainConfig, init_hidden: tuple[int, ...] | None
+) -> train.TrainConfig:
     """The run's TrainConfig: the preset's PPO with the iteration's weights; dass_batch matches the
     minibatch (the paper's 1:1 DASS to on-policy balance). Fine-tuning keeps the previous actor's size."""
     p = base.ppo
-    p = dataclasses.replace(p, dass_weight=0.0 if it.fine_tune else it.dass_weight,
-                            dass_batch=p.minibatch_size,
-                            actor_hidden=tuple(init_hidden) if it.fine_tune else p.actor_hidden)
+    p = dataclasses.replace(
+        p,
+        dass_weight=0.0 if it.fine_tune else it.dass_weight,
+        dass_batch=p.minibatch_size,
+        actor_hidden=tuple(init_hidden) if it.fine_tune else p.actor_hidden,
+    )
     final = None if it.fine_tune else it.dass_weight_final
     return dataclasses.replace(base, env=it.env_config(), ppo=p, dass_weight_final=final)
 
 
-def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, previous: networks.Policy | None,
-                     dass_set: dass.Dataset | None, policy_out: Path, command: str, resume: bool = True,
-                     progress: bool = False, relabeller: Relabeller | None = None
-                     ) -> tuple[networks.Policy, list[dict]]:
+def design_iteration(
+    it: Iteration,
+    base: train.TrainConfig,
+    out_dir: Path,
+    previous: networks.Policy | None,
+    dass_set: dass.Dataset | None,
+    policy_out: Path,
+    command: str,
+    resume: bool = True,
+    progress: bool = False,
+    relabeller: Relabeller | None = None,
+) -> tuple[networks.Policy, list[dict]]:
     """Train the iteration's policy (train.train: resumable) and save it with its provenance.
 
     With it.relabelling.rounds > 0, `relabeller` says who labels the learner's states each round."""
@@ -460,23 +568,37 @@ def design_iteration(it: Iteration, base: train.TrainConfig, out_dir: Path, prev
         data = dass.to_dass_data(dass_set)
     if it.relabelling.rounds:
         data, hook, guide = relabelled_guide(it, cfg, dass_set, Path(out_dir), relabeller, resume)
-    ts, _ = train.train(cfg, out_dir, resume=resume, dass=data, progress=progress,
-                        init_policy=previous if it.fine_tune else None, **({"dass_hook": hook} if hook else {}))
+    ts, _ = train.train(
+        cfg,
+        out_dir,
+        resume=resume,
+        dass=data,
+        progress=progress,
+        init_policy=previous if it.fine_tune else None,
+        **({"dass_hook": hook} if hook else {}),
+    )
     # The log holds every sitting's iterations; a resumed run returns only its own.
-    history = [json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line]
+    history = [
+        json.loads(line) for line in (Path(out_dir) / "metrics.jsonl").read_text().splitlines() if line
+    ]
     policy = ts.policy(cfg.ppo.actor_hidden)
     if it.relabelling.rounds:  # the guide the run ended with (a run stopped by its time budget: fewer rounds)
         boundaries = round_boundaries(cfg.iterations, it.relabelling.rounds)
-        guide = guide_after(dass_set, Path(out_dir), saved_rounds(Path(out_dir), boundaries, int(ts.iteration)))
-    extra = {"iteration": it.spec(),
-             "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None,
-             **({"relabelled_guide_checksum": guide.checksum()} if it.relabelling.rounds else {})}
+        guide = guide_after(
+            dass_set, Path(out_dir), saved_rounds(Path(out_dir), boundaries, int(ts.iteration))
+        )
+    extra = {
+        "iteration": it.spec(),
+        "dass_checksum": dass_set.checksum() if dass_set is not None and not it.fine_tune else None,
+        **({"relabelled_guide_checksum": guide.checksum()} if it.relabelling.rounds else {}),
+    }
     provenance.save_trained_policy(policy_out, policy, cfg, history, command=command, extra=extra)
     return policy, history
 
 
-def relabelled_guide(it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path,
-                     r: Relabeller, resume: bool):
+def relabelled_guide(
+    it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path, r: Relabeller, resume: bool
+):
     """(initial DASS data, dass_hook, guide) of a run with relabelling rounds: a resumed run starts
     from the guide it had at its checkpoint, rebuilt from the saved rounds."""
     rl = it.relabelling
@@ -510,7 +632,10 @@ def plot_pelvis_angvel(series: dict, path: Path, dt: float) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name, w in series.items():
         ax.plot(np.arange(len(w)) * dt, w, label=name)
-    ax.set_xlabel("time in the gait cycle (s), two cycles"), ax.set_ylabel("|pelvis angular velocity| (rad/s)")
+    (
+        ax.set_xlabel("time in the gait cycle (s), two cycles"),
+        ax.set_ylabel("|pelvis angular velocity| (rad/s)"),
+    )
     ax.legend()
     fig.tight_layout(), fig.savefig(path, dpi=110), plt.close(fig)
     return path
@@ -566,6 +691,9 @@ def robustness_markdown(rows: dict) -> str:
     conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
     lines = ["| policy | " + " | ".join(conditions) + " |", "|---" * (len(conditions) + 1) + "|"]
     for name, row in rows.items():
-        cells = [f"{row[c]['mean']:.1f} +- {row[c]['std']:.1f} (falls {row[c]['fall_rate']:.2f})" for c in conditions]
+        cells = [
+            f"{row[c]['mean']:.1f} +- {row[c]['std']:.1f} (falls {row[c]['fall_rate']:.2f})"
+            for c in conditions
+        ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

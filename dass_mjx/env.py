@@ -23,6 +23,7 @@ from mujoco import mjx
 import cassie_model as cm
 from dass_mjx import reference as ref_lib
 from dass_mjx import rewards as rewards_lib
+from dass_mjx.errors import ConfigError
 from dass_mjx.geometry import quat_mul, rotate_z, yaw_quat
 
 PHASES = ref_lib.CYCLE_PHASES
@@ -37,27 +38,28 @@ def _reference_joints(motor_addr, passive_addr) -> np.ndarray:
     """qpos or qvel addresses of cm.REFERENCE_JOINT_PARTS, per leg."""
     per_motor, per_passive = len(cm.MOTOR_PARTS), len(cm.OBSERVED_PASSIVE_PARTS)
     motors = np.array([i for i, p in enumerate(cm.MOTOR_PARTS) if p not in cm.OBSERVED_PASSIVE_PARTS])
-    return np.concatenate([np.r_[motor_addr[per_motor * s + motors],
-                                 passive_addr[per_passive * s : per_passive * (s + 1)]]
-                           for s in range(len(cm.SIDES))])
+    return np.concatenate(
+        [
+            np.r_[motor_addr[per_motor * s + motors], passive_addr[per_passive * s : per_passive * (s + 1)]]
+            for s in range(len(cm.SIDES))
+        ]
+    )
 
 
 # Reference part of the observation, as (q)pos/(q)vel addresses per block: qpos without pelvis x/y,
 # and qvel, at the reference joints.
 _REF_ADDRESSES = {
-    "ref_pelvis_height": np.array([2]), "ref_pelvis_orientation": np.arange(3, 7),
+    "ref_pelvis_height": np.array([2]),
+    "ref_pelvis_orientation": np.arange(3, 7),
     "ref_joint_pos": _reference_joints(_L.motor_qpos, _L.passive_qpos),
-    "ref_pelvis_lin_vel": np.arange(0, 3), "ref_pelvis_ang_vel": np.arange(3, 6),
+    "ref_pelvis_lin_vel": np.arange(0, 3),
+    "ref_pelvis_ang_vel": np.arange(3, 6),
     "ref_joint_vel": _reference_joints(_L.motor_qvel, _L.passive_qvel),
 }
 assert [(n, len(_REF_ADDRESSES[n])) for n, _ in cm.REFERENCE_OBS_BLOCKS] == list(cm.REFERENCE_OBS_BLOCKS)
 _REF_NAMES = [n for n, _ in cm.REFERENCE_OBS_BLOCKS]
 REF_QPOS_OBS = np.concatenate([_REF_ADDRESSES[n] for n in _REF_NAMES if n in cm.REFERENCE_QPOS_BLOCKS])
 REF_QVEL_OBS = np.concatenate([_REF_ADDRESSES[n] for n in _REF_NAMES if n not in cm.REFERENCE_QPOS_BLOCKS])
-
-
-class ConfigError(ValueError):
-    """A configuration value is out of range; the message names the field."""
 
 
 # Fields of EnvConfig that the step reads from arrays of EnvParams, never from params.cfg: a jitted
@@ -91,7 +93,7 @@ class EnvConfig:
     push_period: float = 3.0  # s
     clearance_height: float = 0.20  # m, swing apex the foot-clearance reward asks for
 
-    def validate(self) -> "EnvConfig":
+    def validate(self) -> EnvConfig:
         for g in self.gaits:
             if g not in ref_lib.GAITS:
                 raise ConfigError(f"gaits: unknown gait {g!r}; expected any of {sorted(ref_lib.GAITS)}")
@@ -104,23 +106,35 @@ class EnvConfig:
             if name == "speed_range" and (len(value) != 2 or value[0] > value[1]):
                 raise ConfigError(f"speed_range must be (low, high) with low <= high, got {value}")
             if min(value) < lo - 1e-9 or max(value) > hi + 1e-9:
-                raise ConfigError(f"{name} {value} lies outside the gaits' speed range [{lo}, {hi}] of {self.gaits}")
+                raise ConfigError(
+                    f"{name} {value} lies outside the gaits' speed range [{lo}, {hi}] of {self.gaits}"
+                )
         for term, _ in self.reward:
             if term not in rewards_lib.TERMS:
-                raise ConfigError(f"reward: unknown term {term!r}; expected any of {sorted(rewards_lib.TERMS)}")
+                raise ConfigError(
+                    f"reward: unknown term {term!r}; expected any of {sorted(rewards_lib.TERMS)}"
+                )
         if len({term for term, _ in self.reward}) != len(self.reward):
             raise ConfigError(f"reward: a term appears twice in {self.reward}")
         if self.speeds is not None and len(self.speeds) > MAX_SPEEDS:
             raise ConfigError(f"speeds: at most {MAX_SPEEDS} commanded speeds, got {len(self.speeds)}")
         if self.model_variant not in cm.VARIANTS:
             raise ConfigError(f"model_variant must be one of {cm.VARIANTS}, got {self.model_variant!r}")
-        positive = {"control_dt": self.control_dt, "max_steps": self.max_steps, "push_period": self.push_period,
-                    "pelvis_mass_scale": self.pelvis_mass_scale}
+        positive = {
+            "control_dt": self.control_dt,
+            "max_steps": self.max_steps,
+            "push_period": self.push_period,
+            "pelvis_mass_scale": self.pelvis_mass_scale,
+        }
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0, got {value}")
-        non_negative = {"push_duration": self.push_duration, "action_noise": self.action_noise,
-                        "obs_noise": self.obs_noise, "obs_delay_ms": self.obs_delay_ms}
+        non_negative = {
+            "push_duration": self.push_duration,
+            "action_noise": self.action_noise,
+            "obs_noise": self.obs_noise,
+            "obs_delay_ms": self.obs_delay_ms,
+        }
         for name, value in non_negative.items():
             if value < 0:
                 raise ConfigError(f"{name} must be >= 0, got {value}")
@@ -191,7 +205,9 @@ class EnvState:
     task: Task
     prev_motor_vel: jax.Array
     swing_apex: jax.Array  # (2,) highest foot height since each foot last touched the ground
-    cycle_lift: jax.Array  # (2,) highest foot height in this gait cycle; inf in the cycle a reset enters mid-way
+    cycle_lift: (
+        jax.Array
+    )  # (2,) highest foot height in this gait cycle; inf in the cycle a reset enters mid-way
     rng: jax.Array
     # Logging: the return/length of the last finished episode of this robot, and counters.
     episode_return: jax.Array
@@ -250,8 +266,14 @@ def program_params(params: EnvParams) -> EnvParams:
 def default_task(params: EnvParams, speed) -> Task:
     cfg = params.cfg
     f = lambda x: jp.asarray(x, dtype=jp.float32)  # noqa: E731
-    return Task(f(speed), f(cfg.action_noise), f(cfg.pelvis_mass_scale), f(cfg.push_force), f(cfg.push_duration),
-                f(cfg.push_period))
+    return Task(
+        f(speed),
+        f(cfg.action_noise),
+        f(cfg.pelvis_mass_scale),
+        f(cfg.push_force),
+        f(cfg.push_duration),
+        f(cfg.push_period),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,32 +317,38 @@ def _in_layout_order(blocks: dict, layout) -> jax.Array:
 
 
 def robot_observation(qpos, qvel, accel, yaw):
-    return _in_layout_order({
-        "pelvis_height": qpos[2:3],
-        "pelvis_orientation": quat_mul(yaw_quat(-yaw), qpos[3:7]),  # relative to the target heading
-        "motor_pos": qpos[_L.motor_qpos],
-        "pelvis_lin_vel": rotate_z(qvel[0:3], -yaw),  # world velocity in the heading frame
-        "pelvis_ang_vel": qvel[3:6],
-        "motor_vel": qvel[_L.motor_qvel],
-        "pelvis_accel": accel,
-        "passive_pos": qpos[_L.passive_qpos],
-        "passive_vel": qvel[_L.passive_qvel],
-    }, cm.ROBOT_OBS_BLOCKS)
+    return _in_layout_order(
+        {
+            "pelvis_height": qpos[2:3],
+            "pelvis_orientation": quat_mul(yaw_quat(-yaw), qpos[3:7]),  # relative to the target heading
+            "motor_pos": qpos[_L.motor_qpos],
+            "pelvis_lin_vel": rotate_z(qvel[0:3], -yaw),  # world velocity in the heading frame
+            "pelvis_ang_vel": qvel[3:6],
+            "motor_vel": qvel[_L.motor_qvel],
+            "pelvis_accel": accel,
+            "passive_pos": qpos[_L.passive_qpos],
+            "passive_vel": qvel[_L.passive_qvel],
+        },
+        cm.ROBOT_OBS_BLOCKS,
+    )
 
 
 def mirror_robot_observation(o):
     b = {name: o[cm.ROBOT_OBS_SLICES[name]] for name, _ in cm.ROBOT_OBS_BLOCKS}
-    return _in_layout_order({
-        "pelvis_height": b["pelvis_height"],
-        "pelvis_orientation": b["pelvis_orientation"] * jp.array([1.0, -1.0, 1.0, -1.0]),
-        "motor_pos": cm.mirror_motor(b["motor_pos"]),
-        "pelvis_lin_vel": b["pelvis_lin_vel"] * jp.array([1.0, -1.0, 1.0]),
-        "pelvis_ang_vel": b["pelvis_ang_vel"] * jp.array([-1.0, 1.0, -1.0]),
-        "motor_vel": cm.mirror_motor(b["motor_vel"]),
-        "pelvis_accel": b["pelvis_accel"] * jp.array([1.0, -1.0, 1.0]),
-        "passive_pos": b["passive_pos"][cm.MIRROR_PASSIVE_PERM],
-        "passive_vel": b["passive_vel"][cm.MIRROR_PASSIVE_PERM],
-    }, cm.ROBOT_OBS_BLOCKS)
+    return _in_layout_order(
+        {
+            "pelvis_height": b["pelvis_height"],
+            "pelvis_orientation": b["pelvis_orientation"] * jp.array([1.0, -1.0, 1.0, -1.0]),
+            "motor_pos": cm.mirror_motor(b["motor_pos"]),
+            "pelvis_lin_vel": b["pelvis_lin_vel"] * jp.array([1.0, -1.0, 1.0]),
+            "pelvis_ang_vel": b["pelvis_ang_vel"] * jp.array([-1.0, 1.0, -1.0]),
+            "motor_vel": cm.mirror_motor(b["motor_vel"]),
+            "pelvis_accel": b["pelvis_accel"] * jp.array([1.0, -1.0, 1.0]),
+            "passive_pos": b["passive_pos"][cm.MIRROR_PASSIVE_PERM],
+            "passive_vel": b["passive_vel"][cm.MIRROR_PASSIVE_PERM],
+        },
+        cm.ROBOT_OBS_BLOCKS,
+    )
 
 
 def reference_observation(ref_qpos, ref_qvel, yaw, mirrored):
@@ -375,7 +403,11 @@ def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
     if task is None:
         task = default_task(params, sample_speed(params, k_speed))
     phase = jax.random.randint(k_phase, (), 0, PHASES)
-    yaw = jax.random.uniform(k_yaw, (), minval=-jp.pi, maxval=jp.pi) if params.cfg.random_yaw else jp.float32(0.0)
+    yaw = (
+        jax.random.uniform(k_yaw, (), minval=-jp.pi, maxval=jp.pi)
+        if params.cfg.random_yaw
+        else jp.float32(0.0)
+    )
     cycle, origin = jp.int32(0), jp.zeros(2)
     qpos, qvel = reference_state(params, task.speed, phase, cycle, yaw, origin)
     # Start each episode with the reference's origin under the robot: x offset of this phase removed.
@@ -386,12 +418,27 @@ def reset(params: EnvParams, key, task: Task | None = None) -> EnvState:
     robot_obs = robot_observation(data.qpos, data.qvel, data.sensordata[_ACCEL], yaw)
     zero = jp.float32(0.0)
     return EnvState(
-        data=data, obs=observe(params, robot_obs, phase, cycle, yaw, origin, task.speed), reward=zero,
-        done=jp.bool_(False), truncated=jp.bool_(False), step_count=jp.int32(0), phase=phase, cycle=cycle, yaw=yaw,
-        origin=origin, task=task, prev_motor_vel=data.qvel[_L.motor_qvel], swing_apex=jp.zeros(2),
-        cycle_lift=jp.full(2, jp.inf, jp.float32), rng=k_next,
-        episode_return=zero, episode_length=jp.int32(0), last_return=zero, last_length=jp.int32(0),
-        episodes_done=jp.int32(0), nan_resets=jp.int32(0),
+        data=data,
+        obs=observe(params, robot_obs, phase, cycle, yaw, origin, task.speed),
+        reward=zero,
+        done=jp.bool_(False),
+        truncated=jp.bool_(False),
+        step_count=jp.int32(0),
+        phase=phase,
+        cycle=cycle,
+        yaw=yaw,
+        origin=origin,
+        task=task,
+        prev_motor_vel=data.qvel[_L.motor_qvel],
+        swing_apex=jp.zeros(2),
+        cycle_lift=jp.full(2, jp.inf, jp.float32),
+        rng=k_next,
+        episode_return=zero,
+        episode_length=jp.int32(0),
+        last_return=zero,
+        last_length=jp.int32(0),
+        episodes_done=jp.int32(0),
+        nan_resets=jp.int32(0),
         info={"speed_forward": zero, "foot_lift": jp.zeros(2), "tracking": zero},
     )
 
@@ -454,9 +501,18 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     lift_now = jp.maximum(state.cycle_lift, step_high)
     cycle_end = cycle != state.cycle
     inputs = rewards_lib.RewardInputs(
-        qpos=data.qpos, qvel=data.qvel, ref_qpos=ref_q, ref_qvel=ref_v, yaw=state.yaw, speed=state.task.speed,
-        motor_accel=(motor_vel - state.prev_motor_vel) / cfg.control_dt, touchdown=on_ground & (state.swing_apex > 0.03),
-        swing_apex=apex_now, cycle_end=cycle_end, cycle_lift=lift_now, clearance_height=params.clearance_height,
+        qpos=data.qpos,
+        qvel=data.qvel,
+        ref_qpos=ref_q,
+        ref_qvel=ref_v,
+        yaw=state.yaw,
+        speed=state.task.speed,
+        motor_accel=(motor_vel - state.prev_motor_vel) / cfg.control_dt,
+        touchdown=on_ground & (state.swing_apex > 0.03),
+        swing_apex=apex_now,
+        cycle_end=cycle_end,
+        cycle_lift=lift_now,
+        clearance_height=params.clearance_height,
     )
     terms = rewards_lib.evaluate_all(inputs)
     reward = jp.where(finite, rewards_lib.weighted_sum(params.reward_weights, terms), 0.0)
@@ -468,14 +524,26 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     done = fell | low_reward | truncated | ~finite
     episode_return = state.episode_return + reward
     return state.replace(
-        data=data, obs=observe(params, robot_obs, phase, cycle, state.yaw, state.origin, state.task.speed),
-        reward=reward, done=done, truncated=truncated & ~(fell | low_reward | ~finite), step_count=step_count,
-        phase=phase, cycle=cycle, prev_motor_vel=motor_vel, swing_apex=jp.where(on_ground, 0.0, apex_now),
-        cycle_lift=jp.where(cycle_end, 0.0, lift_now), rng=rng,
-        episode_return=episode_return, episode_length=state.episode_length + 1,
+        data=data,
+        obs=observe(params, robot_obs, phase, cycle, state.yaw, state.origin, state.task.speed),
+        reward=reward,
+        done=done,
+        truncated=truncated & ~(fell | low_reward | ~finite),
+        step_count=step_count,
+        phase=phase,
+        cycle=cycle,
+        prev_motor_vel=motor_vel,
+        swing_apex=jp.where(on_ground, 0.0, apex_now),
+        cycle_lift=jp.where(cycle_end, 0.0, lift_now),
+        rng=rng,
+        episode_return=episode_return,
+        episode_length=state.episode_length + 1,
         nan_resets=state.nan_resets + (~finite).astype(jp.int32),
-        info={"speed_forward": rotate_z(data.qvel[0:3], -state.yaw)[0], "foot_lift": apex_now,
-              "tracking": terms["tracking"]},
+        info={
+            "speed_forward": rotate_z(data.qvel[0:3], -state.yaw)[0],
+            "foot_lift": apex_now,
+            "tracking": terms["tracking"],
+        },
     )
 
 
@@ -487,10 +555,16 @@ def step_autoreset(params: EnvParams, state: EnvState, action: jax.Array) -> Env
     nxt = step(params, state, action)
     key, k_reset = jax.random.split(nxt.rng)
     fresh = reset(params, k_reset, task=_resample_speed(params, nxt.task, k_reset))
-    keep = dict(reward=nxt.reward, done=nxt.done, truncated=nxt.truncated, info=nxt.info,
-                last_return=jp.where(nxt.done, nxt.episode_return, nxt.last_return),
-                last_length=jp.where(nxt.done, nxt.episode_length, nxt.last_length),
-                episodes_done=nxt.episodes_done + nxt.done.astype(jp.int32), nan_resets=nxt.nan_resets)
+    keep = dict(
+        reward=nxt.reward,
+        done=nxt.done,
+        truncated=nxt.truncated,
+        info=nxt.info,
+        last_return=jp.where(nxt.done, nxt.episode_return, nxt.last_return),
+        last_length=jp.where(nxt.done, nxt.episode_length, nxt.last_length),
+        episodes_done=nxt.episodes_done + nxt.done.astype(jp.int32),
+        nan_resets=nxt.nan_resets,
+    )
     fresh = fresh.replace(rng=key, **keep)
     merged = jax.tree.map(lambda a, b: jp.where(nxt.done, a, b), fresh, nxt.replace(rng=key, **keep))
     return merged

@@ -14,8 +14,15 @@ from dass_mjx import networks
 from dass_mjx.networks import Policy
 
 
-def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: int, steps: int | None = None,
-                 tasks: env_lib.Task | None = None, action_std: float = 0.0):
+def run_episodes(
+    env_params: env_lib.EnvParams,
+    policy: Policy,
+    key,
+    num_envs: int,
+    steps: int | None = None,
+    tasks: env_lib.Task | None = None,
+    action_std: float = 0.0,
+):
     """Run num_envs episodes of up to `steps` control steps; per-episode arrays (numpy).
 
     The deterministic policy acts (action_std 0) unless asked otherwise; perturbations come from
@@ -28,7 +35,9 @@ def run_episodes(env_params: env_lib.EnvParams, policy: Policy, key, num_envs: i
     if steps < 1 or num_envs < 1:
         raise ValueError(f"run_episodes needs steps >= 1 and num_envs >= 1, got {steps} and {num_envs}")
     # program_params: evaluations under another reward or speed command share one compiled program
-    return jax.device_get(_run(env_lib.program_params(env_params), policy, key, num_envs, steps, tasks, action_std))
+    return jax.device_get(
+        _run(env_lib.program_params(env_params), policy, key, num_envs, steps, tasks, action_std)
+    )
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))
@@ -56,16 +65,22 @@ def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
         # The env contains a NaN by keeping the last finite state, whose tracking is still high:
         # a step that went non-finite tracks 0 (its reward is 0 too), and is counted.
         finite_step = nxt.nan_resets == state.nan_resets
-        out = dict(reward=nxt.reward * alive, tracking=nxt.info["tracking"] * alive * finite_step,
-                   speed=nxt.info["speed_forward"] * alive, alive=alive,
-                   non_finite_action=~jp.all(jp.isfinite(action), axis=-1) & alive,
-                   non_finite_state=~finite_step & alive,
-                   pelvis_angvel=jp.linalg.norm(nxt.data.qvel[:, 3:6], axis=-1) * alive,
-                   foot_height=env_lib.foot_heights_batch(nxt.data))
+        out = dict(
+            reward=nxt.reward * alive,
+            tracking=nxt.info["tracking"] * alive * finite_step,
+            speed=nxt.info["speed_forward"] * alive,
+            alive=alive,
+            non_finite_action=~jp.all(jp.isfinite(action), axis=-1) & alive,
+            non_finite_state=~finite_step & alive,
+            pelvis_angvel=jp.linalg.norm(nxt.data.qvel[:, 3:6], axis=-1) * alive,
+            foot_height=env_lib.foot_heights_batch(nxt.data),
+        )
         fell = nxt.done & ~nxt.truncated
         return (nxt, alive & ~nxt.done), (out, fell & alive)
 
-    (_, alive), (out, fell) = jax.lax.scan(one, (state, jp.ones(num_envs, bool)), jax.random.split(k_act, steps))
+    (_, alive), (out, fell) = jax.lax.scan(
+        one, (state, jp.ones(num_envs, bool)), jax.random.split(k_act, steps)
+    )
     n = jp.maximum(out["alive"].sum(0), 1)
     return {
         "speed_command": state.task.speed,
@@ -88,8 +103,10 @@ def _bcast(mask, x):
 
 def split_groups(ep: dict, groups: int) -> list[dict]:
     """Each policy's episodes of a run with a stack of `groups` policies (equal, contiguous groups)."""
-    return [{k: np.split(v, groups, axis=1 if k == "foot_height" else 0)[g] for k, v in ep.items()}
-            for g in range(groups)]
+    return [
+        {k: np.split(v, groups, axis=1 if k == "foot_height" else 0)[g] for k, v in ep.items()}
+        for g in range(groups)
+    ]
 
 
 def per_speed(ep: dict) -> dict:
@@ -97,9 +114,11 @@ def per_speed(ep: dict) -> dict:
     out = {}
     for s in np.unique(ep["speed_command"]):
         rows = ep["speed_command"] == s
-        out[round(float(s), 3)] = {"speed": float(ep["mean_speed"][rows].mean()),
-                                   "tracking": float(ep["mean_tracking"][rows].mean()),
-                                   "fall_rate": float(ep["fell"][rows].mean())}
+        out[round(float(s), 3)] = {
+            "speed": float(ep["mean_speed"][rows].mean()),
+            "tracking": float(ep["mean_tracking"][rows].mean()),
+            "fall_rate": float(ep["fell"][rows].mean()),
+        }
     return out
 
 
@@ -133,8 +152,15 @@ ROBUSTNESS_CONDITIONS = {
 }
 
 
-def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int = 32, seeds: int = 1,
-               speeds=None, steps: int = 400) -> dict:
+def robustness(
+    env_params: env_lib.EnvParams,
+    policy: Policy,
+    key,
+    episodes: int = 32,
+    seeds: int = 1,
+    speeds=None,
+    steps: int = 400,
+) -> dict:
     """All four conditions and all seeds in one batched run: each robot's task carries its condition.
 
     Each seed draws its own batch of `episodes` speeds (from the env's speed set or range, or from
@@ -144,8 +170,15 @@ def robustness(env_params: env_lib.EnvParams, policy: Policy, key, episodes: int
     return robustness_many(env_params, [policy], key, episodes, seeds, speeds, steps)[0]
 
 
-def robustness_many(env_params: env_lib.EnvParams, policies, key, episodes: int = 32, seeds: int = 1,
-                    speeds=None, steps: int = 400) -> list[dict]:
+def robustness_many(
+    env_params: env_lib.EnvParams,
+    policies,
+    key,
+    episodes: int = 32,
+    seeds: int = 1,
+    speeds=None,
+    steps: int = 400,
+) -> list[dict]:
     """robustness() of several policies (of one depth, any widths) in one batched run; each policy
     meets the same robots, so its result is the one robustness() gives it alone."""
     names = list(ROBUSTNESS_CONDITIONS)
@@ -163,8 +196,10 @@ def robustness_many(env_params: env_lib.EnvParams, policies, key, episodes: int 
         out = {}
         for i, name in enumerate(names):
             sl = slice(i * episodes * seeds, (i + 1) * episodes * seeds)
-            out[name] = condition_summary(group["cumulative_reward"][sl].reshape(seeds, episodes),
-                                          group["fell"][sl].reshape(seeds, episodes))
+            out[name] = condition_summary(
+                group["cumulative_reward"][sl].reshape(seeds, episodes),
+                group["fell"][sl].reshape(seeds, episodes),
+            )
         results.append(out)
     return results
 
@@ -186,10 +221,16 @@ def condition_tasks(env_params: env_lib.EnvParams, condition: str, speeds) -> en
 def condition_summary(cumulative: np.ndarray, fell: np.ndarray) -> dict:
     """cumulative, fell: (seeds, episodes). Over all episodes, and across the seeds' means."""
     seed_means = cumulative.mean(axis=1)
-    return {"mean": float(cumulative.mean()), "std": float(cumulative.std()), "fall_rate": float(fell.mean()),
-            "seed_means": [float(m) for m in seed_means], "mean_of_seed_means": float(seed_means.mean()),
-            "std_across_seeds": float(seed_means.std()), "episodes": int(cumulative.size),
-            "seeds": int(cumulative.shape[0])}
+    return {
+        "mean": float(cumulative.mean()),
+        "std": float(cumulative.std()),
+        "fall_rate": float(fell.mean()),
+        "seed_means": [float(m) for m in seed_means],
+        "mean_of_seed_means": float(seed_means.mean()),
+        "std_across_seeds": float(seed_means.std()),
+        "episodes": int(cumulative.size),
+        "seeds": int(cumulative.shape[0]),
+    }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,6 +242,10 @@ class GoalCheck:
     max_speed_error: float = 0.1
 
     def passed(self, summary: dict) -> bool:
-        return (summary["fall_rate"] <= self.max_fall_rate and summary["mean_step_tracking_reward"] >= self.min_tracking
-                and summary["mean_speed_error"] <= self.max_speed_error
-                and summary.get("non_finite_actions", 0) == 0 and summary.get("non_finite_episodes", 0) == 0)
+        return (
+            summary["fall_rate"] <= self.max_fall_rate
+            and summary["mean_step_tracking_reward"] >= self.min_tracking
+            and summary["mean_speed_error"] <= self.max_speed_error
+            and summary.get("non_finite_actions", 0) == 0
+            and summary.get("non_finite_episodes", 0) == 0
+        )

@@ -23,10 +23,8 @@ import numpy as np
 
 import cassie_model as cm
 from dass_mjx import env as env_lib
-from dass_mjx import networks
+from dass_mjx import networks, rewards, runtime
 from dass_mjx import reference as ref_lib
-from dass_mjx import rewards
-from dass_mjx import runtime
 
 DEFAULT_GAITS = ("forward",)
 
@@ -51,10 +49,11 @@ def reference_mirror_tables() -> tuple[np.ndarray, np.ndarray]:
     nq, nv = cm.layout().nq, cm.layout().nv
     size = cm.REFERENCE_OBS_SIZE
     assert len(env_lib.REF_QPOS_OBS) + len(env_lib.REF_QVEL_OBS) == size
+
     # Place a reference-observation vector back into (qpos, qvel) at its observed entries.
     def lift(ref_obs):
         q = jp.zeros(nq).at[env_lib.REF_QPOS_OBS].set(ref_obs[: len(env_lib.REF_QPOS_OBS)])
-        v = jp.zeros(nv).at[env_lib.REF_QVEL_OBS].set(ref_obs[len(env_lib.REF_QPOS_OBS):])
+        v = jp.zeros(nv).at[env_lib.REF_QVEL_OBS].set(ref_obs[len(env_lib.REF_QPOS_OBS) :])
         return q, v
 
     def mirrored(ref_obs):
@@ -70,16 +69,26 @@ def layout_tables() -> dict[str, np.ndarray]:
     ref_perm, ref_sign = reference_mirror_tables()
     i32 = lambda a: np.asarray(a, dtype=np.int32)  # noqa: E731
     return {
-        "motor_qpos": i32(L.motor_qpos), "motor_qvel": i32(L.motor_qvel),
-        "passive_qpos": i32(L.passive_qpos), "passive_qvel": i32(L.passive_qvel),
-        "ref_qpos_obs": i32(env_lib.REF_QPOS_OBS), "ref_qvel_obs": i32(env_lib.REF_QVEL_OBS),
-        "robot_obs_mirror_perm": robot_perm, "robot_obs_mirror_sign": robot_sign,
-        "ref_obs_mirror_perm": ref_perm, "ref_obs_mirror_sign": ref_sign,
-        "motor_mirror_perm": i32(cm.MIRROR_MOTOR_PERM), "motor_mirror_sign": np.asarray(cm.MIRROR_MOTOR_SIGN, float),
+        "motor_qpos": i32(L.motor_qpos),
+        "motor_qvel": i32(L.motor_qvel),
+        "passive_qpos": i32(L.passive_qpos),
+        "passive_qvel": i32(L.passive_qvel),
+        "ref_qpos_obs": i32(env_lib.REF_QPOS_OBS),
+        "ref_qvel_obs": i32(env_lib.REF_QVEL_OBS),
+        "robot_obs_mirror_perm": robot_perm,
+        "robot_obs_mirror_sign": robot_sign,
+        "ref_obs_mirror_perm": ref_perm,
+        "ref_obs_mirror_sign": ref_sign,
+        "motor_mirror_perm": i32(cm.MIRROR_MOTOR_PERM),
+        "motor_mirror_sign": np.asarray(cm.MIRROR_MOTOR_SIGN, float),
         # Whole-state mirror tables: not needed to act, kept for tools that mirror logged states.
-        "qpos_mirror_perm": i32(cm.MIRROR_QPOS_PERM), "qpos_mirror_sign": np.asarray(cm.MIRROR_QPOS_SIGN, float),
-        "qvel_mirror_perm": i32(cm.MIRROR_QVEL_PERM), "qvel_mirror_sign": np.asarray(cm.MIRROR_QVEL_SIGN, float),
-        "kp": np.asarray(cm.KP, float), "kd": np.asarray(cm.KD, float), "gear": np.asarray(cm.GEAR, float),
+        "qpos_mirror_perm": i32(cm.MIRROR_QPOS_PERM),
+        "qpos_mirror_sign": np.asarray(cm.MIRROR_QPOS_SIGN, float),
+        "qvel_mirror_perm": i32(cm.MIRROR_QVEL_PERM),
+        "qvel_mirror_sign": np.asarray(cm.MIRROR_QVEL_SIGN, float),
+        "kp": np.asarray(cm.KP, float),
+        "kd": np.asarray(cm.KD, float),
+        "gear": np.asarray(cm.GEAR, float),
         "motor_torque_limit": np.asarray(cm.MOTOR_TORQUE_LIMIT, float),
         "no_load_speed": np.asarray(cm.NO_LOAD_SPEED, float),
         "tracking_joint_weights": np.asarray(rewards.TRACKING_JOINT_WEIGHTS, float),
@@ -116,8 +125,18 @@ def training_env_config(policy_header: dict) -> dict:
     """The env settings the policy was trained with (its file's metadata), defaults filled in."""
     saved = policy_header.get("metadata", {}).get("config", {}).get("env", {})
     defaults = env_lib.EnvConfig()
-    keys = ("gaits", "speed_range", "control_dt", "model_variant", "sim_dt", "min_reward", "min_height",
-            "max_steps", "mirror", "obs_delay_ms")
+    keys = (
+        "gaits",
+        "speed_range",
+        "control_dt",
+        "model_variant",
+        "sim_dt",
+        "min_reward",
+        "min_height",
+        "max_steps",
+        "mirror",
+        "obs_delay_ms",
+    )
     cfg = {k: saved.get(k, getattr(defaults, k)) for k in keys}
     cfg["gaits"] = list(cfg["gaits"] or DEFAULT_GAITS)
     return cfg
@@ -126,12 +145,16 @@ def training_env_config(policy_header: dict) -> dict:
 def export_policy(policy_path, out_path) -> Path:
     """Read a networks.Policy file and write its deployment file; returns the path written."""
     if Path(out_path).resolve() == Path(policy_path).resolve():
-        raise ValueError(f"export to {out_path} would replace the policy file it reads; write to another path")
+        raise ValueError(
+            f"export to {out_path} would replace the policy file it reads; write to another path"
+        )
     policy, policy_header = networks.load_policy(policy_path)
     if policy_header.get("obs_size") != cm.OBS_SIZE or policy_header.get("action_size") != cm.ACTION_SIZE:
-        raise networks.PolicyFileError(f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
-                                       f"{policy_header.get('action_size')}, expected {cm.OBS_SIZE}/"
-                                       f"{cm.ACTION_SIZE}")
+        raise networks.PolicyFileError(
+            f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
+            f"{policy_header.get('action_size')}, expected {cm.OBS_SIZE}/"
+            f"{cm.ACTION_SIZE}"
+        )
     train_env = training_env_config(policy_header)
     net_arrays, net_info = network_arrays(policy)
     gait_arrays, gait_info = gait_tables(train_env["gaits"], train_env["control_dt"])
@@ -151,13 +174,21 @@ def export_policy(policy_path, out_path) -> Path:
         "nv": int(L.nv),
         "motor_names": list(cm.MOTOR_NAMES),
         "pd": "ctrl = clip((kp (target - q) - kd qdot) / gear, -limit, limit), "
-              "limit = clip(2 tau_max (1 - |qdot| gear / w_max), 0, tau_max); no feed-forward",
+        "limit = clip(2 tau_max (1 - |qdot| gear / w_max), 0, tau_max); no feed-forward",
         "gaits": gait_info,
         "training_env": train_env,
-        "source": {"policy_file": Path(policy_path).name, "policy_schema": policy_header["schema"],
-                   "policy_checksum": policy_header["checksum"], "metadata": policy_header.get("metadata", {})},
-        "exporter": {"module": "dass_mjx.export", "project": _version("dass-mjx"), "mujoco": _version("mujoco"),
-                     "numpy": np.__version__},
+        "source": {
+            "policy_file": Path(policy_path).name,
+            "policy_schema": policy_header["schema"],
+            "policy_checksum": policy_header["checksum"],
+            "metadata": policy_header.get("metadata", {}),
+        },
+        "exporter": {
+            "module": "dass_mjx.export",
+            "project": _version("dass-mjx"),
+            "mujoco": _version("mujoco"),
+            "numpy": np.__version__,
+        },
     }
     return runtime.write_deploy_file(out_path, {**net_arrays, **gait_arrays, **layout_tables()}, header)
 

@@ -6,8 +6,15 @@ import jax.numpy as jp
 def quat_mul(a, b):
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return jp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return jp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def yaw_quat(yaw):
@@ -16,7 +23,14 @@ def yaw_quat(yaw):
 
 def rotate_z(v, yaw):
     c, s = jp.cos(yaw), jp.sin(yaw)
-    return jp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], *([v[..., 2]] if v.shape[-1] == 3 else [])], axis=-1)
+    return jp.stack(
+        [
+            c * v[..., 0] - s * v[..., 1],
+            s * v[..., 0] + c * v[..., 1],
+            *([v[..., 2]] if v.shape[-1] == 3 else []),
+        ],
+        axis=-1,
+    )
 
 
 def quat_yaw(q):

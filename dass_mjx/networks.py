@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -99,7 +100,9 @@ def stack_policies(policies: Sequence[Policy]) -> Policy:
     hidden = tuple(max(sizes) for sizes in zip(*(p.hidden for p in policies)))
     # One normalizer type for all (PPO's count is brax's UInt64, a loaded file's a float); the
     # count is not used to normalize.
-    padded = [pad_policy(p, hidden).replace(normalizer=p.normalizer.replace(count=jp.zeros(()))) for p in policies]
+    padded = [
+        pad_policy(p, hidden).replace(normalizer=p.normalizer.replace(count=jp.zeros(()))) for p in policies
+    ]
     return jax.tree.map(lambda *leaves: jp.stack([jp.asarray(x) for x in leaves]), *padded)
 
 
@@ -165,7 +168,12 @@ def checksum(arrays: dict[str, np.ndarray]) -> str:
     h = hashlib.sha256()
     for k in sorted(arrays):
         a = np.ascontiguousarray(arrays[k])
-        h.update(k.encode()), h.update(str(a.dtype).encode()), h.update(str(a.shape).encode()), h.update(a.tobytes())
+        (
+            h.update(k.encode()),
+            h.update(str(a.dtype).encode()),
+            h.update(str(a.shape).encode()),
+            h.update(a.tobytes()),
+        )
     return h.hexdigest()
 
 
@@ -197,9 +205,16 @@ def policy_arrays(policy: Policy) -> dict[str, np.ndarray]:
 def save_policy(path: str | Path, policy: Policy, metadata: dict | None = None) -> Path:
     """Write a schema-2 file; its checksum covers the arrays and the behaviour fields."""
     arrays = policy_arrays(policy)
-    header = {"schema": POLICY_SCHEMA, "hidden": list(policy.hidden), "activation": "relu", "out": "tanh",
-              "obs_size": int(arrays["obs_mean"].shape[0]), "action_size": int(arrays["log_std"].shape[0]),
-              "obs_clip": OBS_CLIP, "metadata": metadata or {}}
+    header = {
+        "schema": POLICY_SCHEMA,
+        "hidden": list(policy.hidden),
+        "activation": "relu",
+        "out": "tanh",
+        "obs_size": int(arrays["obs_mean"].shape[0]),
+        "action_size": int(arrays["log_std"].shape[0]),
+        "obs_clip": OBS_CLIP,
+        "metadata": metadata or {},
+    }
     header = json.loads(json.dumps(header))  # the checksum must see the header as it will be read back
     check_contents(path, arrays, header)  # never write a file that would not load
     remove_stale_temps(path)
@@ -217,7 +232,7 @@ def remove_stale_temps(path: str | Path) -> None:
     except OSError:  # no folder yet: nothing left over
         return
     for name in names:
-        pid = name[len(prefix):-len(".tmp")] if name.startswith(prefix) and name.endswith(".tmp") else ""
+        pid = name[len(prefix) : -len(".tmp")] if name.startswith(prefix) and name.endswith(".tmp") else ""
         if pid.isdigit() and not _other_live_process(int(pid)) and (path.parent / name).is_file():
             (path.parent / name).unlink(missing_ok=True)
 
@@ -243,11 +258,17 @@ def load_policy(path: str | Path) -> tuple[Policy, dict]:
     (against the header) and every value (finite, obs_std > 0) check out."""
     flat, header = _read_policy_file(path)
     check_contents(path, flat, header)
-    actor = _unflatten({k[len("actor/"):]: v for k, v in flat.items() if k.startswith("actor/")})
+    actor = _unflatten({k[len("actor/") :]: v for k, v in flat.items() if k.startswith("actor/")})
     mean, std = jp.asarray(flat["obs_mean"]), jp.asarray(flat["obs_std"])
-    normalizer = running_statistics.RunningStatisticsState(count=jp.ones(()), mean=mean, summed_variance=std**2, std=std,
-                                                           std_eps=jp.zeros((), jp.float32))  # as init_normalizer
-    policy = Policy(actor=actor, normalizer=normalizer, log_std=jp.asarray(flat["log_std"]), hidden=tuple(header["hidden"]))
+    normalizer = running_statistics.RunningStatisticsState(
+        count=jp.ones(()), mean=mean, summed_variance=std**2, std=std, std_eps=jp.zeros((), jp.float32)
+    )  # as init_normalizer
+    policy = Policy(
+        actor=actor,
+        normalizer=normalizer,
+        log_std=jp.asarray(flat["log_std"]),
+        hidden=tuple(header["hidden"]),
+    )
     return policy, header
 
 
@@ -260,8 +281,9 @@ def _read_policy_file(path) -> tuple[dict[str, np.ndarray], dict]:
     if schema not in READABLE_POLICY_SCHEMAS:
         schema = POLICY_SCHEMA  # npzfile.read names the unreadable file or the unknown schema
     checksum_of = checksum if schema == POLICY_SCHEMA_1 else (lambda arrays: policy_checksum(arrays, first))
-    flat, header = npzfile.read(path, schema=schema, checksum=checksum_of, error=PolicyFileError,
-                                what="dass-mjx policy file")
+    flat, header = npzfile.read(
+        path, schema=schema, checksum=checksum_of, error=PolicyFileError, what="dass-mjx policy file"
+    )
     if header != first:
         raise PolicyFileError(f"{path}: the file changed while it was read; load it again")
     return flat, header
@@ -282,7 +304,9 @@ def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
     for name, n_in, n_out in zip(names, sizes, sizes[1:]):
         shapes[f"actor/params/{name}/kernel"] = (n_in, n_out)
         shapes[f"actor/params/{name}/bias"] = (n_out,)
-    shapes.update(obs_mean=(header["obs_size"],), obs_std=(header["obs_size"],), log_std=(header["action_size"],))
+    shapes.update(
+        obs_mean=(header["obs_size"],), obs_std=(header["obs_size"],), log_std=(header["action_size"],)
+    )
     return shapes
 
 
@@ -291,27 +315,37 @@ def check_contents(path, arrays: dict[str, np.ndarray], header: dict) -> None:
     and a positive observation std; PolicyFileError names the file and the field or array."""
     for key, supported in (("activation", "relu"), ("out", "tanh"), ("obs_clip", OBS_CLIP)):
         if header.get(key) != supported:
-            raise PolicyFileError(f"{path}: header {key} is {header.get(key)!r}, this code runs {supported!r}")
+            raise PolicyFileError(
+                f"{path}: header {key} is {header.get(key)!r}, this code runs {supported!r}"
+            )
     try:
         shapes = expected_shapes(header)
     except (KeyError, TypeError) as err:
-        raise PolicyFileError(f"{path}: header sizes (obs_size, hidden, action_size) unreadable: "
-                              f"{type(err).__name__}: {err}") from err
+        raise PolicyFileError(
+            f"{path}: header sizes (obs_size, hidden, action_size) unreadable: {type(err).__name__}: {err}"
+        ) from err
     extra = sorted(set(arrays) - set(shapes))
     if extra:
-        raise PolicyFileError(f"{path}: arrays {extra} are not part of a policy of hidden sizes {header['hidden']}")
+        raise PolicyFileError(
+            f"{path}: arrays {extra} are not part of a policy of hidden sizes {header['hidden']}"
+        )
     for name, shape in shapes.items():
         if name not in arrays:
             raise PolicyFileError(f"{path}: array {name} is missing (expected shape {shape})")
         if arrays[name].shape != shape:
-            raise PolicyFileError(f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}")
+            raise PolicyFileError(
+                f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}"
+            )
         if not np.all(np.isfinite(arrays[name])):
-            raise PolicyFileError(f"{path}: array {name} has {int(np.sum(~np.isfinite(arrays[name])))} non-finite "
-                                  "values (NaN or inf)")
+            raise PolicyFileError(
+                f"{path}: array {name} has {int(np.sum(~np.isfinite(arrays[name])))} non-finite "
+                "values (NaN or inf)"
+            )
     not_positive = np.flatnonzero(~(arrays["obs_std"] > 0)).tolist()
     if not_positive:
-        raise PolicyFileError(f"{path}: array obs_std has values <= 0 at {not_positive}; an observation std must be "
-                              "positive")
+        raise PolicyFileError(
+            f"{path}: array obs_std has values <= 0 at {not_positive}; an observation std must be positive"
+        )
 
 
 def record_metadata(path: str | Path, **entries) -> Path:

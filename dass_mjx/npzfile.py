@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -29,8 +29,9 @@ def write(path: str | Path, arrays: dict[str, np.ndarray], header: dict) -> Path
     return path
 
 
-def read(path: str | Path, *, schema: str, checksum: Callable[[dict], str], error: type[Exception],
-         what: str) -> tuple[dict[str, np.ndarray], dict]:
+def read(
+    path: str | Path, *, schema: str, checksum: Callable[[dict], str], error: type[Exception], what: str
+) -> tuple[dict[str, np.ndarray], dict]:
     """Arrays and header of a file of `schema`; anything else raises `error` naming the file and
     what is wrong with it. `checksum(arrays)` must reproduce the header's checksum."""
     path = Path(path)
@@ -41,7 +42,9 @@ def read(path: str | Path, *, schema: str, checksum: Callable[[dict], str], erro
             arrays = {k: f[k] for k in f.files}
         header = json.loads(bytes(arrays.pop("header")).decode())
     except Exception as err:  # zip, CRC, npy, missing-header and JSON errors alike
-        raise error(f"{path} is not a readable {what} (truncated or corrupted?): {type(err).__name__}: {err}") from err
+        raise error(
+            f"{path} is not a readable {what} (truncated or corrupted?): {type(err).__name__}: {err}"
+        ) from err
     if header.get("schema") != schema:
         raise error(f"{path}: schema {header.get('schema')!r}, expected {schema!r}")
     if header.get("checksum") != checksum(arrays):

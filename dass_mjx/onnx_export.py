@@ -47,9 +47,11 @@ OUTPUT_NAME = "action"
 # (any onnxruntime >= 1.12 reads it), new enough for every op used here.
 OPSET = 17
 IR_VERSION = 8
-COVERS = ("DeployedPolicy.mean_action: z-score with obs_mean/obs_std, clip to +-obs_clip, relu MLP, tanh, "
-          "times action_scale; the caller builds and mirrors the observation, unmirrors the action and adds "
-          "the reference motor positions (dass_mjx.runtime)")
+COVERS = (
+    "DeployedPolicy.mean_action: z-score with obs_mean/obs_std, clip to +-obs_clip, relu MLP, tanh, "
+    "times action_scale; the caller builds and mirrors the observation, unmirrors the action and adds "
+    "the reference motor positions (dass_mjx.runtime)"
+)
 INSTALL_HINT = 'pip install -e ".[onnx]"'
 
 
@@ -58,46 +60,81 @@ def _import_onnx():
         import onnx
         from onnx import helper, numpy_helper
     except ImportError as err:
-        raise ImportError(f"ONNX export needs the optional onnx package: {INSTALL_HINT} "
-                          f"(or pip install onnx onnxruntime); {type(err).__name__}: {err}") from err
+        raise ImportError(
+            f"ONNX export needs the optional onnx package: {INSTALL_HINT} "
+            f"(or pip install onnx onnxruntime); {type(err).__name__}: {err}"
+        ) from err
     return onnx, helper, numpy_helper
 
 
-def build_model(net_arrays: dict[str, np.ndarray], num_layers: int, obs_clip: float, metadata: dict[str, str]):
+def build_model(
+    net_arrays: dict[str, np.ndarray], num_layers: int, obs_clip: float, metadata: dict[str, str]
+):
     """The onnx.ModelProto of the runtime's network for arrays named as in the deployment file
     (layer_i/weight (in, out), layer_i/bias, obs_mean, obs_std, action_scale); checked with
     onnx.checker (full check, shape inference included) before it is returned."""
     onnx, helper, numpy_helper = _import_onnx()
-    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)
+
+    def f32(a):
+        return np.ascontiguousarray(a, dtype=np.float32)
+
     obs_size = int(net_arrays["obs_mean"].shape[0])
     action_size = int(net_arrays["action_scale"].shape[0])
     inits = [numpy_helper.from_array(f32(net_arrays[k]), k) for k in ("obs_mean", "obs_std", "action_scale")]
-    inits += [numpy_helper.from_array(np.float32(-obs_clip), "clip_min"),
-              numpy_helper.from_array(np.float32(obs_clip), "clip_max")]
-    nodes = [helper.make_node("Sub", [INPUT_NAME, "obs_mean"], ["centered"], name="normalize/sub"),
-             helper.make_node("Div", ["centered", "obs_std"], ["z"], name="normalize/div"),
-             helper.make_node("Clip", ["z", "clip_min", "clip_max"], ["x_0"], name="normalize/clip")]
+    inits += [
+        numpy_helper.from_array(np.float32(-obs_clip), "clip_min"),
+        numpy_helper.from_array(np.float32(obs_clip), "clip_max"),
+    ]
+    nodes = [
+        helper.make_node("Sub", [INPUT_NAME, "obs_mean"], ["centered"], name="normalize/sub"),
+        helper.make_node("Div", ["centered", "obs_std"], ["z"], name="normalize/div"),
+        helper.make_node("Clip", ["z", "clip_min", "clip_max"], ["x_0"], name="normalize/clip"),
+    ]
     x = "x_0"
     for i in range(num_layers):
         w, b = f"layer_{i}/weight", f"layer_{i}/bias"
         inits += [numpy_helper.from_array(f32(net_arrays[name]), name) for name in (w, b)]
-        nodes += [helper.make_node("MatMul", [x, w], [f"layer_{i}/matmul"], name=f"layer_{i}/matmul"),
-                  helper.make_node("Add", [f"layer_{i}/matmul", b], [f"layer_{i}/pre"], name=f"layer_{i}/add")]
+        nodes += [
+            helper.make_node("MatMul", [x, w], [f"layer_{i}/matmul"], name=f"layer_{i}/matmul"),
+            helper.make_node("Add", [f"layer_{i}/matmul", b], [f"layer_{i}/pre"], name=f"layer_{i}/add"),
+        ]
         last = i == num_layers - 1
         x = "tanh" if last else f"x_{i + 1}"
-        nodes.append(helper.make_node("Tanh" if last else "Relu", [f"layer_{i}/pre"], [x],
-                                      name=f"layer_{i}/{'tanh' if last else 'relu'}"))
+        nodes.append(
+            helper.make_node(
+                "Tanh" if last else "Relu",
+                [f"layer_{i}/pre"],
+                [x],
+                name=f"layer_{i}/{'tanh' if last else 'relu'}",
+            )
+        )
     nodes.append(helper.make_node("Mul", [x, "action_scale"], [OUTPUT_NAME], name="action_scale/mul"))
-    obs_doc = f"raw observation ({metadata.get('obs_layout', '')}), mirrored by the caller in the second half cycle"
-    action_doc = f"mean action ({metadata.get('action_layout', '')}) in the observation's (possibly mirrored) frame"
+    obs_doc = (
+        f"raw observation ({metadata.get('obs_layout', '')}), mirrored by the caller in the second half cycle"
+    )
+    action_doc = (
+        f"mean action ({metadata.get('action_layout', '')}) in the observation's (possibly mirrored) frame"
+    )
     graph = helper.make_graph(
-        nodes, "dass_mjx_policy",
+        nodes,
+        "dass_mjx_policy",
         [helper.make_tensor_value_info(INPUT_NAME, onnx.TensorProto.FLOAT, ["batch", obs_size], obs_doc)],
-        [helper.make_tensor_value_info(OUTPUT_NAME, onnx.TensorProto.FLOAT, ["batch", action_size], action_doc)],
-        initializer=inits, doc_string=COVERS)
-    model = helper.make_model(graph, producer_name="dass-mjx", producer_version=metadata.get("project") or "",
-                              ir_version=IR_VERSION, opset_imports=[helper.make_opsetid("", OPSET)],
-                              doc_string="dass-mjx Cassie policy network: " + COVERS)
+        [
+            helper.make_tensor_value_info(
+                OUTPUT_NAME, onnx.TensorProto.FLOAT, ["batch", action_size], action_doc
+            )
+        ],
+        initializer=inits,
+        doc_string=COVERS,
+    )
+    model = helper.make_model(
+        graph,
+        producer_name="dass-mjx",
+        producer_version=metadata.get("project") or "",
+        ir_version=IR_VERSION,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+        doc_string="dass-mjx Cassie policy network: " + COVERS,
+    )
     helper.set_model_props(model, {k: str(v) for k, v in metadata.items()})
     onnx.checker.check_model(model, full_check=True)
     return model
@@ -108,7 +145,9 @@ def export_onnx(policy_path, out_path) -> Path:
     path written. Refuses out_path == policy_path (ValueError) and a policy of another obs/action
     size than the runtime's (networks.PolicyFileError)."""
     if Path(out_path).resolve() == Path(policy_path).resolve():
-        raise ValueError(f"export to {out_path} would replace the policy file it reads; write to another path")
+        raise ValueError(
+            f"export to {out_path} would replace the policy file it reads; write to another path"
+        )
     _import_onnx()  # fail before loading JAX and the policy when the extra is missing
     from cassie_model import policy_layout as layout
     from dass_mjx import export, networks
@@ -116,9 +155,11 @@ def export_onnx(policy_path, out_path) -> Path:
     policy, policy_header = networks.load_policy(policy_path)
     sizes = (policy_header.get("obs_size"), policy_header.get("action_size"))
     if sizes != (layout.OBS_SIZE, layout.ACTION_SIZE):
-        raise networks.PolicyFileError(f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
-                                       f"{policy_header.get('action_size')}, expected {layout.OBS_SIZE}/"
-                                       f"{layout.ACTION_SIZE}")
+        raise networks.PolicyFileError(
+            f"{policy_path}: obs/action size {policy_header.get('obs_size')}/"
+            f"{policy_header.get('action_size')}, expected {layout.OBS_SIZE}/"
+            f"{layout.ACTION_SIZE}"
+        )
     net_arrays, net_info = export.network_arrays(policy)  # the deployment file's arrays, one source
     obs_clip = float(policy_header.get("obs_clip", networks.OBS_CLIP))
     metadata = {
@@ -163,8 +204,16 @@ def numpy_network(policy_path):
     arrays, info = export.network_arrays(policy)
     layers = [(arrays[f"layer_{i}/weight"], arrays[f"layer_{i}/bias"]) for i in range(info["num_layers"])]
     obs_clip = float(policy_header.get("obs_clip", networks.OBS_CLIP))
-    return runtime.DeployedPolicy({"network": info}, layers, arrays["obs_mean"], arrays["obs_std"], obs_clip,
-                                  arrays["action_scale"], gaits=[], tables={})
+    return runtime.DeployedPolicy(
+        {"network": info},
+        layers,
+        arrays["obs_mean"],
+        arrays["obs_std"],
+        obs_clip,
+        arrays["action_scale"],
+        gaits=[],
+        tables={},
+    )
 
 
 def max_difference(onnx_path, net, observations) -> float | None:

@@ -28,8 +28,15 @@ from dass_mjx import env as env_lib
 from dass_mjx import ppo
 
 # The EnvParams arrays a member may set (env_lib.TRACED_FIELDS of EnvConfig end up in these).
-MEMBER_ARRAYS = ("reward_weights", "min_reward", "clearance_height", "speed_lo", "speed_hi", "speed_set",
-                 "speed_count")
+MEMBER_ARRAYS = (
+    "reward_weights",
+    "min_reward",
+    "clearance_height",
+    "speed_lo",
+    "speed_hi",
+    "speed_set",
+    "speed_count",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +50,11 @@ class Member:
     env: tuple[tuple[str, object], ...] = ()
 
     def label(self) -> str:
-        parts = [f"seed={self.seed}", *(f"{k}={v}" for k, v in self.hparams), *(f"{k}={v}" for k, v in self.env)]
+        parts = [
+            f"seed={self.seed}",
+            *(f"{k}={v}" for k, v in self.hparams),
+            *(f"{k}={v}" for k, v in self.env),
+        ]
         return " ".join(parts)
 
 
@@ -55,14 +66,18 @@ def check_members(members) -> tuple[Member, ...]:
     for i, m in enumerate(members):
         for name, value in m.hparams:
             if name not in ppo.HPARAM_FIELDS:
-                raise ppo.ConfigError(f"member {i}: {name!r} is not a traced hyperparameter; expected one of "
-                                      f"{sorted(ppo.HPARAM_FIELDS)}")
+                raise ppo.ConfigError(
+                    f"member {i}: {name!r} is not a traced hyperparameter; expected one of "
+                    f"{sorted(ppo.HPARAM_FIELDS)}"
+                )
             if not math.isfinite(float(value)):
                 raise ppo.ConfigError(f"member {i}: {name} = {value} is not finite")
         for name, _ in m.env:
             if name not in env_lib.TRACED_FIELDS:
-                raise ppo.ConfigError(f"member {i}: env field {name!r} shapes the program and cannot differ "
-                                      f"between members; expected one of {sorted(env_lib.TRACED_FIELDS)}")
+                raise ppo.ConfigError(
+                    f"member {i}: env field {name!r} shapes the program and cannot differ "
+                    f"between members; expected one of {sorted(env_lib.TRACED_FIELDS)}"
+                )
     return members
 
 
@@ -92,8 +107,12 @@ def init(cfg, members) -> tuple[env_lib.EnvParams, ppo.TrainState]:
 def hparams(cfg, members, iteration: int) -> ppo.HParams:
     """Each member's traced hyperparameters at an iteration (the config's guide-weight schedule
     unless the member sets dass_weight)."""
-    return _stack([ppo.HParams.of(cfg.ppo, **{"dass_weight": cfg.dass_weight_at(iteration), **dict(m.hparams)})
-                   for m in members])
+    return _stack(
+        [
+            ppo.HParams.of(cfg.ppo, **{"dass_weight": cfg.dass_weight_at(iteration), **dict(m.hparams)})
+            for m in members
+        ]
+    )
 
 
 def jitted_iteration(cfg: ppo.PPOConfig, env_params: env_lib.EnvParams):
@@ -105,11 +124,16 @@ def jitted_iteration(cfg: ppo.PPOConfig, env_params: env_lib.EnvParams):
 @functools.lru_cache(maxsize=8)
 def _jitted(cfg: ppo.PPOConfig, env_cfg: env_lib.EnvConfig, sim_dt: float):
     fields = [f.name for f in dataclasses.fields(env_lib.EnvParams) if f.metadata.get("pytree_node", True)]
-    axes = env_lib.EnvParams(**{f: (0 if f in MEMBER_ARRAYS else None) for f in fields}, cfg=env_cfg, sim_dt=sim_dt)
+    axes = env_lib.EnvParams(
+        **{f: (0 if f in MEMBER_ARRAYS else None) for f in fields}, cfg=env_cfg, sim_dt=sim_dt
+    )
     # Every input and output on one device, as train.jitted_iteration does over its mesh: the
     # outputs fed back in then match the inputs of the first call, and nothing compiles again.
-    return jax.jit(jax.vmap(ppo.make_train_iteration(cfg), in_axes=(axes, 0, 0, None)), donate_argnums=(2,),
-                   out_shardings=_device())
+    return jax.jit(
+        jax.vmap(ppo.make_train_iteration(cfg), in_axes=(axes, 0, 0, None)),
+        donate_argnums=(2,),
+        out_shardings=_device(),
+    )
 
 
 def _device() -> jax.sharding.Sharding:
@@ -117,13 +141,17 @@ def _device() -> jax.sharding.Sharding:
     return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
 
-def train(cfg, members, dass: ppo.DassData | None = None, log=None) -> tuple[ppo.TrainState, list[list[dict]]]:
+def train(
+    cfg, members, dass: ppo.DassData | None = None, log=None
+) -> tuple[ppo.TrainState, list[list[dict]]]:
     """cfg.iterations iterations of every member; returns the stacked train state and each
     member's records (iteration, env_steps, iteration_s and the iteration's metrics). A member
     whose loss turns non-finite is marked "diverged" and keeps running (members do not mix)."""
     cfg.validate()
     members = check_members(members)
-    if dass is None and (cfg.ppo.dass_weight > 0 or any(dict(m.hparams).get("dass_weight", 0) > 0 for m in members)):
+    if dass is None and (
+        cfg.ppo.dass_weight > 0 or any(dict(m.hparams).get("dass_weight", 0) > 0 for m in members)
+    ):
         raise ppo.ConfigError("a dass_weight > 0 needs a DASS dataset")
     env_params, ts = init(cfg, members)
     dass = jax.device_put(dass if dass is not None else ppo.DassData.empty(), _device())
@@ -138,8 +166,15 @@ def train(cfg, members, dass: ppo.DassData | None = None, log=None) -> tuple[ppo
         for i, history in enumerate(histories):
             record = {k: float(v[i]) for k, v in metrics.items()}
             diverged[i] = diverged[i] or not math.isfinite(record["loss"])
-            history.append({"iteration": it + 1, "env_steps": (it + 1) * cfg.ppo.batch_size, "iteration_s": dt,
-                            "diverged": diverged[i], **record})
+            history.append(
+                {
+                    "iteration": it + 1,
+                    "env_steps": (it + 1) * cfg.ppo.batch_size,
+                    "iteration_s": dt,
+                    "diverged": diverged[i],
+                    **record,
+                }
+            )
         if log is not None:
             log(it + 1, [h[-1] for h in histories])
     return ts, histories

@@ -26,10 +26,7 @@ from flax import struct
 import cassie_model as cm
 from dass_mjx import env as env_lib
 from dass_mjx import networks
-
-
-class ConfigError(ValueError):
-    """A hyperparameter is inconsistent; the message names it."""
+from dass_mjx.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,14 +60,16 @@ class PPOConfig:
     def minibatch_size(self) -> int:
         return self.batch_size // self.num_minibatches
 
-    def validate(self, num_devices: int = 1) -> "PPOConfig":
+    def validate(self, num_devices: int = 1) -> PPOConfig:
         positive_ints = ("num_envs", "unroll_length", "num_minibatches", "update_epochs", "dass_batch")
         for name in positive_ints:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if self.batch_size % self.num_minibatches:
-            raise ConfigError(f"num_minibatches {self.num_minibatches} must divide the batch "
-                              f"num_envs * unroll_length = {self.batch_size}")
+            raise ConfigError(
+                f"num_minibatches {self.num_minibatches} must divide the batch "
+                f"num_envs * unroll_length = {self.batch_size}"
+            )
         if self.num_envs % num_devices:
             raise ConfigError(f"num_envs {self.num_envs} must be divisible by the {num_devices} devices")
         for name in ("actor_lr", "critic_lr"):
@@ -91,8 +90,19 @@ class PPOConfig:
 
 # Hyperparameters that enter the iteration as traced numbers (HParams), not as constants of the
 # program: runs that differ only in these share one compiled iteration.
-HPARAM_FIELDS = ("gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "actor_lr", "critic_lr",
-                 "max_grad_norm", "rl_weight", "dass_weight", "reward_scale")
+HPARAM_FIELDS = (
+    "gamma",
+    "gae_lambda",
+    "clip_eps",
+    "vf_coef",
+    "ent_coef",
+    "actor_lr",
+    "critic_lr",
+    "max_grad_norm",
+    "rl_weight",
+    "dass_weight",
+    "reward_scale",
+)
 MIN_DASS_CAPACITY = 2**16  # guide buffers of up to this many tuples all have one shape
 
 
@@ -113,12 +123,12 @@ class HParams:
     reward_scale: jax.Array
 
     @staticmethod
-    def of(cfg: "PPOConfig", **overrides) -> "HParams":
+    def of(cfg: PPOConfig, **overrides) -> HParams:
         values = {name: overrides.get(name, getattr(cfg, name)) for name in HPARAM_FIELDS}
         return HParams(**{name: jp.float32(v) for name, v in values.items()})
 
 
-def program_config(cfg: "PPOConfig") -> "PPOConfig":
+def program_config(cfg: PPOConfig) -> PPOConfig:
     """cfg with the traced hyperparameters zeroed: what shapes the compiled iteration."""
     return dataclasses.replace(cfg, **{name: 0.0 for name in HPARAM_FIELDS})
 
@@ -135,11 +145,13 @@ class DassData:
     count: jax.Array  # int32: valid rows at the front
 
     @staticmethod
-    def padded(obs, action, capacity: int | None = None) -> "DassData":
+    def padded(obs, action, capacity: int | None = None) -> DassData:
         n = int(obs.shape[0])
         if n < 1 or action.shape[0] != n:
-            raise ConfigError(f"DASS data needs at least one tuple and one action per observation, "
-                              f"got {n} observations and {action.shape[0]} actions")
+            raise ConfigError(
+                f"DASS data needs at least one tuple and one action per observation, "
+                f"got {n} observations and {action.shape[0]} actions"
+            )
         capacity = capacity or dass_capacity(n)
         if capacity < n:
             raise ConfigError(f"DASS buffer capacity {capacity} is smaller than its {n} tuples")
@@ -147,7 +159,7 @@ class DassData:
         return DassData(pad(obs), pad(action), jp.int32(n))
 
     @staticmethod
-    def empty(obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE) -> "DassData":
+    def empty(obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE) -> DassData:
         # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
         return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
 
@@ -173,10 +185,11 @@ class TrainState:
         return networks.Policy(self.actor, self.normalizer, self.log_std, tuple(hidden))
 
 
-def _optimizers(hp: "HParams | PPOConfig"):
+def _optimizers(hp: HParams | PPOConfig):
     """Adam after global-norm clipping. Built inside the iteration from traced numbers, so the
     learning rates and the clip are not constants of the program; the state's structure does not
     depend on them, so init builds it from the config's floats."""
+
     def make(lr):
         return optax.chain(optax.clip_by_global_norm(hp.max_grad_norm), optax.adam(lr))
 
@@ -192,9 +205,16 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     actor_tx, critic_tx = _optimizers(cfg)
     env_state = _reset_batch(env_params, jax.random.split(k_env, cfg.num_envs))
     ts = TrainState(
-        actor=actor, critic=critic, log_std=log_std, actor_opt=actor_tx.init((actor, log_std)),
-        critic_opt=critic_tx.init(critic), normalizer=networks.init_normalizer(cm.OBS_SIZE),
-        env_state=env_state, rng=k_next, iteration=jp.int32(0), env_steps=jp.int32(0),
+        actor=actor,
+        critic=critic,
+        log_std=log_std,
+        actor_opt=actor_tx.init((actor, log_std)),
+        critic_opt=critic_tx.init(critic),
+        normalizer=networks.init_normalizer(cm.OBS_SIZE),
+        env_state=env_state,
+        rng=k_next,
+        iteration=jp.int32(0),
+        env_steps=jp.int32(0),
     )
     return strong_types(ts)
 
@@ -202,7 +222,9 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
 def strong_types(tree):
     """The tree with no weakly typed leaves. The iteration's outputs are strongly typed, so a
     weakly typed input (jp.full(2, jp.inf) is one) would make the second call compile again."""
-    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jp.result_type(x)) if _is_weak(x) else x, tree)
+    return jax.tree.map(
+        lambda x: jax.lax.convert_element_type(x, jp.result_type(x)) if _is_weak(x) else x, tree
+    )
 
 
 def _is_weak(x) -> bool:
@@ -242,8 +264,15 @@ def rollout(cfg: PPOConfig, env_params, ts: TrainState, key):
         action = mean + jp.exp(ts.log_std) * jax.random.normal(k, mean.shape)
         value = critic_apply(ts.critic, obs_n)[..., 0]
         nxt = env_step(env_state, action)
-        tr = Transition(obs, action, gaussian_log_prob(action, mean, ts.log_std), value, nxt.reward,
-                        nxt.done, nxt.truncated)
+        tr = Transition(
+            obs,
+            action,
+            gaussian_log_prob(action, mean, ts.log_std),
+            value,
+            nxt.reward,
+            nxt.done,
+            nxt.truncated,
+        )
         return nxt, (tr, nxt)
 
     env_state, (traj, states) = jax.lax.scan(one_step, ts.env_state, jax.random.split(key, cfg.unroll_length))
@@ -264,7 +293,9 @@ def gae(hp: HParams, traj: Transition, last_value):
         adv = delta + hp.gamma * hp.gae_lambda * (1.0 - done) * adv
         return adv, adv
 
-    _, adv = jax.lax.scan(back, jp.zeros_like(last_value), (deltas, traj.done.astype(jp.float32)), reverse=True)
+    _, adv = jax.lax.scan(
+        back, jp.zeros_like(last_value), (deltas, traj.done.astype(jp.float32)), reverse=True
+    )
     return adv, adv + traj.value
 
 
@@ -285,10 +316,16 @@ def loss_fn(cfg: PPOConfig, hp: HParams, actor_and_std, critic, normalizer, mb, 
     dass_loss = jp.mean(jp.sum((dass_mean - dass_mb.action) ** 2, axis=-1))
     rl_loss = surrogate + hp.vf_coef * value_loss - hp.ent_coef * entropy
     total = hp.rl_weight * rl_loss + hp.dass_weight * dass_loss
-    return total, {"loss": total, "surrogate": surrogate, "value_loss": value_loss, "dass_loss": dass_loss,
-                   # from the log-ratio: a ratio that underflows to 0 (the first updates of a fresh
-                   # network move the policy far) would make log(ratio) -inf
-                   "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio), "clip_frac": jp.mean(jp.abs(ratio - 1) > hp.clip_eps)}
+    return total, {
+        "loss": total,
+        "surrogate": surrogate,
+        "value_loss": value_loss,
+        "dass_loss": dass_loss,
+        # from the log-ratio: a ratio that underflows to 0 (the first updates of a fresh
+        # network move the policy far) would make log(ratio) -inf
+        "approx_kl": jp.mean(jp.expm1(log_ratio) - log_ratio),
+        "clip_frac": jp.mean(jp.abs(ratio - 1) > hp.clip_eps),
+    }
 
 
 def make_train_iteration(cfg: PPOConfig):
@@ -324,14 +361,23 @@ def make_train_iteration(cfg: PPOConfig):
         env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
         advantage, target = gae(hp, traj, last_value)
         flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
-        batch = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
-                 "advantage": flat(advantage), "target": flat(target)}
-        batch["advantage"] = (batch["advantage"] - batch["advantage"].mean()) / (batch["advantage"].std() + 1e-8)
+        batch = {
+            "obs": flat(traj.obs),
+            "action": flat(traj.action),
+            "log_prob": flat(traj.log_prob),
+            "advantage": flat(advantage),
+            "target": flat(target),
+        }
+        batch["advantage"] = (batch["advantage"] - batch["advantage"].mean()) / (
+            batch["advantage"].std() + 1e-8
+        )
 
         def epoch(carry, k):
             k_perm, k_dass = jax.random.split(k)
             perm = jax.random.permutation(k_perm, cfg.batch_size)
-            mbs = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), batch)
+            mbs = jax.tree.map(
+                lambda x: x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), batch
+            )
             keys = jax.random.split(k_dass, cfg.num_minibatches)
             # The loss normalizes with the statistics that sampled the actions, so the PPO ratio
             # compares like with like; the normalizer is updated after the epochs.
@@ -344,9 +390,18 @@ def make_train_iteration(cfg: PPOConfig):
         metrics = jax.tree.map(jp.mean, metrics)
         metrics.update(rollout_metrics(traj, states, ts.env_state))
         normalizer = running_statistics.update(ts.normalizer, traj.obs.reshape(-1, traj.obs.shape[-1]))
-        ts = ts.replace(actor=actor, log_std=log_std, critic=critic, actor_opt=actor_opt, critic_opt=critic_opt,
-                        normalizer=normalizer, env_state=env_state, rng=key, iteration=ts.iteration + 1,
-                        env_steps=ts.env_steps + cfg.batch_size)
+        ts = ts.replace(
+            actor=actor,
+            log_std=log_std,
+            critic=critic,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            normalizer=normalizer,
+            env_state=env_state,
+            rng=key,
+            iteration=ts.iteration + 1,
+            env_steps=ts.env_steps + cfg.batch_size,
+        )
         return ts, metrics
 
     return iteration

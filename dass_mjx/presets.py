@@ -26,14 +26,35 @@ EXPERTS = {
 }
 
 PRESETS = {
-    "cpu-smoke": dict(ppo=ppo.PPOConfig(num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2,
-                                        actor_hidden=(64, 64), critic_hidden=(64, 64)),
-                      iterations=6, checkpoint_every=3, eval_every=3, eval_envs=8),
-    "gpu": dict(ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
-                iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
+    "cpu-smoke": dict(
+        ppo=ppo.PPOConfig(
+            num_envs=16,
+            unroll_length=8,
+            num_minibatches=2,
+            update_epochs=2,
+            actor_hidden=(64, 64),
+            critic_hidden=(64, 64),
+        ),
+        iterations=6,
+        checkpoint_every=3,
+        eval_every=3,
+        eval_envs=8,
+    ),
+    "gpu": dict(
+        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+        iterations=1000,
+        checkpoint_every=20,
+        eval_every=100,
+        eval_envs=256,
+    ),
     # Half the envs, the same minibatch size: about as much progress per iteration at half its cost.
-    "gpu-small": dict(ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
-                      iterations=1000, checkpoint_every=20, eval_every=100, eval_envs=256),
+    "gpu-small": dict(
+        ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
+        iterations=1000,
+        checkpoint_every=20,
+        eval_every=100,
+        eval_envs=256,
+    ),
 }
 
 

@@ -20,8 +20,9 @@ def device_description() -> str:
     return f"{d.device_kind} x{jax.device_count()}"
 
 
-def save_trained_policy(path, policy: networks.Policy, cfg, history: list[dict], command: str,
-                        extra: dict | None = None) -> Path:
+def save_trained_policy(
+    path, policy: networks.Policy, cfg, history: list[dict], command: str, extra: dict | None = None
+) -> Path:
     last = history[-1] if history else {}
     metadata = {
         "command": command,
@@ -55,8 +56,9 @@ def read_evaluations(policy_path) -> list[dict]:
         record = json.loads(path.read_text())
         evaluations = record["evaluations"]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ValueError(f"{path}: not an evaluations file ({type(err).__name__}: {err}); "
-                         "move it away to start a new one") from err
+        raise ValueError(
+            f"{path}: not an evaluations file ({type(err).__name__}: {err}); move it away to start a new one"
+        ) from err
     if not isinstance(evaluations, list):
         raise ValueError(f"{path}: 'evaluations' is {type(evaluations).__name__}, expected a list")
     return evaluations
@@ -119,8 +121,11 @@ def file_sha256(path) -> str:
 def manifest_files(folder) -> list[str]:
     """Every file under folder, as sorted POSIX paths relative to it, the manifest itself left out."""
     folder = Path(folder)
-    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
-                  if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST)
+    return sorted(
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST
+    )
 
 
 def write_manifest(folder, name: str = MANIFEST) -> Path:
@@ -149,6 +154,8 @@ def check_manifest(folder, name: str = MANIFEST) -> list[str]:
     folder = Path(folder)
     listed, present = read_manifest(folder / name), set(manifest_files(folder))
     out = [f"missing: {rel}" for rel in sorted(set(listed) - present)]
-    out += [f"changed: {rel}" for rel in sorted(set(listed) & present) if file_sha256(folder / rel) != listed[rel]]
+    out += [
+        f"changed: {rel}" for rel in sorted(set(listed) & present) if file_sha256(folder / rel) != listed[rel]
+    ]
     out += [f"not listed: {rel}" for rel in sorted(present - set(listed))]
     return out

@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -175,11 +176,18 @@ class ReferenceTrajectory:
             raise ValueError(f"{path}: schema {str(arrays['schema'])!r}, expected {SCHEMA!r}")
         if int(arrays["schema_version"]) != SCHEMA_VERSION:
             raise ValueError(
-                f"{path}: schema version {int(arrays['schema_version'])}, this code reads {SCHEMA_VERSION}")
+                f"{path}: schema version {int(arrays['schema_version'])}, this code reads {SCHEMA_VERSION}"
+            )
         try:
             metadata = json.loads(str(arrays["metadata"]))
-            return cls(str(arrays["name"]), float(arrays["design_speed"]), float(arrays["dt"]),
-                       arrays["qpos"], arrays["qvel"], metadata)
+            return cls(
+                str(arrays["name"]),
+                float(arrays["design_speed"]),
+                float(arrays["dt"]),
+                arrays["qpos"],
+                arrays["qvel"],
+                metadata,
+            )
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from err
 
@@ -190,8 +198,16 @@ class ReferenceTrajectory:
         motor velocity."""
         lay = robot.layout()
         torque = np.zeros((self.n, NU))
-        return np.hstack([self.time[:, None], self.qpos, self.qvel, torque,
-                          self.qpos[:, lay.motor_qpos], self.qvel[:, lay.motor_qvel]])
+        return np.hstack(
+            [
+                self.time[:, None],
+                self.qpos,
+                self.qvel,
+                torque,
+                self.qpos[:, lay.motor_qpos],
+                self.qvel[:, lay.motor_qvel],
+            ]
+        )
 
     def save_authors(self, path) -> None:
         """Raw float64 rows of 98 columns, no header. The torque columns are written as zeros: this
@@ -200,29 +216,33 @@ class ReferenceTrajectory:
         np.ascontiguousarray(self.authors_rows(), dtype="<f8").tofile(path)
 
     @classmethod
-    def load_authors(cls, path, name: str = "authors",
-                     design_speed: float | None = None) -> ReferenceTrajectory:
+    def load_authors(
+        cls, path, name: str = "authors", design_speed: float | None = None
+    ) -> ReferenceTrajectory:
         """Read the authors' raw rows. Without design_speed it is inferred from the pelvis travel
         over the file (rounded to 1e-6 m/s); the file does not store it."""
         path = Path(path)
         size = path.stat().st_size
         row_bytes = AUTHORS_COLUMNS * 8
         if size == 0 or size % row_bytes:
-            raise ValueError(f"{path}: {size} bytes is not a positive multiple of {row_bytes} "
-                             f"({AUTHORS_COLUMNS} float64 columns per row)")
+            raise ValueError(
+                f"{path}: {size} bytes is not a positive multiple of {row_bytes} "
+                f"({AUTHORS_COLUMNS} float64 columns per row)"
+            )
         rows = np.fromfile(path, dtype="<f8").reshape(-1, AUTHORS_COLUMNS)
         if len(rows) < 2:
             raise ValueError(f"{path}: needs at least 2 rows, found {len(rows)}")
         if not np.all(np.isfinite(rows)):
             raise ValueError(f"{path}: non-finite values")
-        time, qpos, qvel = rows[:, 0], rows[:, 1:1 + NQ], rows[:, 1 + NQ:1 + NQ + NV]
+        time, qpos, qvel = rows[:, 0], rows[:, 1 : 1 + NQ], rows[:, 1 + NQ : 1 + NQ + NV]
         steps = np.diff(time)
         dt = float(steps[0])
         if not dt > 0 or np.max(np.abs(steps - dt)) > 1e-9:
-            raise ValueError(f"{path}: time column is not uniformly increasing "
-                             f"(steps {steps.min()}..{steps.max()})")
+            raise ValueError(
+                f"{path}: time column is not uniformly increasing (steps {steps.min()}..{steps.max()})"
+            )
         lay = robot.layout()
-        motor_pos = rows[:, 1 + NQ + NV + NU:1 + NQ + NV + 2 * NU]
+        motor_pos = rows[:, 1 + NQ + NV + NU : 1 + NQ + NV + 2 * NU]
         if np.max(np.abs(motor_pos - qpos[:, lay.motor_qpos])) > 1e-6:
             raise ValueError(f"{path}: motor position columns disagree with qpos; not the 98-column layout?")
         if design_speed is None:
@@ -295,13 +315,28 @@ def _chain(model: mujoco.MjModel) -> _Chain:
         if model.eq_type[e] != mujoco.mjtEq.mjEQ_CONNECT:
             raise ValueError("the IK expects only connect equalities")
         # eq_data holds the anchor in body1's frame and, compiled from qpos0, the one in body2's frame.
-        connects.append((model.eq_obj1id[e], model.eq_data[e, :3].copy(),
-                         model.eq_obj2id[e], model.eq_data[e, 3:6].copy()))
+        connects.append(
+            (
+                model.eq_obj1id[e],
+                model.eq_data[e, :3].copy(),
+                model.eq_obj2id[e],
+                model.eq_data[e, 3:6].copy(),
+            )
+        )
     rods = [model.joint(f"{s}-achilles-rod").id for s in robot.SIDES]
     balls = [(model.jnt_qposadr[j], model.jnt_dofadr[j]) for j in rods]
     lay = robot.layout()
-    return _Chain(model, mujoco.MjData(model), np.array(dofs), lay.foot_sites, lay.foot_bodies,
-                  np.array(axes), radius, connects, balls)
+    return _Chain(
+        model,
+        mujoco.MjData(model),
+        np.array(dofs),
+        lay.foot_sites,
+        lay.foot_bodies,
+        np.array(axes),
+        radius,
+        connects,
+        balls,
+    )
 
 
 def _point_jac(c: _Chain, body, local):
@@ -335,9 +370,9 @@ def _residuals(c: _Chain, qpos, targets):
     for qa, va in c.balls:
         # The rod's spin about its own axis (local x, where the connect anchor lies) moves nothing:
         # pin it to zero twist, quaternion x = 0, so both legs (and their mirror images) agree.
-        w, x, y, z = qpos[qa:qa + 4]
+        w, x, y, z = qpos[qa : qa + 4]
         row = np.zeros(m.nv)
-        row[va:va + 3] = 0.5 * np.array([w, -z, y])  # d(quat x)/d(local angular velocity)
+        row[va : va + 3] = 0.5 * np.array([w, -z, y])  # d(quat x)/d(local angular velocity)
         res.append(x)
         jac.append(row)
     for b1, a1, b2, a2 in c.connects:
@@ -386,8 +421,9 @@ def check_joint_ranges(model: mujoco.MjModel, qpos: np.ndarray, margin: float = 
             lo, hi = model.jnt_range[j]
             v = qpos[:, model.jnt_qposadr[j]]
             if v.min() < lo + margin or v.max() > hi - margin:
-                bad.append(f"{model.joint(j).name} [{v.min():.3f}, {v.max():.3f}] "
-                           f"outside [{lo:.3f}, {hi:.3f}]")
+                bad.append(
+                    f"{model.joint(j).name} [{v.min():.3f}, {v.max():.3f}] outside [{lo:.3f}, {hi:.3f}]"
+                )
     return bad
 
 
@@ -436,9 +472,14 @@ def generate_gait(spec: GaitSpec, dt: float = SIM_DT) -> ReferenceTrajectory:
         "dt": dt,
         "cycle_time": CYCLE_TIME,
         "floor_z_of_foot_site": floor_z,
-        "ik": {"method": "damped Gauss-Newton", "damping": IK_DAMPING, "tol": IK_TOL,
-               "max_ik_residual": worst,
-               "joints": list(IK_JOINT_PARTS), "fixed": "hip roll/yaw from spec, shin and heel spring 0"},
+        "ik": {
+            "method": "damped Gauss-Newton",
+            "damping": IK_DAMPING,
+            "tol": IK_TOL,
+            "max_ik_residual": worst,
+            "joints": list(IK_JOINT_PARTS),
+            "fixed": "hip roll/yaw from spec, shin and heel spring 0",
+        },
         "mujoco_version": mujoco.__version__,
         "torque_columns": "zeros (kinematic reference)",
     }

@@ -13,8 +13,8 @@ import dataclasses
 import json
 import math
 import operator
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 SCHEMA_VERSION = 1
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,9 +42,18 @@ class NotMeasured(ReproductionError):
 # ---------------------------------------------------------------------------------------------
 # Thresholds: comparisons and arithmetic over named figures, nothing else.
 
-_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul, ast.Div: operator.truediv,
-        ast.USub: operator.neg, ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt,
-        ast.GtE: operator.ge, ast.Eq: operator.eq}
+_OPS = {
+    ast.Add: operator.add,
+    ast.Sub: operator.sub,
+    ast.Mult: operator.mul,
+    ast.Div: operator.truediv,
+    ast.USub: operator.neg,
+    ast.Lt: operator.lt,
+    ast.LtE: operator.le,
+    ast.Gt: operator.gt,
+    ast.GtE: operator.ge,
+    ast.Eq: operator.eq,
+}
 _FUNCS = {"abs": abs, "min": min, "max": max}
 
 
@@ -59,7 +68,9 @@ def evaluate_threshold(expression: str, values: dict[str, float]) -> bool:
             return node.value
         if isinstance(node, ast.Name):
             if node.id not in values:
-                raise ReproductionError(f"threshold {expression!r} names {node.id!r}, not one of {sorted(values)}")
+                raise ReproductionError(
+                    f"threshold {expression!r} names {node.id!r}, not one of {sorted(values)}"
+                )
             return values[node.id]
         if isinstance(node, ast.BinOp) and type(node.op) in _OPS:
             return _OPS[type(node.op)](ev(node.left), ev(node.right))
@@ -76,8 +87,12 @@ def evaluate_threshold(expression: str, values: dict[str, float]) -> bool:
                 right = ev(right_node)
                 ok, left = ok and _OPS[type(op)](left, right), right
             return ok
-        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in _FUNCS
-                and not node.keywords):
+        if (
+            isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Name)
+            and node.func.id in _FUNCS
+            and not node.keywords
+        ):
             return _FUNCS[node.func.id](*(ev(a) for a in node.args))
         raise ReproductionError(f"threshold {expression!r}: {ast.dump(node)[:60]} is not allowed")
 
@@ -118,7 +133,7 @@ class Sources:
         node = self.read(name)
         for i, key in enumerate(keys):
             if not isinstance(node, dict) or key not in node:
-                raise NotMeasured(f"{name}: no {'/'.join(map(str, keys[:i + 1]))}")
+                raise NotMeasured(f"{name}: no {'/'.join(map(str, keys[: i + 1]))}")
             node = node[key]
         return float(node)
 
@@ -169,14 +184,18 @@ def _expert_and(row: str, prefix: str) -> Callable[[Sources], dict[str, float]]:
         out[f"{prefix}_train_loss"] = src.table1(row, "train_loss")
         out[f"{prefix}_validation_loss"] = src.table1(row, "validation_loss")
         return out
+
     return figures
 
 
 def _compare_rows(a: str, pa: str, b: str, pb: str) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
         fa, fb = _row(src, pa, a), _row(src, pb, b)
-        return {f"{pa}_perturbed": sum(fa[f"{pa}_{COND[c]}"] for c in PERTURBED) / 3,
-                f"{pb}_perturbed": sum(fb[f"{pb}_{COND[c]}"] for c in PERTURBED) / 3}
+        return {
+            f"{pa}_perturbed": sum(fa[f"{pa}_{COND[c]}"] for c in PERTURBED) / 3,
+            f"{pb}_perturbed": sum(fb[f"{pb}_{COND[c]}"] for c in PERTURBED) / 3,
+        }
+
     return figures
 
 
@@ -190,20 +209,26 @@ def _every_condition(prefix: str, kind: str) -> str:
 
 def _stepping(stage: str) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
-        out = {"expert_lift_m": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "foot_lift_per_cycle_m"),
-               "expert_angvel": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "pelvis_angvel"),
-               f"{stage}_lift_m": src.get(PIPELINE, "stepping_0ms", stage, "foot_lift_per_cycle_m"),
-               f"{stage}_angvel": src.get(PIPELINE, "stepping_0ms", stage, "pelvis_angvel")}
+        out = {
+            "expert_lift_m": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "foot_lift_per_cycle_m"),
+            "expert_angvel": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "pelvis_angvel"),
+            f"{stage}_lift_m": src.get(PIPELINE, "stepping_0ms", stage, "foot_lift_per_cycle_m"),
+            f"{stage}_angvel": src.get(PIPELINE, "stepping_0ms", stage, "pelvis_angvel"),
+        }
         for c in CONDITIONS:
-            out[f"expert_falls_{COND[c]}"] = src.get(PIPELINE, "robustness", "expert:in_place", c, "fall_rate")
+            out[f"expert_falls_{COND[c]}"] = src.get(
+                PIPELINE, "robustness", "expert:in_place", c, "fall_rate"
+            )
             out[f"{stage}_falls_{COND[c]}"] = src.get(PIPELINE, "robustness", stage, c, "fall_rate")
         return out
+
     return figures
 
 
 def _b_target(stage: str) -> str:
-    return (f"{stage}_lift_m >= expert_lift_m and {stage}_angvel <= 0.85 * expert_angvel and "
-            + " and ".join(f"{stage}_falls_{c} <= expert_falls_{c} + 0.05" for c in COND.values()))
+    return f"{stage}_lift_m >= expert_lift_m and {stage}_angvel <= 0.85 * expert_angvel and " + " and ".join(
+        f"{stage}_falls_{c} <= expert_falls_{c} + 0.05" for c in COND.values()
+    )
 
 
 def _speed_key(speed: str) -> str:
@@ -217,12 +242,14 @@ def _speed_range(stage: str) -> Callable[[Sources], dict[str, float]]:
             out[f"speed_{_speed_key(v)}"] = src.get(PIPELINE, "speed_tracking", stage, v, "speed")
             out[f"falls_{_speed_key(v)}"] = src.get(PIPELINE, "speed_tracking", stage, v, "fall_rate")
         return out
+
     return figures
 
 
 SPEED_RANGE_THRESHOLD = " and ".join(
     f"abs(speed_{_speed_key(v)} - {float(v)}) <= max(0.1, 0.2 * abs({float(v)})) and falls_{_speed_key(v)} <= 0.05"
-    for v in RANGE_SPEEDS)
+    for v in RANGE_SPEEDS
+)
 
 
 def _grid_error(src: Sources, stage: str) -> float:
@@ -231,8 +258,11 @@ def _grid_error(src: Sources, stage: str) -> float:
 
 
 def _dense_and_sparse(src: Sources) -> dict[str, float]:
-    return {"C_speed_error": _grid_error(src, "C"), "D_speed_error": _grid_error(src, "D"),
-            "D_sparse_speed_error": _grid_error(src, "D_sparse")}
+    return {
+        "C_speed_error": _grid_error(src, "C"),
+        "D_speed_error": _grid_error(src, "D"),
+        "D_sparse_speed_error": _grid_error(src, "D_sparse"),
+    }
 
 
 def _distilled(src: Sources) -> dict[str, float]:
@@ -246,21 +276,31 @@ def _distilled(src: Sources) -> dict[str, float]:
 
 
 def _distill_threshold(src: Sources) -> str:
-    return " and ".join(f"distilled_tracking_{k} >= expert_tracking_{k} - 0.05 and distilled_falls_{k} <= 0.05"
-                        for k in map(_speed_key, src.distill_speeds()))
+    return " and ".join(
+        f"distilled_tracking_{k} >= expert_tracking_{k} - 0.05 and distilled_falls_{k} <= 0.05"
+        for k in map(_speed_key, src.distill_speeds())
+    )
 
 
 def _apex(src: Sources) -> dict[str, float]:
-    out = {"E_apex_m": src.get(PIPELINE, "foot_apex_m", "E"), "F_apex_m": src.get(PIPELINE, "foot_apex_m", "F")}
+    out = {
+        "E_apex_m": src.get(PIPELINE, "foot_apex_m", "E"),
+        "F_apex_m": src.get(PIPELINE, "foot_apex_m", "F"),
+    }
     for stage in ("E", "F"):
-        out[f"{stage}_falls"] = max(src.get(PIPELINE, "robustness", stage, c, "fall_rate") for c in CONDITIONS)
+        out[f"{stage}_falls"] = max(
+            src.get(PIPELINE, "robustness", stage, c, "fall_rate") for c in CONDITIONS
+        )
     return out
 
 
 def _accel_over_speeds(src: Sources) -> dict[str, float]:
     speeds = sorted(src.read(ACCEL)["stages"]["E"]["motor_accel_rms"], key=float)
-    return {f"{stage}_accel_{_speed_key(v)}": src.get(ACCEL, "stages", stage, "motor_accel_rms", v)
-            for v in speeds for stage in ("D", "E")}
+    return {
+        f"{stage}_accel_{_speed_key(v)}": src.get(ACCEL, "stages", stage, "motor_accel_rms", v)
+        for v in speeds
+        for stage in ("D", "E")
+    }
 
 
 def _accel_threshold(src: Sources) -> str:
@@ -269,79 +309,157 @@ def _accel_threshold(src: Sources) -> str:
 
 
 def _figure4(src: Sources) -> dict[str, float]:
-    return {"dass_knee_std_rad": src.get(FIGURE4, "dass", "angle_std_rad"),
-            "bc_knee_std_rad": src.get(FIGURE4, "bc", "angle_std_rad")}
+    return {
+        "dass_knee_std_rad": src.get(FIGURE4, "dass", "angle_std_rad"),
+        "bc_knee_std_rad": src.get(FIGURE4, "bc", "angle_std_rad"),
+    }
 
 
 CLAIMS: tuple[Claim, ...] = (
-    Claim("table1-600-16x16",
-          "600 DASS tuples compress the stepping-in-place expert into (16, 16) and keep its robustness",
-          "600 samples, (16, 16): 394.24 no noise, 388.66 / 375.03 / 363.56 under noise / mass / push "
-          "(expert 394.53 / 389.82 / 378.32 / 367.28)",
-          _every_condition("s600", "reward") + " and " + _every_condition("s600", "falls"),
-          (TABLE1,), _expert_and("600 samples", "s600"),
-          note="the issue's target: >= 90 % of the expert's cumulative reward and at most 10 % falls in every condition"),
-    Claim("table1-300-vs-600", "300 tuples compress less robustly than 600",
-          "300 samples: 366.53 / 350.36 / 346.27 under noise / mass / push, each below 600's",
-          "s300_perturbed < s600_perturbed", (TABLE1,), _compare_rows("300 samples", "s300", "600 samples", "s600"),
-          note="mean cumulative reward over the three perturbed conditions"),
-    Claim("table1-512x512-overfits",
-          "(512, 512) overfits 600 tuples (validation loss far above training) yet stays as robust as the expert",
-          "training 6.00e-6, validation 5.45e-4 (90x); 394.36 / 389.49 / 371.65 / 351.52",
-          "big_validation_loss >= 10 * big_train_loss and " + _every_condition("big", "reward"),
-          (TABLE1,), _expert_and("(512, 512)", "big")),
-    Claim("table1-8x8-too-small", "(8, 8) is too small to hold the skill",
-          "92.52 no noise (expert 394.53)", "small_no_noise < 0.5 * expert_no_noise",
-          (TABLE1,), _expert_and("(8, 8)", "small")),
-    Claim("table1-bc-fails", "Tuples collected without noise (behaviour cloning) do not make a walking student",
-          "66.19 no noise (expert 394.53)", "bc_no_noise < 0.5 * expert_no_noise",
-          (TABLE1,), _expert_and("no noise", "bc")),
-    Claim("figure4-dass-visits-more",
-          "DASS (the expert's own noise) visits states around the limit cycle; behaviour cloning stays near it",
-          "Fig. 4: the BC dataset's left knee lies on the limit cycle, DASS's spreads around it",
-          "dass_knee_std_rad >= 2 * bc_knee_std_rad", (FIGURE4,), _figure4,
-          note="spread: standard deviation of the left knee angle among tuples of the same reference phase"),
-    Claim("distill-three-experts",
-          "The in-place, forward and backward experts distil into one (64, 64) policy with 600 tuples each",
-          "one (64, 64) policy that masters all three tasks", _distill_threshold, (DISTILL,), _distilled,
-          note="at every evaluated speed: tracking within 0.05 of the expert's, at most 5 % falls"),
-    Claim("B-finetune-forgets",
-          "Fine-tuning the expert on the stable-pelvis reward forgets stepping (the robot stands still)",
-          "Fig. 5 / text: fine-tuning learns to stand still", "B_finetune_lift_m < 0.5 * expert_lift_m",
-          (PIPELINE,), _stepping("B_finetune")),
-    Claim("B-dass-steps-smoother",
-          "DASS-guided learning on the new reward keeps stepping in place with a steadier pelvis (B_rl)",
-          "Fig. 5: stepping kept, pelvis angular velocity markedly lower", _b_target("B_rl"),
-          (PIPELINE,), _stepping("B_rl"),
-          note="the issue's target: foot lift >= the expert's, pelvis angular velocity <= 0.85 x, "
-               "falls <= the expert's + 5 points in every condition"),
-    Claim("B-compressed-steps-smoother", "B_rl compressed into (16, 16) by 600 DASS tuples (policy B) keeps that",
-          "Policy B: steps in place with a markedly smoother motion", _b_target("B"),
-          (PIPELINE,), _stepping("B")),
-    Claim("C-speed-range", "One policy (C) walks from -0.4 to 1.2 m/s on command",
-          "C: unified policy walking at -0.4 to 1.2 m/s (1.14 m/s on the treadmill)", SPEED_RANGE_THRESHOLD,
-          (PIPELINE,), _speed_range("C"),
-          note="mean speed within 0.1 m/s or 20 % of the command at each speed, at most 5 % falls"),
-    Claim("D-speed-range", "C compressed into (64, 64) at 0.08 m/s increments (D) keeps the range",
-          "D: 0.8 m/s on the physical robot", SPEED_RANGE_THRESHOLD, (PIPELINE,), _speed_range("D")),
-    Claim("D-vs-D_sparse", "D compresses C without losing its speed tracking; D_sparse (0.4 m/s increments) "
-          "is similar but less responsive",
-          "D_sparse: similar capabilities, less responsive to commanded changes in speed",
-          "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
-          (PIPELINE,), _dense_and_sparse, note="speed error: mean |speed - command| over C's grid"),
-    Claim("E-softer", "Optimizing for low joint accelerations (E) gives softer motion than D",
-          "Fig. 6: smaller joint accelerations, softer and quieter contact", "E_accel <= 0.85 * D_accel",
-          (PIPELINE,), lambda src: {"D_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "D"),
-                                    "E_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "E")},
-          note="RMS motor acceleration at 0 m/s"),
-    Claim("E-softer-over-its-range", "E's lower joint accelerations hold over its speed range, not at 0 m/s alone",
-          "Fig. 6 (shown stepping in place); E is one policy for -0.4 to 1.2 m/s", _accel_threshold,
-          (ACCEL,), _accel_over_speeds,
-          note="RMS motor acceleration of the deterministic policy at each speed, the 0 m/s test at every one"),
-    Claim("F-higher-feet", "A foot-clearance reward guided by E's tuples lifts the feet to about 20 cm (F)",
-          "F: feet lifted up to 20 cm (from 10 cm), good walking kept",
-          "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05", (PIPELINE,), _apex,
-          note="swing apex; falls: the worst robustness condition"),
+    Claim(
+        "table1-600-16x16",
+        "600 DASS tuples compress the stepping-in-place expert into (16, 16) and keep its robustness",
+        "600 samples, (16, 16): 394.24 no noise, 388.66 / 375.03 / 363.56 under noise / mass / push "
+        "(expert 394.53 / 389.82 / 378.32 / 367.28)",
+        _every_condition("s600", "reward") + " and " + _every_condition("s600", "falls"),
+        (TABLE1,),
+        _expert_and("600 samples", "s600"),
+        note="the issue's target: >= 90 % of the expert's cumulative reward and at most 10 % falls in every condition",
+    ),
+    Claim(
+        "table1-300-vs-600",
+        "300 tuples compress less robustly than 600",
+        "300 samples: 366.53 / 350.36 / 346.27 under noise / mass / push, each below 600's",
+        "s300_perturbed < s600_perturbed",
+        (TABLE1,),
+        _compare_rows("300 samples", "s300", "600 samples", "s600"),
+        note="mean cumulative reward over the three perturbed conditions",
+    ),
+    Claim(
+        "table1-512x512-overfits",
+        "(512, 512) overfits 600 tuples (validation loss far above training) yet stays as robust as the expert",
+        "training 6.00e-6, validation 5.45e-4 (90x); 394.36 / 389.49 / 371.65 / 351.52",
+        "big_validation_loss >= 10 * big_train_loss and " + _every_condition("big", "reward"),
+        (TABLE1,),
+        _expert_and("(512, 512)", "big"),
+    ),
+    Claim(
+        "table1-8x8-too-small",
+        "(8, 8) is too small to hold the skill",
+        "92.52 no noise (expert 394.53)",
+        "small_no_noise < 0.5 * expert_no_noise",
+        (TABLE1,),
+        _expert_and("(8, 8)", "small"),
+    ),
+    Claim(
+        "table1-bc-fails",
+        "Tuples collected without noise (behaviour cloning) do not make a walking student",
+        "66.19 no noise (expert 394.53)",
+        "bc_no_noise < 0.5 * expert_no_noise",
+        (TABLE1,),
+        _expert_and("no noise", "bc"),
+    ),
+    Claim(
+        "figure4-dass-visits-more",
+        "DASS (the expert's own noise) visits states around the limit cycle; behaviour cloning stays near it",
+        "Fig. 4: the BC dataset's left knee lies on the limit cycle, DASS's spreads around it",
+        "dass_knee_std_rad >= 2 * bc_knee_std_rad",
+        (FIGURE4,),
+        _figure4,
+        note="spread: standard deviation of the left knee angle among tuples of the same reference phase",
+    ),
+    Claim(
+        "distill-three-experts",
+        "The in-place, forward and backward experts distil into one (64, 64) policy with 600 tuples each",
+        "one (64, 64) policy that masters all three tasks",
+        _distill_threshold,
+        (DISTILL,),
+        _distilled,
+        note="at every evaluated speed: tracking within 0.05 of the expert's, at most 5 % falls",
+    ),
+    Claim(
+        "B-finetune-forgets",
+        "Fine-tuning the expert on the stable-pelvis reward forgets stepping (the robot stands still)",
+        "Fig. 5 / text: fine-tuning learns to stand still",
+        "B_finetune_lift_m < 0.5 * expert_lift_m",
+        (PIPELINE,),
+        _stepping("B_finetune"),
+    ),
+    Claim(
+        "B-dass-steps-smoother",
+        "DASS-guided learning on the new reward keeps stepping in place with a steadier pelvis (B_rl)",
+        "Fig. 5: stepping kept, pelvis angular velocity markedly lower",
+        _b_target("B_rl"),
+        (PIPELINE,),
+        _stepping("B_rl"),
+        note="the issue's target: foot lift >= the expert's, pelvis angular velocity <= 0.85 x, "
+        "falls <= the expert's + 5 points in every condition",
+    ),
+    Claim(
+        "B-compressed-steps-smoother",
+        "B_rl compressed into (16, 16) by 600 DASS tuples (policy B) keeps that",
+        "Policy B: steps in place with a markedly smoother motion",
+        _b_target("B"),
+        (PIPELINE,),
+        _stepping("B"),
+    ),
+    Claim(
+        "C-speed-range",
+        "One policy (C) walks from -0.4 to 1.2 m/s on command",
+        "C: unified policy walking at -0.4 to 1.2 m/s (1.14 m/s on the treadmill)",
+        SPEED_RANGE_THRESHOLD,
+        (PIPELINE,),
+        _speed_range("C"),
+        note="mean speed within 0.1 m/s or 20 % of the command at each speed, at most 5 % falls",
+    ),
+    Claim(
+        "D-speed-range",
+        "C compressed into (64, 64) at 0.08 m/s increments (D) keeps the range",
+        "D: 0.8 m/s on the physical robot",
+        SPEED_RANGE_THRESHOLD,
+        (PIPELINE,),
+        _speed_range("D"),
+    ),
+    Claim(
+        "D-vs-D_sparse",
+        "D compresses C without losing its speed tracking; D_sparse (0.4 m/s increments) "
+        "is similar but less responsive",
+        "D_sparse: similar capabilities, less responsive to commanded changes in speed",
+        "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
+        (PIPELINE,),
+        _dense_and_sparse,
+        note="speed error: mean |speed - command| over C's grid",
+    ),
+    Claim(
+        "E-softer",
+        "Optimizing for low joint accelerations (E) gives softer motion than D",
+        "Fig. 6: smaller joint accelerations, softer and quieter contact",
+        "E_accel <= 0.85 * D_accel",
+        (PIPELINE,),
+        lambda src: {
+            "D_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "D"),
+            "E_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "E"),
+        },
+        note="RMS motor acceleration at 0 m/s",
+    ),
+    Claim(
+        "E-softer-over-its-range",
+        "E's lower joint accelerations hold over its speed range, not at 0 m/s alone",
+        "Fig. 6 (shown stepping in place); E is one policy for -0.4 to 1.2 m/s",
+        _accel_threshold,
+        (ACCEL,),
+        _accel_over_speeds,
+        note="RMS motor acceleration of the deterministic policy at each speed, the 0 m/s test at every one",
+    ),
+    Claim(
+        "F-higher-feet",
+        "A foot-clearance reward guided by E's tuples lifts the feet to about 20 cm (F)",
+        "F: feet lifted up to 20 cm (from 10 cm), good walking kept",
+        "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05",
+        (PIPELINE,),
+        _apex,
+        note="swing apex; falls: the worst robustness condition",
+    ),
 )
 
 
@@ -359,10 +477,18 @@ def entry(claim: Claim, src: Sources) -> dict:
     if not all(math.isfinite(v) for v in values.values()):
         raise ReproductionError(f"{claim.id}: a figure is not finite: {values}")
     threshold = threshold_of(claim, src)
-    return {"id": claim.id, "claim": claim.claim, "paper": claim.paper,
-            "ours": ", ".join(f"{k} {_fmt(v)}" for k, v in values.items()), "figures": values,
-            "threshold": threshold, "holds": evaluate_threshold(threshold, values),
-            "mechanism": claim.mechanism, "source": list(claim.sources), "note": claim.note}
+    return {
+        "id": claim.id,
+        "claim": claim.claim,
+        "paper": claim.paper,
+        "ours": ", ".join(f"{k} {_fmt(v)}" for k, v in values.items()),
+        "figures": values,
+        "threshold": threshold,
+        "holds": evaluate_threshold(threshold, values),
+        "mechanism": claim.mechanism,
+        "source": list(claim.sources),
+        "note": claim.note,
+    }
 
 
 def build(root: Path = ROOT, claims: tuple[Claim, ...] = CLAIMS) -> dict:
@@ -373,9 +499,20 @@ def build(root: Path = ROOT, claims: tuple[Claim, ...] = CLAIMS) -> dict:
         try:
             rows.append(entry(claim, src))
         except NotMeasured as err:
-            rows.append({"id": claim.id, "claim": claim.claim, "paper": claim.paper, "ours": None,
-                         "figures": {}, "threshold": None, "holds": None, "mechanism": claim.mechanism,
-                         "source": list(claim.sources), "note": f"not measured: {err}"})
+            rows.append(
+                {
+                    "id": claim.id,
+                    "claim": claim.claim,
+                    "paper": claim.paper,
+                    "ours": None,
+                    "figures": {},
+                    "threshold": None,
+                    "holds": None,
+                    "mechanism": claim.mechanism,
+                    "source": list(claim.sources),
+                    "note": f"not measured: {err}",
+                }
+            )
     return {"schema_version": SCHEMA_VERSION, "claims": rows}
 
 
@@ -383,19 +520,31 @@ def markdown(table: dict) -> str:
     """docs/reproduction.md: a readable page generated from the table."""
     rows = table["claims"]
     held = sum(r["holds"] is True for r in rows)
-    lines = ["# The paper's claims, checked one by one", "",
-             "Generated from docs/reproduction.json by `python -m experiments.reproduction`; every figure comes",
-             "from the committed file in its source column, and a test recomputes each verdict from those files.",
-             "", f"{held} of {len(rows)} claims hold.", "",
-             "| id | claim | paper | holds | mechanism | source |", "|---|---|---|---|---|---|"]
+    lines = [
+        "# The paper's claims, checked one by one",
+        "",
+        "Generated from docs/reproduction.json by `python -m experiments.reproduction`; every figure comes",
+        "from the committed file in its source column, and a test recomputes each verdict from those files.",
+        "",
+        f"{held} of {len(rows)} claims hold.",
+        "",
+        "| id | claim | paper | holds | mechanism | source |",
+        "|---|---|---|---|---|---|",
+    ]
     verdict = {True: "yes", False: "**no**", None: "not measured"}
     for r in rows:
-        lines.append(f"| {r['id']} | {r['claim']} | {r['paper']} | {verdict[r['holds']]} | {r['mechanism']} | "
-                     f"{', '.join(r['source'])} |")
+        lines.append(
+            f"| {r['id']} | {r['claim']} | {r['paper']} | {verdict[r['holds']]} | {r['mechanism']} | "
+            f"{', '.join(r['source'])} |"
+        )
     lines += ["", "## Figures and tests", ""]
     for r in rows:
-        lines += [f"### {r['id']}: {verdict[r['holds']]}", "", f"- ours: {r['ours']}",
-                  f"- test: `{r['threshold']}`"]
+        lines += [
+            f"### {r['id']}: {verdict[r['holds']]}",
+            "",
+            f"- ours: {r['ours']}",
+            f"- test: `{r['threshold']}`",
+        ]
         if r["note"]:
             lines.append(f"- note: {r['note']}")
         lines.append("")
@@ -409,9 +558,13 @@ def readme_block(table: dict) -> str:
     """The README's short table of what holds (the full one is docs/reproduction.md)."""
     verdict = {True: "holds", False: "**does not hold**", None: "not measured"}
     rows = table["claims"]
-    lines = [f"{sum(r['holds'] is True for r in rows)} of {len(rows)} of the paper's claims hold here; each row's "
-             "figures, test and source file: [docs/reproduction.md](docs/reproduction.md).", "",
-             "| claim | verdict |", "|---|---|"]
+    lines = [
+        f"{sum(r['holds'] is True for r in rows)} of {len(rows)} of the paper's claims hold here; each row's "
+        "figures, test and source file: [docs/reproduction.md](docs/reproduction.md).",
+        "",
+        "| claim | verdict |",
+        "|---|---|",
+    ]
     lines += [f"| {r['claim']} | {verdict[r['holds']]} |" for r in rows]
     return "\n".join(lines)
 
@@ -435,7 +588,9 @@ def check_table(table: dict, root: Path = ROOT) -> list[str]:
         now = fresh.pop(r["id"], None)
         if now is None:
             problems.append(f"{r['id']}: no such claim")
-        elif any(r[k] != now[k] for k in ("threshold", "holds", "source", "mechanism")) or not _close(r["figures"], now["figures"]):
+        elif any(r[k] != now[k] for k in ("threshold", "holds", "source", "mechanism")) or not _close(
+            r["figures"], now["figures"]
+        ):
             problems.append(f"{r['id']}: differs from its sources (holds {r['holds']} vs {now['holds']})")
     problems += [f"{name}: missing from the table" for name in fresh]
     return problems

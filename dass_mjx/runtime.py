@@ -53,7 +53,9 @@ REFERENCE_OBS_SIZE = layout.REFERENCE_OBS_SIZE
 ACTION_SIZE = layout.ACTION_SIZE
 # Where the heading rotation acts in the robot values: the pelvis quaternion, the x, y of its velocity.
 _QUAT = layout.ROBOT_OBS_SLICES["pelvis_orientation"]
-_VXY = slice(layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start, layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start + 2)
+_VXY = slice(
+    layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start, layout.ROBOT_OBS_SLICES["pelvis_lin_vel"].start + 2
+)
 SPEED_TOLERANCE = 1e-6  # m/s, slack on a gait's speed range (as the env allows)
 
 
@@ -107,9 +109,13 @@ def read_deploy_file(path) -> tuple[dict[str, np.ndarray], dict]:
             arrays = {k: f[k] for k in f.files}
         header = json.loads(bytes(arrays.pop("header")).decode())
     except Exception as err:  # zip, npy and JSON errors all mean "not a deployment file"
-        raise DeployFileError(f"{path} is not a readable deployment file: {type(err).__name__}: {err}") from err
+        raise DeployFileError(
+            f"{path} is not a readable deployment file: {type(err).__name__}: {err}"
+        ) from err
     if header.get("schema") != DEPLOY_SCHEMA:
-        raise DeployFileError(f"{path}: schema {header.get('schema')!r}, this runtime reads {DEPLOY_SCHEMA!r}")
+        raise DeployFileError(
+            f"{path}: schema {header.get('schema')!r}, this runtime reads {DEPLOY_SCHEMA!r}"
+        )
     if header.get("checksum") != content_checksum(arrays, header):
         raise DeployFileError(f"{path}: checksum mismatch, the file was modified or corrupted")
     for key, expected in (("obs_layout", OBS_LAYOUT), ("action_layout", ACTION_LAYOUT)):
@@ -144,13 +150,32 @@ def expected_shapes(header: dict) -> dict[str, tuple[int, ...]]:
         shapes[f"layer_{i}/weight"], shapes[f"layer_{i}/bias"] = (n_in, n_out), (n_out,)
     for g in header["gaits"]:
         shapes[f"gait/{g['name']}/qpos"], shapes[f"gait/{g['name']}/qvel"] = (phases, nq), (phases, nv)
-    per_motor = ("action_scale", "motor_qpos", "motor_qvel", "motor_mirror_perm", "motor_mirror_sign", "kp", "kd",
-                 "gear", "motor_torque_limit", "no_load_speed", "tracking_joint_weights")
+    per_motor = (
+        "action_scale",
+        "motor_qpos",
+        "motor_qvel",
+        "motor_mirror_perm",
+        "motor_mirror_sign",
+        "kp",
+        "kd",
+        "gear",
+        "motor_torque_limit",
+        "no_load_speed",
+        "tracking_joint_weights",
+    )
     shapes.update({name: (ACTION_SIZE,) for name in per_motor})
-    shapes.update(obs_mean=(OBS_SIZE,), obs_std=(OBS_SIZE,),
-                  robot_obs_mirror_perm=(ROBOT_OBS_SIZE,), robot_obs_mirror_sign=(ROBOT_OBS_SIZE,),
-                  ref_obs_mirror_perm=(REFERENCE_OBS_SIZE,), ref_obs_mirror_sign=(REFERENCE_OBS_SIZE,),
-                  qpos_mirror_perm=(nq,), qpos_mirror_sign=(nq,), qvel_mirror_perm=(nv,), qvel_mirror_sign=(nv,))
+    shapes.update(
+        obs_mean=(OBS_SIZE,),
+        obs_std=(OBS_SIZE,),
+        robot_obs_mirror_perm=(ROBOT_OBS_SIZE,),
+        robot_obs_mirror_sign=(ROBOT_OBS_SIZE,),
+        ref_obs_mirror_perm=(REFERENCE_OBS_SIZE,),
+        ref_obs_mirror_sign=(REFERENCE_OBS_SIZE,),
+        qpos_mirror_perm=(nq,),
+        qpos_mirror_sign=(nq,),
+        qvel_mirror_perm=(nv,),
+        qvel_mirror_sign=(nv,),
+    )
     return shapes
 
 
@@ -171,15 +196,20 @@ def check_arrays(path, arrays: dict[str, np.ndarray], header: dict) -> None:
         if name not in arrays:
             raise DeployFileError(f"{path}: array {name} is missing (expected shape {shape})")
         if arrays[name].shape != shape:
-            raise DeployFileError(f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}")
+            raise DeployFileError(
+                f"{path}: array {name} has shape {arrays[name].shape}, the header says {shape}"
+            )
     for name, a in arrays.items():
         if np.issubdtype(a.dtype, np.number) and not np.all(np.isfinite(a)):
-            raise DeployFileError(f"{path}: array {name} has {int(np.sum(~np.isfinite(a)))} non-finite values "
-                                  "(NaN or inf)")
+            raise DeployFileError(
+                f"{path}: array {name} has {int(np.sum(~np.isfinite(a)))} non-finite values (NaN or inf)"
+            )
     for name in POSITIVE_TABLES:
         if not np.all(arrays[name] > 0):
-            raise DeployFileError(f"{path}: array {name} has values <= 0 at "
-                                  f"{np.flatnonzero(arrays[name] <= 0).tolist()}; it must be positive")
+            raise DeployFileError(
+                f"{path}: array {name} has values <= 0 at "
+                f"{np.flatnonzero(arrays[name] <= 0).tolist()}; it must be positive"
+            )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,8 +219,14 @@ def check_arrays(path, arrays: dict[str, np.ndarray], header: dict) -> None:
 def quat_mul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 def yaw_quat(yaw: float):
@@ -245,7 +281,7 @@ class DeployedPolicy:
     tables: dict = field(repr=False)  # index, sign and gain arrays by name
 
     @classmethod
-    def load(cls, path) -> "DeployedPolicy":
+    def load(cls, path) -> DeployedPolicy:
         arrays, header = read_deploy_file(path)
         try:
             policy = cls.from_arrays(arrays, header)
@@ -257,30 +293,74 @@ class DeployedPolicy:
             raise DeployFileError(f"{path}: inconsistent contents: {type(err).__name__}: {err}") from err
 
     @classmethod
-    def from_arrays(cls, arrays: dict, header: dict) -> "DeployedPolicy":
+    def from_arrays(cls, arrays: dict, header: dict) -> DeployedPolicy:
         net = header["network"]
         if net["activation"] != "relu" or net["output"] != "tanh":
-            raise DeployFileError(f"network activation {net['activation']!r}/{net['output']!r}, "
-                                  "this runtime evaluates relu hidden layers with a tanh output")
-        layers = [(np.asarray(arrays[f"layer_{i}/weight"], np.float32),
-                   np.asarray(arrays[f"layer_{i}/bias"], np.float32)) for i in range(net["num_layers"])]
+            raise DeployFileError(
+                f"network activation {net['activation']!r}/{net['output']!r}, "
+                "this runtime evaluates relu hidden layers with a tanh output"
+            )
+        layers = [
+            (
+                np.asarray(arrays[f"layer_{i}/weight"], np.float32),
+                np.asarray(arrays[f"layer_{i}/bias"], np.float32),
+            )
+            for i in range(net["num_layers"])
+        ]
         if layers[0][0].shape[0] != OBS_SIZE or layers[-1][0].shape[1] != ACTION_SIZE:
-            raise DeployFileError(f"network maps {layers[0][0].shape[0]} -> {layers[-1][0].shape[1]}, "
-                                  f"expected {OBS_SIZE} -> {ACTION_SIZE}")
-        gaits = [Gait(g["name"], np.asarray(arrays[f"gait/{g['name']}/qpos"], np.float64),
-                      np.asarray(arrays[f"gait/{g['name']}/qvel"], np.float64), float(g["design_speed"]),
-                      (float(g["speed_range"][0]), float(g["speed_range"][1]))) for g in header["gaits"]]
-        int_tables = ("motor_qpos", "motor_qvel", "passive_qpos", "passive_qvel", "ref_qpos_obs", "ref_qvel_obs",
-                      "robot_obs_mirror_perm", "ref_obs_mirror_perm", "motor_mirror_perm",
-                      "qpos_mirror_perm", "qvel_mirror_perm")
-        float_tables = ("robot_obs_mirror_sign", "ref_obs_mirror_sign", "motor_mirror_sign", "qpos_mirror_sign",
-                        "qvel_mirror_sign", "kp", "kd", "gear", "motor_torque_limit", "no_load_speed",
-                        "tracking_joint_weights")
+            raise DeployFileError(
+                f"network maps {layers[0][0].shape[0]} -> {layers[-1][0].shape[1]}, "
+                f"expected {OBS_SIZE} -> {ACTION_SIZE}"
+            )
+        gaits = [
+            Gait(
+                g["name"],
+                np.asarray(arrays[f"gait/{g['name']}/qpos"], np.float64),
+                np.asarray(arrays[f"gait/{g['name']}/qvel"], np.float64),
+                float(g["design_speed"]),
+                (float(g["speed_range"][0]), float(g["speed_range"][1])),
+            )
+            for g in header["gaits"]
+        ]
+        int_tables = (
+            "motor_qpos",
+            "motor_qvel",
+            "passive_qpos",
+            "passive_qvel",
+            "ref_qpos_obs",
+            "ref_qvel_obs",
+            "robot_obs_mirror_perm",
+            "ref_obs_mirror_perm",
+            "motor_mirror_perm",
+            "qpos_mirror_perm",
+            "qvel_mirror_perm",
+        )
+        float_tables = (
+            "robot_obs_mirror_sign",
+            "ref_obs_mirror_sign",
+            "motor_mirror_sign",
+            "qpos_mirror_sign",
+            "qvel_mirror_sign",
+            "kp",
+            "kd",
+            "gear",
+            "motor_torque_limit",
+            "no_load_speed",
+            "tracking_joint_weights",
+        )
         tables = {k: _index(arrays, k) for k in int_tables}
         tables.update({k: np.asarray(arrays[k], np.float64) for k in float_tables})
         f32 = lambda name: np.asarray(arrays[name], np.float32)  # noqa: E731
-        return cls(header, layers, f32("obs_mean"), f32("obs_std"), float(header["obs_clip"]), f32("action_scale"),
-                   gaits, tables)
+        return cls(
+            header,
+            layers,
+            f32("obs_mean"),
+            f32("obs_std"),
+            float(header["obs_clip"]),
+            f32("action_scale"),
+            gaits,
+            tables,
+        )
 
     def prepare(self) -> None:
         """Build the fast-path tables now: a bad table fails at load, and the first control call
@@ -322,8 +402,9 @@ class DeployedPolicy:
         ranges = {g.name: g.speed_range for g in self.gaits}
         raise ObservationError(f"speed {speed} m/s is outside every exported gait's range: {ranges}")
 
-    def reference_state(self, speed: float, phase: int, cycle: int, yaw: float,
-                        origin) -> tuple[np.ndarray, np.ndarray]:
+    def reference_state(
+        self, speed: float, phase: int, cycle: int, yaw: float, origin
+    ) -> tuple[np.ndarray, np.ndarray]:
         """World-frame reference qpos, qvel at (phase, cycle) for the commanded speed and heading;
         translation scaled by speed / design speed as in the paper."""
         g = self.gait_for(speed)
@@ -359,7 +440,9 @@ class DeployedPolicy:
                     q0, v0 = _scaled_reference(g, p, 0.0, self.cycle_time, 0.0, 0, 0.0, np.zeros(2))
                     q1, v1 = _scaled_reference(g, p, 1.0, self.cycle_time, 0.0, 0, 0.0, np.zeros(2))
                     base[mirrored, p] = self.reference_observation(q0, v0, 0.0, bool(mirrored))
-                    slope[mirrored, p] = self.reference_observation(q1, v1, 0.0, bool(mirrored)) - base[mirrored, p]
+                    slope[mirrored, p] = (
+                        self.reference_observation(q1, v1, 0.0, bool(mirrored)) - base[mirrored, p]
+                    )
             tables[g.name] = (base, slope, g.qpos[:, self.tables["motor_qpos"]].copy())
         return tables
 
@@ -368,20 +451,32 @@ class DeployedPolicy:
         """Indices into concat(qpos, qvel, accel) of the robot values (before the heading
         rotation), in the layout's (and env.robot_observation's) order."""
         t, nq, nv = self.tables, self.header["nq"], self.header["nv"]
-        blocks = {"pelvis_height": [2], "pelvis_orientation": [3, 4, 5, 6], "motor_pos": t["motor_qpos"],
-                  "pelvis_lin_vel": nq + np.arange(3), "pelvis_ang_vel": nq + np.arange(3, 6),
-                  "motor_vel": nq + t["motor_qvel"], "pelvis_accel": nq + nv + np.arange(3),
-                  "passive_pos": t["passive_qpos"], "passive_vel": nq + t["passive_qvel"]}
+        blocks = {
+            "pelvis_height": [2],
+            "pelvis_orientation": [3, 4, 5, 6],
+            "motor_pos": t["motor_qpos"],
+            "pelvis_lin_vel": nq + np.arange(3),
+            "pelvis_ang_vel": nq + np.arange(3, 6),
+            "motor_vel": nq + t["motor_qvel"],
+            "pelvis_accel": nq + nv + np.arange(3),
+            "passive_pos": t["passive_qpos"],
+            "passive_vel": nq + t["passive_qvel"],
+        }
         if [(n, len(blocks.get(n, ()))) for n, _ in layout.ROBOT_OBS_BLOCKS] != list(layout.ROBOT_OBS_BLOCKS):
-            raise DeployFileError(f"robot observation tables {[(n, len(b)) for n, b in blocks.items()]} do not "
-                                  f"match the layout {layout.ROBOT_OBS_BLOCKS}")
+            raise DeployFileError(
+                f"robot observation tables {[(n, len(b)) for n, b in blocks.items()]} do not "
+                f"match the layout {layout.ROBOT_OBS_BLOCKS}"
+            )
         return np.concatenate([blocks[n] for n, _ in layout.ROBOT_OBS_BLOCKS]).astype(np.intp)
 
     def robot_observation(self, qpos, qvel, accel, yaw: float) -> np.ndarray:
         """The robot values (ROBOT_OBS_SIZE), in the heading frame, not mirrored. Raises
         ObservationError for a wrong size or a non-finite value."""
-        inputs = {"qpos": _checked(qpos, "qpos", self.header["nq"]), "qvel": _checked(qvel, "qvel", self.header["nv"]),
-                  "accel": _checked(accel, "accel", 3)}
+        inputs = {
+            "qpos": _checked(qpos, "qpos", self.header["nq"]),
+            "qvel": _checked(qvel, "qvel", self.header["nv"]),
+            "accel": _checked(accel, "accel", 3),
+        }
         raw = np.concatenate(tuple(inputs.values()))
         if not np.isfinite(raw).all():  # one check on the fast path; the message finds the culprit
             raise ObservationError(_non_finite_message(inputs))
@@ -400,7 +495,9 @@ class DeployedPolicy:
     def _scale(self, g: Gait, speed: float) -> float:
         return speed / g.design_speed if abs(g.design_speed) > 1e-6 else 0.0
 
-    def observation(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
+    def observation(
+        self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float
+    ) -> np.ndarray:
         """The policy's OBS_SIZE inputs, exactly as dass_mjx.env.observe builds them. (cycle and origin
         do not enter: the observation holds no world x/y; they are kept for one signature.)"""
         t = self.tables
@@ -437,7 +534,9 @@ class DeployedPolicy:
         t = self.tables
         return t["motor_mirror_sign"] * action[t["motor_mirror_perm"]] if self.is_mirrored(phase) else action
 
-    def pd_targets(self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float) -> np.ndarray:
+    def pd_targets(
+        self, qpos, qvel, accel, phase: int, cycle: int, yaw: float, origin, speed: float
+    ) -> np.ndarray:
         """Joint-side PD targets (ACTION_SIZE,) for the control period that starts now: action (back in the
         robot's frame) plus the next phase's reference motor positions (which no speed, heading
         or origin changes)."""
@@ -451,8 +550,14 @@ class DeployedPolicy:
     @functools.cached_property
     def _pd_constants(self):
         t = self.tables
-        return t["kp"], t["kd"], 1.0 / t["gear"], t["gear"] / t["no_load_speed"], 2.0 * t["motor_torque_limit"], \
-            t["motor_torque_limit"]
+        return (
+            t["kp"],
+            t["kd"],
+            1.0 / t["gear"],
+            t["gear"] / t["no_load_speed"],
+            2.0 * t["motor_torque_limit"],
+            t["motor_torque_limit"],
+        )
 
     def pd_torque(self, target, motor_pos, motor_vel) -> np.ndarray:
         """Motor-side torque command (MuJoCo ctrl) for joint-side targets: P/D on the output side,
@@ -476,8 +581,9 @@ class DeployedPolicy:
         return float(0.5 * math.exp(-joint) + 0.3 * math.exp(-com) + 0.2 * math.exp(-10.0 * orient))
 
 
-def _scaled_reference(g: Gait, phase: int, scale: float, cycle_time: float, speed: float, cycle: int, yaw: float,
-                      origin) -> tuple[np.ndarray, np.ndarray]:
+def _scaled_reference(
+    g: Gait, phase: int, scale: float, cycle_time: float, speed: float, cycle: int, yaw: float, origin
+) -> tuple[np.ndarray, np.ndarray]:
     """As dass_mjx.env.reference_state, for one gait and its speed scale."""
     qpos, qvel = g.qpos[phase].copy(), g.qvel[phase].copy()
     x = qpos[0] * scale + cycle * speed * cycle_time
@@ -488,8 +594,14 @@ def _scaled_reference(g: Gait, phase: int, scale: float, cycle_time: float, spee
 
 
 def _non_finite_message(inputs: dict[str, np.ndarray]) -> str:
-    bad = {name: np.flatnonzero(~np.isfinite(x)).tolist() for name, x in inputs.items() if not np.isfinite(x).all()}
-    return "non-finite input (NaN or inf): " + "; ".join(f"{name} at indices {idx}" for name, idx in bad.items())
+    bad = {
+        name: np.flatnonzero(~np.isfinite(x)).tolist()
+        for name, x in inputs.items()
+        if not np.isfinite(x).all()
+    }
+    return "non-finite input (NaN or inf): " + "; ".join(
+        f"{name} at indices {idx}" for name, idx in bad.items()
+    )
 
 
 def _check_finite_scalar(name: str, value) -> None:
@@ -537,12 +649,16 @@ class Controller:
         self.phase, self.cycle, self.origin = int(phase), 0, origin
 
     def observation(self, qpos, qvel, accel) -> np.ndarray:
-        return self.policy.observation(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
+        return self.policy.observation(
+            qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed
+        )
 
     def act(self, qpos, qvel, accel) -> np.ndarray:
         """PD targets for the next control period; the phase moves on by one. A bad input raises
         ObservationError (see the module docstring) and leaves the phase as it was."""
-        target = self.policy.pd_targets(qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed)
+        target = self.policy.pd_targets(
+            qpos, qvel, accel, self.phase, self.cycle, self.yaw, self.origin, self.speed
+        )
         self.phase, self.cycle = self.policy.next_phase(self.phase, self.cycle)
         return target
 

@@ -70,7 +70,9 @@ def accelerometer_rows(model: mujoco.MjModel) -> slice:
     """sensordata rows of the pelvis accelerometer, found by type (so other MJCFs work)."""
     ids = [i for i in range(model.nsensor) if model.sensor_type[i] == mujoco.mjtSensor.mjSENS_ACCELEROMETER]
     if len(ids) != 1:
-        raise Sim2SimError(f"the model needs exactly one accelerometer sensor (the pelvis IMU), found {len(ids)}")
+        raise Sim2SimError(
+            f"the model needs exactly one accelerometer sensor (the pelvis IMU), found {len(ids)}"
+        )
     adr = int(model.sensor_adr[ids[0]])
     return slice(adr, adr + 3)
 
@@ -78,14 +80,17 @@ def accelerometer_rows(model: mujoco.MjModel) -> slice:
 def substeps(policy: DeployedPolicy, model: mujoco.MjModel) -> int:
     ratio = policy.control_dt / model.opt.timestep
     if abs(ratio - round(ratio)) > 1e-6:
-        raise Sim2SimError(f"control_dt {policy.control_dt} s is not a multiple of the sim timestep "
-                           f"{model.opt.timestep} s")
+        raise Sim2SimError(
+            f"control_dt {policy.control_dt} s is not a multiple of the sim timestep {model.opt.timestep} s"
+        )
     return int(round(ratio))
 
 
 def latency_substeps(cfg: Sim2SimConfig, policy: DeployedPolicy, model: mujoco.MjModel) -> int:
     if not 0.0 <= cfg.action_latency_ms < 1000.0 * policy.control_dt:
-        raise Sim2SimError(f"action_latency_ms must be in [0, {1000 * policy.control_dt}), got {cfg.action_latency_ms}")
+        raise Sim2SimError(
+            f"action_latency_ms must be in [0, {1000 * policy.control_dt}), got {cfg.action_latency_ms}"
+        )
     return int(round(cfg.action_latency_ms / 1000.0 / model.opt.timestep))
 
 
@@ -105,15 +110,23 @@ def sample_starts(policy: DeployedPolicy, n: int, seed: int) -> list[EpisodeStar
     """Random speed (uniform over the training range), phase and heading, as env.reset draws them."""
     rng = np.random.default_rng(seed)
     lo, hi = speed_range(policy)
-    return [EpisodeStart(float(rng.uniform(lo, hi)), int(rng.integers(policy.phases)),
-                         float(rng.uniform(-math.pi, math.pi))) for _ in range(n)]
+    return [
+        EpisodeStart(
+            float(rng.uniform(lo, hi)),
+            int(rng.integers(policy.phases)),
+            float(rng.uniform(-math.pi, math.pi)),
+        )
+        for _ in range(n)
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
 # One episode
 
 
-def reset_data(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeStart) -> tuple[mujoco.MjData, np.ndarray]:
+def reset_data(
+    model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeStart
+) -> tuple[mujoco.MjData, np.ndarray]:
     """MjData at the reference state of the start, and the reference origin (world x/y)."""
     qpos, qvel = policy.reference_state(start.speed, start.phase, 0, start.yaw, np.zeros(2))
     origin = -qpos[0:2]  # the robot starts at the world origin; the reference is shifted to it
@@ -124,8 +137,13 @@ def reset_data(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeStar
     return data, origin
 
 
-def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeStart, cfg: Sim2SimConfig,
-                record: bool = False) -> dict:
+def run_episode(
+    model: mujoco.MjModel,
+    policy: DeployedPolicy,
+    start: EpisodeStart,
+    cfg: Sim2SimConfig,
+    record: bool = False,
+) -> dict:
     """One episode; per-step tracking reward and forward speed, why it ended, and (record) qpos."""
     n_sub, n_late = substeps(policy, model), latency_substeps(cfg, policy, model)
     max_steps = int(_setting(cfg.steps, policy, "max_steps"))
@@ -139,8 +157,9 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
     previous_target = data.qpos[motor_q].copy()  # before the first action: hold the start pose
     rewards, speeds, frames, end = [], [], [data.qpos.copy()] if record else [], "max_steps"
     for _ in range(max_steps):
-        target = policy.pd_targets(data.qpos, data.qvel, data.sensordata[accel_rows], phase, cycle, start.yaw, origin,
-                                   start.speed)
+        target = policy.pd_targets(
+            data.qpos, data.qvel, data.sensordata[accel_rows], phase, cycle, start.yaw, origin, start.speed
+        )
         if not np.isfinite(target).all():  # a NaN action ends the episode here, before MuJoCo ignores it
             end = "non_finite"
             break
@@ -167,8 +186,14 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
         if min_reward is not None and reward < min_reward:
             end = "low_reward"
             break
-    out = {"steps": len(rewards), "end": end, "fell": end != "max_steps", "tracking": np.array(rewards),
-           "speed": np.array(speeds), "start": dataclasses.asdict(start)}
+    out = {
+        "steps": len(rewards),
+        "end": end,
+        "fell": end != "max_steps",
+        "tracking": np.array(rewards),
+        "speed": np.array(speeds),
+        "start": dataclasses.asdict(start),
+    }
     if record:
         out["qpos"] = np.array(frames)
     return out
@@ -177,9 +202,12 @@ def run_episode(model: mujoco.MjModel, policy: DeployedPolicy, start: EpisodeSta
 def is_finite_step(data: mujoco.MjData, accel_rows: slice) -> bool:
     """State and accelerometer finite, and no torque command MuJoCo refused: it replaces a NaN or
     huge ctrl by zero with a warning, so the robot would seem to fall, not to fail."""
-    return bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()
-                and np.isfinite(data.sensordata[accel_rows]).all()
-                and data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].number == 0)
+    return bool(
+        np.isfinite(data.qpos).all()
+        and np.isfinite(data.qvel).all()
+        and np.isfinite(data.sensordata[accel_rows]).all()
+        and data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].number == 0
+    )
 
 
 def run_episodes(policy: DeployedPolicy, starts: list[EpisodeStart], cfg: Sim2SimConfig) -> list[dict]:
@@ -204,8 +232,10 @@ def summarize(episodes: list[dict]) -> dict:
         "mean_speed": float(mean_speed.mean()),
         "mean_speed_command": float(commands.mean()),
         "mean_episode_steps": float(steps.mean()),
-        "ends": {k: int(sum(e["end"] == k for e in episodes))
-                 for k in ("max_steps", "fell", "low_reward", "non_finite")},
+        "ends": {
+            k: int(sum(e["end"] == k for e in episodes))
+            for k in ("max_steps", "fell", "low_reward", "non_finite")
+        },
         "non_finite_episodes": int(sum(e["end"] == "non_finite" for e in episodes)),  # as evaluate.summarize
     }
 
@@ -232,8 +262,9 @@ def mjx_starts(env_params, key, n: int) -> list[EpisodeStart]:
     return starts
 
 
-def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0,
-                     cfg: Sim2SimConfig | None = None) -> dict:
+def compare_with_mjx(
+    policy_path, deploy_path, episodes: int = 16, seed: int = 0, cfg: Sim2SimConfig | None = None
+) -> dict:
     """Run the MJX evaluation of the policy file and the sim-to-sim run of its deployment file
     from the same episode starts; both summaries and their differences."""
     import jax
@@ -248,9 +279,16 @@ def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0
     train = deployed.header["training_env"]
     steps = int(_setting(cfg.steps, deployed, "max_steps"))
     speeds = tuple(train["speed_range"]) if train["speed_range"] else None
-    env_cfg = env_lib.EnvConfig(gaits=tuple(train["gaits"]), speed_range=speeds, max_steps=steps,
-                                model_variant=train["model_variant"], sim_dt=train["sim_dt"],
-                                min_height=train["min_height"], min_reward=train["min_reward"], mirror=train["mirror"])
+    env_cfg = env_lib.EnvConfig(
+        gaits=tuple(train["gaits"]),
+        speed_range=speeds,
+        max_steps=steps,
+        model_variant=train["model_variant"],
+        sim_dt=train["sim_dt"],
+        min_height=train["min_height"],
+        min_reward=train["min_reward"],
+        mirror=train["mirror"],
+    )
     params = env_lib.make_params(env_cfg)
     key = jax.random.PRNGKey(seed)
     mjx_ep = eval_lib.run_episodes(params, policy, key, episodes, steps)
@@ -268,9 +306,18 @@ def compare_with_mjx(policy_path, deploy_path, episodes: int = 16, seed: int = 0
         "paired_starts": paired,
         "steps": steps,
         "mjx": {"sim_dt": float(params.sim_dt), **mjx_sum},
-        "sim2sim": {"sim_dt": float(load_model(deployed, cfg).opt.timestep), "model": str(cfg.model or cm.MODEL_XML),
-                    "action_latency_ms": cfg.action_latency_ms, **sim_sum},
-        "per_episode_steps": {"mjx": np.asarray(mjx_ep["steps"]).tolist(), "sim2sim": [e["steps"] for e in sim_ep]},
+        "sim2sim": {
+            "sim_dt": float(load_model(deployed, cfg).opt.timestep),
+            "model": str(cfg.model or cm.MODEL_XML),
+            "action_latency_ms": cfg.action_latency_ms,
+            **sim_sum,
+        },
+        "per_episode_steps": {
+            "mjx": np.asarray(mjx_ep["steps"]).tolist(),
+            "sim2sim": [e["steps"] for e in sim_ep],
+        },
         "tracking_relative_difference": abs(sim_tr - mjx_tr) / max(abs(mjx_tr), 1e-9),
-        "same_survival": bool(np.array_equal(np.asarray(mjx_ep["fell"]), np.array([e["fell"] for e in sim_ep]))),
+        "same_survival": bool(
+            np.array_equal(np.asarray(mjx_ep["fell"]), np.array([e["fell"] for e in sim_ep]))
+        ),
     }

@@ -30,10 +30,7 @@ import numpy as np
 import optax
 
 from dass_mjx import dass, networks
-
-
-class ConfigError(ValueError):
-    """A supervised-training setting is invalid; the message names it."""
+from dass_mjx.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +43,7 @@ class SupervisedConfig:
     max_iterations: int = 200_000
     seed: int = 0
 
-    def validate(self) -> "SupervisedConfig":
+    def validate(self) -> SupervisedConfig:
         if not self.hidden or any(int(h) < 1 for h in self.hidden):
             raise ConfigError(f"hidden must be positive layer sizes, got {self.hidden}")
         for name in ("batch_size", "window", "max_iterations"):
@@ -167,9 +164,17 @@ def train_on_dataset(train, cfg: SupervisedConfig, validation=None, log_std=None
     return train_policy(train.obs, train.action, cfg, validation=val, log_std=log_std)
 
 
-def train_with_relabelling(env_params, teacher: networks.Policy, train, cfg: SupervisedConfig,
-                           relabelling: dass.Relabelling, visit: dass.CollectConfig, validation=None, log_std=None,
-                           teacher_ref: dict | str = "teacher"):
+def train_with_relabelling(
+    env_params,
+    teacher: networks.Policy,
+    train,
+    cfg: SupervisedConfig,
+    relabelling: dass.Relabelling,
+    visit: dass.CollectConfig,
+    validation=None,
+    log_std=None,
+    teacher_ref: dict | str = "teacher",
+):
     """train_on_dataset, then relabelling.rounds rounds of: the student's own states labelled by the
     teacher, joined to the set, and a student fitted again on the whole set.
 
@@ -181,8 +186,15 @@ def train_with_relabelling(env_params, teacher: networks.Policy, train, cfg: Sup
     data = train
     student, result = train_on_dataset(data, cfg, validation, log_std)
     for k in range(1, relabelling.rounds + 1):
-        more = dass.relabel(env_params, student, teacher, relabelling.round_config(visit, k), k,
-                            states_of=f"student of round {k - 1} ({list(cfg.hidden)})", labels_of=teacher_ref)
+        more = dass.relabel(
+            env_params,
+            student,
+            teacher,
+            relabelling.round_config(visit, k),
+            k,
+            states_of=f"student of round {k - 1} ({list(cfg.hidden)})",
+            labels_of=teacher_ref,
+        )
         data = dass.union([data, more])
         student, result = train_on_dataset(data, cfg, validation, log_std)
     return student, result, data

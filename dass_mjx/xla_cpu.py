@@ -68,9 +68,13 @@ def configure() -> bool:
     sequential CPU Cholesky lowering. Starts no backend. True if the lowering is in place."""
     missing = [(o, v) for o, v in CPU_FLAGS if f"--{o}" not in os.environ.get("XLA_FLAGS", "")]
     if missing and backends_started():
-        warnings.warn(f"dass_mjx.xla_cpu.configure() after JAX started its backends: XLA flags "
-                      f"{[f'--{o}={v}' for o, v in missing]} cannot take effect in this process; call it "
-                      "before the first JAX computation", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"dass_mjx.xla_cpu.configure() after JAX started its backends: XLA flags "
+            f"{[f'--{o}={v}' for o, v in missing]} cannot take effect in this process; call it "
+            "before the first JAX computation",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     else:
         for option, value in missing:
             set_default_xla_flag(option, value)
@@ -81,7 +85,6 @@ def _one_at_a_time(x):
     """Lower Cholesky factors of a batch, one matrix per LAPACK call (NaN where one is not
     positive definite, as JAX's CPU lowering returns)."""
     import jax
-
     from jax._src.lax import linalg
 
     flat = x.reshape((-1,) + x.shape[-2:])
@@ -107,8 +110,12 @@ def use_sequential_cholesky_on_cpu() -> bool:
 
         mlir.register_lowering(linalg.cholesky_p, lowering, platform="cpu")
     except (ImportError, AttributeError, KeyError) as err:
-        warnings.warn(f"dass_mjx: could not route CPU Cholesky around jaxlib's LAPACK thread pool ({err}); "
-                      "on small CPUs batched MJX rollouts may hang", RuntimeWarning, stacklevel=2)
+        warnings.warn(
+            f"dass_mjx: could not route CPU Cholesky around jaxlib's LAPACK thread pool ({err}); "
+            "on small CPUs batched MJX rollouts may hang",
+            RuntimeWarning,
+            stacklevel=2,
+        )
         return False
     _applied = True
     return True

@@ -31,10 +31,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dass_mjx import dass
+from dass_mjx import dass, networks, provenance, supervised
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, provenance, supervised
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,13 +221,20 @@ def robustness_rows(env_params, policies: dict, seed, preset, speed) -> dict:
 
 
 def relabelling_of(preset: Preset, perturbed: bool) -> dass.Relabelling:
-    return dass.Relabelling(rounds=preset.relabel_rounds, tuples_per_speed=preset.relabel_tuples, perturbed=perturbed)
+    return dass.Relabelling(
+        rounds=preset.relabel_rounds, tuples_per_speed=preset.relabel_tuples, perturbed=perturbed
+    )
 
 
 def relabel_visit(preset: Preset, speed: float, seed: int) -> dass.CollectConfig:
     """Where a relabelling row's student walks: the expert's collection shape at the table's speed."""
-    return dass.CollectConfig(speeds=(speed,), tuples_per_speed=preset.relabel_tuples,
-                              envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
+    return dass.CollectConfig(
+        speeds=(speed,),
+        tuples_per_speed=preset.relabel_tuples,
+        envs_per_speed=preset.envs_per_speed,
+        steps=preset.rollout_steps,
+        seed=seed,
+    )
 
 
 def check_relabelling(env_params, preset: Preset, speed: float) -> None:
@@ -284,14 +290,30 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
         )
         relabelling = relabelling_of(preset, perturbed)
         student, fit, aggregated = supervised.train_with_relabelling(
-            env_params, expert, train, cfg, relabelling, relabel_visit(preset, args.speed, seed),
-            validation=val, log_std=expert.log_std, teacher_ref=source,
+            env_params,
+            expert,
+            train,
+            cfg,
+            relabelling,
+            relabel_visit(preset, args.speed, seed),
+            validation=val,
+            log_std=expert.log_std,
+            teacher_ref=source,
         )
         if seed == 0:
             dass.save_dataset(out / f"{row_slug(name)}-seed0.npz", aggregated)
         policies[name] = student
-        rows[name] = keep_student(out, name, seed, student, fit, cfg, aggregated, source,
-                                  {"relabelling": dataclasses.asdict(relabelling)})
+        rows[name] = keep_student(
+            out,
+            name,
+            seed,
+            student,
+            fit,
+            cfg,
+            aggregated,
+            source,
+            {"relabelling": dataclasses.asdict(relabelling)},
+        )
         rows[name]["tuples"] = len(aggregated)
     for name, robust in robustness_rows(env_params, policies, seed, preset, args.speed).items():
         rows[name].update(robust)
@@ -308,8 +330,10 @@ def row_label(row: str, preset: Preset) -> str:
     relabelled = dict(RELABEL_ROWS)
     if row in relabelled:
         where = ", perturbed" if relabelled[row] else ""
-        return (f"{preset.samples} DASS + {preset.relabel_rounds} x {preset.relabel_tuples} relabelled{where}, "
-                f"{RELABEL_HIDDEN}")
+        return (
+            f"{preset.samples} DASS + {preset.relabel_rounds} x {preset.relabel_tuples} relabelled{where}, "
+            f"{RELABEL_HIDDEN}"
+        )
     return (
         row.replace("300", str(preset.small_samples)).replace("600", str(preset.samples))
         if row.endswith("samples")
@@ -326,7 +350,10 @@ def table_markdown(per_seed: list[dict], preset: Preset) -> str:
         "|---" * (len(conditions) + 4) + "|",
     ]
     for row in per_seed[0]:
-        get = lambda key: [seed[row][key] for seed in per_seed]  # noqa: E731
+
+        def get(key, row=row):
+            return [seed[row][key] for seed in per_seed]
+
         falls = np.mean([[seed[row][f"{c}/fall_rate"] for c in conditions] for seed in per_seed])
         cells = [
             fmt(get("train_loss"), sci=True),
@@ -386,7 +413,9 @@ def main(args: Args) -> dict:
 
     xla_cpu.configure()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
     preset = preset_of(args.preset, PRESETS)
-    overrides = {k: getattr(args, k) for k in ("relabel_rounds", "relabel_tuples") if getattr(args, k) is not None}
+    overrides = {
+        k: getattr(args, k) for k in ("relabel_rounds", "relabel_tuples") if getattr(args, k) is not None
+    }
     preset = dataclasses.replace(preset, **overrides)
     seeds = args.seeds or preset.seeds
     max_iterations = args.max_iterations or preset.max_iterations
@@ -431,7 +460,9 @@ def main(args: Args) -> dict:
         sets = {name: dass.load_dataset(out / f"{name}-seed0.npz") for name in ("dass", "bc")}
         dass_figure.plot_knee(sets["dass"], sets["bc"], out / "figure4.png")
         # the figure's claim in numbers: how far each dataset's states lie from the limit cycle
-        write_json(out / "figure4.json", {name: dass_figure.spread_around_cycle(s) for name, s in sets.items()})
+        write_json(
+            out / "figure4.json", {name: dass_figure.spread_around_cycle(s) for name, s in sets.items()}
+        )
     print(header_line + table, flush=True)
     print(f"wrote {out}/table.md, results.json, table.png, config.json ({time.perf_counter() - start:.0f} s)")
     return {"per_seed": per_seed, "table": table}

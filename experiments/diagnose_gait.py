@@ -38,15 +38,22 @@ class Args:
 
 
 def rollout(params, policy, robots: int, steps: int, seed: int) -> dict:
-    state = jax.vmap(env_lib.reset, in_axes=(None, 0))(params, jax.random.split(jax.random.PRNGKey(seed), robots))
+    state = jax.vmap(env_lib.reset, in_axes=(None, 0))(
+        params, jax.random.split(jax.random.PRNGKey(seed), robots)
+    )
     step = jax.vmap(env_lib.step, in_axes=(None, 0, 0))
     ref = jax.vmap(env_lib.reference_state, in_axes=(None, 0, 0, 0, 0, 0))
 
     def one(s, _):
         nxt = step(params, s, policy.mean_action(s.obs))
         ref_q, _ = ref(params, nxt.task.speed, nxt.phase, nxt.cycle, nxt.yaw, nxt.origin)
-        return nxt, dict(x=nxt.data.qpos[:, 0], motors=nxt.data.qpos[:, _L.motor_qpos], ref_x=ref_q[:, 0],
-                         ref_motors=ref_q[:, _L.motor_qpos], feet=nxt.data.site_xpos[:, _L.foot_sites])
+        return nxt, dict(
+            x=nxt.data.qpos[:, 0],
+            motors=nxt.data.qpos[:, _L.motor_qpos],
+            ref_x=ref_q[:, 0],
+            ref_motors=ref_q[:, _L.motor_qpos],
+            feet=nxt.data.site_xpos[:, _L.foot_sites],
+        )
 
     return jax.device_get(jax.jit(lambda s: jax.lax.scan(one, s, None, length=steps)[1])(state))
 
@@ -82,10 +89,17 @@ def main(args: Args) -> dict:
     gait = gait_for(args.speed, header.get("metadata", {}).get("config", {}).get("env", {}).get("gaits"))
     cfg = env_lib.EnvConfig(gaits=(gait,), speeds=(args.speed,), random_yaw=False, min_reward=None).validate()
     params = env_lib.make_params(cfg)
-    stats = gait_stats(rollout(params, policy, args.robots, args.steps, args.seed), args.settle, cfg.control_dt)
+    stats = gait_stats(
+        rollout(params, policy, args.robots, args.steps, args.seed), args.settle, cfg.control_dt
+    )
     spec = ref_lib.GAITS[gait]
-    out = {"policy": str(args.policy), "gait": gait, "command": args.speed,
-           "reference_stride_m": spec.step_length * 2, **stats}
+    out = {
+        "policy": str(args.policy),
+        "gait": gait,
+        "command": args.speed,
+        "reference_stride_m": spec.step_length * 2,
+        **stats,
+    }
     print(json.dumps(out, indent=1))
     return out
 

@@ -27,10 +27,9 @@ import jax
 import jax.numpy as jp
 import numpy as np
 
-from dass_mjx import dass
+from dass_mjx import dass, networks, supervised
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, supervised
 from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
 from dass_mjx.design import speed_grid
 from experiments.compress import expert_gaits, load_expert, mean_std, preset_of, run_record, write_json
@@ -82,7 +81,11 @@ PRESETS = {
     ),
     "full": Preset(
         seeds=3,
-        grids={"backward": speed_grid(-0.4, -0.1, 0.1), "in_place": (0.0,), "forward": speed_grid(0.1, 0.8, 0.1)},
+        grids={
+            "backward": speed_grid(-0.4, -0.1, 0.1),
+            "in_place": (0.0,),
+            "forward": speed_grid(0.1, 0.8, 0.1),
+        },
         tuples_per_speed=600,
         validation=300,
         envs_per_speed=16,
@@ -145,7 +148,10 @@ def per_speed_tracking(env_params, policies: dict, speeds, preset: Preset, seed:
         steps=preset.eval_steps,
         tasks=tasks,
     )
-    return {name: eval_lib.per_speed(group) for name, group in zip(policies, eval_lib.split_groups(ep, len(policies)))}
+    return {
+        name: eval_lib.per_speed(group)
+        for name, group in zip(policies, eval_lib.split_groups(ep, len(policies)))
+    }
 
 
 def run_seed(env_params, experts, preset, seed, max_iterations, out: Path) -> dict:
@@ -194,7 +200,10 @@ def table_markdown(per_seed: list[dict], grids: dict) -> str:
     ]
     for gait, speeds in grids.items():
         for s in speeds:
-            cell = lambda who, key: mean_std([r[who][float(s)][key] for r in per_seed])  # noqa: E731
+
+            def cell(who, key, s=s):
+                return mean_std([r[who][float(s)][key] for r in per_seed])
+
             values = [
                 cell(w, k) for k in ("tracking", "speed", "fall_rate") for w in ("experts", "distilled")
             ]
@@ -245,8 +254,10 @@ def main(args: Args) -> dict:
     max_iterations = preset.max_iterations if args.max_iterations is None else args.max_iterations
     require_positive("--seeds", seeds)
     require_positive("--max-iterations", max_iterations)
-    refuse_overwriting_inputs({"--out": args.out}, {"--in-place": args.in_place, "--forward": args.forward,
-                                                    "--backward": args.backward})
+    refuse_overwriting_inputs(
+        {"--out": args.out},
+        {"--in-place": args.in_place, "--forward": args.forward, "--backward": args.backward},
+    )
     experts = {
         "in_place": load_expert(args.in_place),
         "forward": load_expert(args.forward),

@@ -56,8 +56,10 @@ def env_config_of(header: dict, args: Args) -> env_lib.EnvConfig:
     saved = header.get("metadata", {}).get("config", {}).get("env", {})
     gaits = args.gaits if args.gaits is not None else saved.get("gaits")
     if not gaits:  # a compressed or distilled student names no env
-        raise SystemExit(f"{args.policy}: the file records no training gaits (a compressed or distilled policy?); "
-                         "pass --gaits (and --speed-range), e.g. --gaits in_place --speed-range 0 0")
+        raise SystemExit(
+            f"{args.policy}: the file records no training gaits (a compressed or distilled policy?); "
+            "pass --gaits (and --speed-range), e.g. --gaits in_place --speed-range 0 0"
+        )
     speed_range = args.speed_range
     if speed_range is None and saved.get("speed_range"):
         speed_range = tuple(saved["speed_range"])
@@ -73,12 +75,16 @@ def main(args: Args) -> dict:
     result["goal_passed"] = eval_lib.GoalCheck().passed(result)
     if args.robustness:
         key = jax.random.PRNGKey(args.seed + 1)
-        result["robustness"] = eval_lib.robustness(params, policy, key, args.episodes, seeds=args.seeds,
-                                                   steps=args.steps)
+        result["robustness"] = eval_lib.robustness(
+            params, policy, key, args.episodes, seeds=args.seeds, steps=args.steps
+        )
     if args.record or args.record_in_place:
         command = " ".join(["python -m experiments.evaluate", *sys.argv[1:]])
-        result["recorded_in"] = str(provenance.record_evaluation(args.policy, {**result, "command": command},
-                                                                 in_place=args.record_in_place))
+        result["recorded_in"] = str(
+            provenance.record_evaluation(
+                args.policy, {**result, "command": command}, in_place=args.record_in_place
+            )
+        )
     print(json.dumps(result, indent=None if args.json else 1))
     return result
 

@@ -36,8 +36,15 @@ def main(args: Args) -> dict:
     path = export.export_policy(args.policy, args.out)
     deployed = runtime.DeployedPolicy.load(path)  # read it back: the file must load as written
     h = deployed.header
-    summary = {"out": str(path), "schema": h["schema"], "checksum": h["checksum"], "hidden": h["network"]["hidden"],
-               "gaits": [g["name"] for g in h["gaits"]], "control_dt": h["control_dt"], "bytes": path.stat().st_size}
+    summary = {
+        "out": str(path),
+        "schema": h["schema"],
+        "checksum": h["checksum"],
+        "hidden": h["network"]["hidden"],
+        "gaits": [g["name"] for g in h["gaits"]],
+        "control_dt": h["control_dt"],
+        "bytes": path.stat().st_size,
+    }
     print(json.dumps(summary))
     return summary
 
@@ -54,11 +61,18 @@ def export_onnx(args: Args) -> dict:
     net = onnx_export.numpy_network(args.policy)
     far = np.r_[np.ones(8), 30 * np.ones(8)][:, None]
     obs = net.obs_mean + net.obs_std * np.random.default_rng(0).normal(size=(16, runtime.OBS_SIZE)) * far
-    summary = {"out": str(path), "format": "onnx", "schema": meta["schema"],
-               "policy_checksum": meta["policy_checksum"], "hidden": json.loads(meta["hidden"]),
-               "input": meta["input"], "output": meta["output"], "opset": onnx_export.OPSET,
-               "max_abs_diff_vs_numpy_runtime": onnx_export.max_difference(path, net, obs),  # None: no ORT
-               "bytes": path.stat().st_size}
+    summary = {
+        "out": str(path),
+        "format": "onnx",
+        "schema": meta["schema"],
+        "policy_checksum": meta["policy_checksum"],
+        "hidden": json.loads(meta["hidden"]),
+        "input": meta["input"],
+        "output": meta["output"],
+        "opset": onnx_export.OPSET,
+        "max_abs_diff_vs_numpy_runtime": onnx_export.max_difference(path, net, obs),  # None: no ORT
+        "bytes": path.stat().st_size,
+    }
     print(json.dumps(summary))
     return summary
 

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from dass_mjx import dass, design, networks, provenance, supervised
-from experiments import pipeline as pl
 from dass_mjx.cli_checks import refuse_overwriting_inputs
+from experiments import pipeline as pl
 from experiments.stage_report import measure_each, open_run, policy_files, policy_of
 
 EXPERT = "expert:in_place"
@@ -52,18 +52,22 @@ class Args:
 
 def walk(run: pl.Pipeline, policy: networks.Policy, seed: int) -> dass.Dataset:
     """The policy's own states at 0 m/s without action noise, as many as the guide has, with its actions."""
-    return design.collect_grid(run.probe, lambda s: policy, (0.0,), run.p.guide_per_speed, run.p.collection,
-                               seed, action_std=0.0)
+    return design.collect_grid(
+        run.probe, lambda s: policy, (0.0,), run.p.guide_per_speed, run.p.collection, seed, action_std=0.0
+    )
 
 
 def gap(guide: dass.Dataset, expert: networks.Policy, policy: networks.Policy, own: dass.Dataset) -> dict:
     """own: the policy's walk, its actions recorded; the expert's loss on it is the policy's own_gap."""
     unit = lambda obs: np.asarray(networks.normalize(obs, expert.normalizer))  # noqa: E731
     dist = design.nearest_distance(unit(own.obs), unit(guide.obs))
-    return {"guide_loss": supervised.policy_loss(policy, guide.obs, guide.action),
-            "own_gap": supervised.policy_loss(expert, own.obs, own.action),
-            "distance_median": float(np.median(dist)), "distance_p90": float(np.percentile(dist, 90)),
-            "own_tuples": len(own)}
+    return {
+        "guide_loss": supervised.policy_loss(policy, guide.obs, guide.action),
+        "own_gap": supervised.policy_loss(expert, own.obs, own.action),
+        "distance_median": float(np.median(dist)),
+        "distance_p90": float(np.percentile(dist, 90)),
+        "own_tuples": len(own),
+    }
 
 
 def relabelled(own: dass.Dataset, expert: networks.Policy, policy_ref: str) -> dass.Dataset:
@@ -83,8 +87,12 @@ def main(args: Args) -> dict:
     run, refs = open_run(args.out, args.stages, args.preset)
     guide = run.b_rl_guide() if args.guide is None else dass.load_dataset(args.guide)
     expert = run.padded(EXPERT)
-    result = {"command": " ".join(["python -m experiments.guide_gap", *sys.argv[1:]]), "preset": args.preset,
-              "device": provenance.device_description(), "guide_tuples": len(guide)}
+    result = {
+        "command": " ".join(["python -m experiments.guide_gap", *sys.argv[1:]]),
+        "preset": args.preset,
+        "device": provenance.device_description(),
+        "guide_tuples": len(guide),
+    }
 
     def measure(name, path):
         policy = policy_of(run, name, path)

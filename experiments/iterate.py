@@ -29,7 +29,6 @@ import json
 import sys
 from pathlib import Path
 
-
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
 from experiments.pipeline import PRESETS, setup_jax
@@ -73,8 +72,15 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
     # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
     c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))
     probe = design.probe_env(max(c.steps, preset.eval_steps))
-    return design.collect_grid(probe, lambda s: networks.pad_policy(previous, preset.pad_hidden), speeds, keep, c,
-                               args.seed, source=dass.expert_source(args.previous, header))
+    return design.collect_grid(
+        probe,
+        lambda s: networks.pad_policy(previous, preset.pad_hidden),
+        speeds,
+        keep,
+        c,
+        args.seed,
+        source=dass.expert_source(args.previous, header),
+    )
 
 
 def check_args(args: Args) -> None:
@@ -84,8 +90,11 @@ def check_args(args: Args) -> None:
     cli_checks.require_positive("--grid-step", args.grid_step)
     cli_checks.require_range("--speed-range", args.speed_range)
     cli_checks.require_non_negative("--dass-weight", args.dass_weight)
-    for flag, value in (("--tuples-per-speed", args.tuples_per_speed), ("--iterations", args.iterations),
-                        ("--num-envs", args.num_envs)):
+    for flag, value in (
+        ("--tuples-per-speed", args.tuples_per_speed),
+        ("--iterations", args.iterations),
+        ("--num-envs", args.num_envs),
+    ):
         if value is not None:
             cli_checks.require_positive(flag, value)
     if args.min_reward is not None:
@@ -98,22 +107,41 @@ def main(args: Args) -> dict:
     check_args(args)
     setup_jax()
     preset = PRESETS[args.preset]
-    it = Iteration(reward=parse_reward(args.reward), speed_range=tuple(args.speed_range), min_reward=args.min_reward,
-                   dass_weight=0.0 if args.no_dass else args.dass_weight, fine_tune=args.no_dass)
+    it = Iteration(
+        reward=parse_reward(args.reward),
+        speed_range=tuple(args.speed_range),
+        min_reward=args.min_reward,
+        dass_weight=0.0 if args.no_dass else args.dass_weight,
+        fine_tune=args.no_dass,
+    )
     it.env_config().validate()  # bad reward names or speeds fail before anything compiles
-    ppo_cfg = preset.ppo if args.num_envs is None else dataclasses.replace(preset.ppo, num_envs=args.num_envs).validate()
+    ppo_cfg = (
+        preset.ppo
+        if args.num_envs is None
+        else dataclasses.replace(preset.ppo, num_envs=args.num_envs).validate()
+    )
     previous, header = networks.load_policy(args.previous)
     guide = None if args.no_dass else guide_dataset(args, previous, header, preset)
     if guide is not None:
         dass.save_dataset(args.out / "guide.npz", guide)
     iterations = preset.iterations if args.iterations is None else args.iterations
-    base = train.TrainConfig(ppo=ppo_cfg, iterations=iterations, eval_every=0,
-                             checkpoint_every=max(1, iterations // 5), seed=args.seed)
+    base = train.TrainConfig(
+        ppo=ppo_cfg,
+        iterations=iterations,
+        eval_every=0,
+        checkpoint_every=max(1, iterations // 5),
+        seed=args.seed,
+    )
     command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
-    _, history = design.design_iteration(it, base, args.out / "run", previous, guide, args.out / "policy.npz",
-                                         command, progress=True)
-    summary = {"iteration": it.spec(), "dass_tuples": len(guide) if guide is not None else 0,
-               "final": history[-1], "policy": str(args.out / "policy.npz")}
+    _, history = design.design_iteration(
+        it, base, args.out / "run", previous, guide, args.out / "policy.npz", command, progress=True
+    )
+    summary = {
+        "iteration": it.spec(),
+        "dass_tuples": len(guide) if guide is not None else 0,
+        "final": history[-1],
+        "policy": str(args.out / "policy.npz"),
+    }
     print(json.dumps(summary, indent=1, default=str))
     return summary
 

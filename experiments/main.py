@@ -52,21 +52,18 @@ from experiments import compress
 
 # The run's scale: Table I's "600 samples" row (experiments.compress, preset cpu) with one seed, 8
 # collecting robots (2400 states visited for 900 tuples) and three episodes per robustness condition.
-MAIN = dataclasses.replace(compress.PRESETS["cpu"], seeds=1, small_samples=600, envs_per_speed=8, eval_episodes=3,
-                           relabel_rounds=0)
+MAIN = dataclasses.replace(
+    compress.PRESETS["cpu"], seeds=1, small_samples=600, envs_per_speed=8, eval_episodes=3, relabel_rounds=0
+)
 HIDDEN = (16, 16)
 STUDENT = "student (16, 16)"
 
 NEXT = {
-    "the design pipeline A-F (CPU smoke scale: runs every stage, its policies are too small to walk)":
-        "python -m experiments.pipeline --preset cpu-smoke --out results/pipeline",
-    "on a GPU: train an expert":
-        "python -m experiments.train_expert --expert forward --preset gpu --out runs/forward --policy-out forward.npz",
+    "the design pipeline A-F (CPU smoke scale: runs every stage, its policies are too small to walk)": "python -m experiments.pipeline --preset cpu-smoke --out results/pipeline",
+    "on a GPU: train an expert": "python -m experiments.train_expert --expert forward --preset gpu --out runs/forward --policy-out forward.npz",
     "on a GPU: Table I at the paper's scale": "python -m experiments.compress --preset full --out results/compress",
-    "on a GPU: policies A-F at the paper's scale":
-        "python -m experiments.pipeline --preset gpu --out results/pipeline-gpu --time-budget-s 1500",
-    "results and findings":
-        "docs/table1/, docs/distill/, docs/pipeline-cpu/, docs/pipeline-gpu/, benchmarks/results/SUMMARY.md",
+    "on a GPU: policies A-F at the paper's scale": "python -m experiments.pipeline --preset gpu --out results/pipeline-gpu --time-budget-s 1500",
+    "results and findings": "docs/table1/, docs/distill/, docs/pipeline-cpu/, docs/pipeline-gpu/, benchmarks/results/SUMMARY.md",
     "deploying a policy": "docs/deployment.md; python -m experiments.export, python -m experiments.sim2sim",
 }
 
@@ -105,7 +102,10 @@ def simulate() -> dict:
     for _ in range(1000):  # 2 s of PD hold, pelvis held in the air
         d.ctrl[:] = cm.pd_motor_command(target, d.qpos[lay.motor_qpos], d.qvel[lay.motor_qvel])
         mujoco.mj_step(held, d)
-    hold = {"motor_error_rad": float(np.abs(d.qpos[lay.motor_qpos] - target).max()), "closure_m": closure_error(held, d)}
+    hold = {
+        "motor_error_rad": float(np.abs(d.qpos[lay.motor_qpos] - target).max()),
+        "closure_m": closure_error(held, d),
+    }
 
     model = cm.load_mj_model()
     d = mujoco.MjData(model)
@@ -124,9 +124,16 @@ def simulate() -> dict:
     for _ in range(100):
         mujoco.mj_step(model, d)
         dx = step(mx, dx)
-    agree = {"qpos_max_abs_diff": float(np.abs(np.asarray(dx.qpos) - d.qpos).max()),
-             "seconds_incl_compile": time.perf_counter() - t0}
-    return {"pd_hold_in_air": hold, "drop": drop, "mjx_vs_c_100_steps": agree, "mass_kg": float(model.body_mass.sum())}
+    agree = {
+        "qpos_max_abs_diff": float(np.abs(np.asarray(dx.qpos) - d.qpos).max()),
+        "seconds_incl_compile": time.perf_counter() - t0,
+    }
+    return {
+        "pd_hold_in_air": hold,
+        "drop": drop,
+        "mjx_vs_c_100_steps": agree,
+        "mass_kg": float(model.body_mass.sum()),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,48 +142,87 @@ def simulate() -> dict:
 
 def preset_of(args: Args) -> compress.Preset:
     """Args as Table I's preset record (compress.robustness_rows reads it)."""
-    return dataclasses.replace(MAIN, small_samples=args.samples, samples=args.samples, validation=args.validation,
-                               envs_per_speed=args.envs, rollout_steps=args.rollout_steps,
-                               eval_episodes=args.episodes, eval_steps=args.steps, max_iterations=args.max_iterations)
+    return dataclasses.replace(
+        MAIN,
+        small_samples=args.samples,
+        samples=args.samples,
+        validation=args.validation,
+        envs_per_speed=args.envs,
+        rollout_steps=args.rollout_steps,
+        eval_episodes=args.episodes,
+        eval_steps=args.steps,
+        max_iterations=args.max_iterations,
+    )
 
 
 def env_config(header: dict, preset: compress.Preset) -> env_lib.EnvConfig:
     """The expert's gaits, as experiments.compress sets them up."""
-    return env_lib.EnvConfig(gaits=compress.expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps))
+    return env_lib.EnvConfig(
+        gaits=compress.expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps)
+    )
 
 
 def compress_expert(env_params, expert, source, preset: compress.Preset, out: Path, seed: int) -> dict:
     """DASS tuples of the expert at 0 m/s (its own action noise), a validation split held out, and
     the (16, 16) student fitted to the rest; the student saved as a policy file that records its env."""
-    cfg = dass.CollectConfig(speeds=(0.0,), tuples_per_speed=preset.samples + preset.validation,
-                             envs_per_speed=preset.envs_per_speed, steps=preset.rollout_steps, seed=seed)
+    cfg = dass.CollectConfig(
+        speeds=(0.0,),
+        tuples_per_speed=preset.samples + preset.validation,
+        envs_per_speed=preset.envs_per_speed,
+        steps=preset.rollout_steps,
+        seed=seed,
+    )
     data = dass.collect(env_params, expert, cfg, source)
     dass.save_dataset(out / "dass.npz", data)
     train, val = dass.split(data, preset.validation, seed)
-    sup = supervised.SupervisedConfig(hidden=HIDDEN, max_iterations=preset.max_iterations, window=preset.window,
-                                      seed=seed)
+    sup = supervised.SupervisedConfig(
+        hidden=HIDDEN, max_iterations=preset.max_iterations, window=preset.window, seed=seed
+    )
     student, fit = supervised.train_on_dataset(train, sup, validation=val, log_std=expert.log_std)
     path = supervised.save_student(
-        out / "student.npz", student, fit, sup, train.checksum(), command=" ".join(["python -m experiments.main",
-                                                                                     *sys.argv[1:]]),
+        out / "student.npz",
+        student,
+        fit,
+        sup,
+        train.checksum(),
+        command=" ".join(["python -m experiments.main", *sys.argv[1:]]),
         # config.env: the env the student is evaluated and exported with (the expert's gaits)
-        extra={"expert": source, "config": {**dataclasses.asdict(sup), "env": dataclasses.asdict(env_params.cfg)}},
+        extra={
+            "expert": source,
+            "config": {**dataclasses.asdict(sup), "env": dataclasses.asdict(env_params.cfg)},
+        },
     )
-    return {"student": student, "file": str(path), "dataset": str(out / "dass.npz"), "tuples": len(data),
-            "train_tuples": len(train), "validation_tuples": len(val), "train_loss": fit.train_loss,
-            "validation_loss": fit.validation_loss, "iterations": fit.iterations, "stopped_by": fit.stopped_by,
-            "fit_wall_s": fit.wall_s}
+    return {
+        "student": student,
+        "file": str(path),
+        "dataset": str(out / "dass.npz"),
+        "tuples": len(data),
+        "train_tuples": len(train),
+        "validation_tuples": len(val),
+        "train_loss": fit.train_loss,
+        "validation_loss": fit.validation_loss,
+        "iterations": fit.iterations,
+        "stopped_by": fit.stopped_by,
+        "fit_wall_s": fit.wall_s,
+    }
 
 
 def robustness_table(env_params, expert, student, preset: compress.Preset, seed: int) -> dict:
     """Policy -> condition -> {cumulative_reward, falls, episodes}: Table I's robustness protocol at
     0 m/s, both policies in one batched run (compress.robustness_rows)."""
     rows = compress.robustness_rows(env_params, {"expert": expert, STUDENT: student}, seed, preset, 0.0)
-    return {policy: {c: {"cumulative_reward": r[c], "falls": round(r[f"{c}/fall_rate"] * preset.eval_episodes),
-                         "episodes": preset.eval_episodes, "fall_rate": r[f"{c}/fall_rate"]}
-                     for c in eval_lib.ROBUSTNESS_CONDITIONS}
-            for policy, r in rows.items()}
-
+    return {
+        policy: {
+            c: {
+                "cumulative_reward": r[c],
+                "falls": round(r[f"{c}/fall_rate"] * preset.eval_episodes),
+                "episodes": preset.eval_episodes,
+                "fall_rate": r[f"{c}/fall_rate"],
+            }
+            for c in eval_lib.ROBUSTNESS_CONDITIONS
+        }
+        for policy, r in rows.items()
+    }
 
 
 def robustness_program(env_params, policies, preset: compress.Preset) -> tuple:
@@ -186,8 +232,15 @@ def robustness_program(env_params, policies, preset: compress.Preset) -> tuple:
     tasks = [eval_lib.condition_tasks(env_params, c, speeds) for c in eval_lib.ROBUSTNESS_CONDITIONS]
     tasks = jax.tree.map(lambda *xs: jp.concatenate(xs * len(policies)), *tasks)
     num_envs = preset.eval_episodes * len(eval_lib.ROBUSTNESS_CONDITIONS) * len(policies)
-    return (env_lib.program_params(env_params), networks.stack_policies(policies), jax.random.PRNGKey(0), num_envs,
-            preset.eval_steps, tasks, 0.0)
+    return (
+        env_lib.program_params(env_params),
+        networks.stack_policies(policies),
+        jax.random.PRNGKey(0),
+        num_envs,
+        preset.eval_steps,
+        tasks,
+        0.0,
+    )
 
 
 def signature(args: tuple):
@@ -211,29 +264,46 @@ def compile_robustness_ahead(pool, env_params, expert, preset: compress.Preset):
     return pool.submit(ahead)
 
 
-def in_mujoco_c(policy_file: Path, deploy_file: Path, episodes: int, steps: int, seed: int) -> tuple[dict, dict]:
+def in_mujoco_c(
+    policy_file: Path, deploy_file: Path, episodes: int, steps: int, seed: int
+) -> tuple[dict, dict]:
     """The policy file exported to the numpy runtime, read back, and run in MuJoCo C from random
     phases and headings; (summary, one recorded episode for the picture)."""
     export.export_policy(policy_file, deploy_file)
     deployed = DeployedPolicy.load(deploy_file)
     cfg = sim2sim.Sim2SimConfig(steps=steps)
     episodes_ = sim2sim.run_episodes(deployed, sim2sim.sample_starts(deployed, episodes, seed), cfg)
-    summary = {"deploy_file": str(deploy_file), "bytes": deploy_file.stat().st_size, **sim2sim.summarize(episodes_)}
+    summary = {
+        "deploy_file": str(deploy_file),
+        "bytes": deploy_file.stat().st_size,
+        **sim2sim.summarize(episodes_),
+    }
     model = sim2sim.load_model(deployed, cfg)
     start = sim2sim.EpisodeStart(speed=deployed.gaits[0].design_speed, phase=0, yaw=0.0)
-    return summary, {**sim2sim.run_episode(model, deployed, start, cfg, record=True), "model": model, "start": start}
+    return summary, {
+        **sim2sim.run_episode(model, deployed, start, cfg, record=True),
+        "model": model,
+        "start": start,
+    }
 
 
 def picture(recorded: dict, path: Path, frames: int) -> dict:
     """An image strip of the recorded MuJoCo C rollout (experiments.render's drawing)."""
     shown = render.frame_indices(len(recorded["qpos"]), frames)
     try:
-        strip = render.render_strip(recorded["model"], recorded["qpos"][shown], recorded["start"].yaw, 360, 420)
+        strip = render.render_strip(
+            recorded["model"], recorded["qpos"][shown], recorded["start"].yaw, 360, 420
+        )
     except SystemExit as err:  # no OpenGL context: say so, keep the run's other results
         return {"file": None, "error": str(err)}
     render.save_image(path, strip)
-    return {"file": str(path), "control_steps_shown": shown.tolist(), "episode_steps": recorded["steps"],
-            "end": recorded["end"], "mean_tracking": float(recorded["tracking"].mean())}
+    return {
+        "file": str(path),
+        "control_steps_shown": shown.tolist(),
+        "episode_steps": recorded["steps"],
+        "end": recorded["end"],
+        "mean_tracking": float(recorded["tracking"].mean()),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,7 +314,10 @@ def table_markdown(table: dict) -> str:
     conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
     lines = ["| policy | " + " | ".join(conditions) + " |", "|---" * (len(conditions) + 1) + "|"]
     for policy, row in table.items():
-        cells = [f"{row[c]['cumulative_reward']:.1f} ({row[c]['falls']}/{row[c]['episodes']} fell)" for c in conditions]
+        cells = [
+            f"{row[c]['cumulative_reward']:.1f} ({row[c]['falls']}/{row[c]['episodes']} fell)"
+            for c in conditions
+        ]
         lines.append(f"| {policy} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -252,29 +325,31 @@ def table_markdown(table: dict) -> str:
 def report(summary: dict) -> str:
     s = summary
     sim, comp, c = s["simulation"], s["compression"], s["mujoco_c"]
-    return "\n".join([
-        f"Physics: PD hold in the air {sim['pd_hold_in_air']['motor_error_rad']:.4f} rad, loop closure "
-        f"{sim['drop']['max_closure_m'] * 1000:.2f} mm through a drop, MJX vs MuJoCo C after 100 steps "
-        f"{sim['mjx_vs_c_100_steps']['qpos_max_abs_diff']:.1e}.",
-        f"Compression: {comp['train_tuples']} DASS tuples of {s['expert']} into a {list(HIDDEN)} student "
-        f"(training loss {comp['train_loss']:.2e}, validation {comp['validation_loss']:.2e}, "
-        f"{comp['iterations']} iterations): {comp['file']}",
-        f"Robustness at 0 m/s, mean cumulative reward over {s['settings']['steps']} control steps "
-        f"(episodes that fell):",
-        "",
-        table_markdown(s["robustness"]),
-        "",
-        f"MuJoCo C (numpy runtime, {c['deploy_file']}): {c['episodes']} episodes, mean step tracking reward "
-        f"{c['mean_step_tracking_reward']:.3f} (MJX, no noise: "
-        f"{s['robustness'][STUDENT]['no_noise']['cumulative_reward'] / s['settings']['steps']:.3f} per step), "
-        f"{round(c['fall_rate'] * c['episodes'])} fell, mean {c['mean_episode_steps']:.0f} steps.",
-        f"Picture: {s['picture']['file'] or s['picture']['error']}",
-        "",
-        "Next:",
-        *[f"  {what}: {where}" for what, where in NEXT.items()],
-        "",
-        f"Wall time {s['wall_s']['total']:.0f} s; everything above is in {s['out']}/summary.json.",
-    ])
+    return "\n".join(
+        [
+            f"Physics: PD hold in the air {sim['pd_hold_in_air']['motor_error_rad']:.4f} rad, loop closure "
+            f"{sim['drop']['max_closure_m'] * 1000:.2f} mm through a drop, MJX vs MuJoCo C after 100 steps "
+            f"{sim['mjx_vs_c_100_steps']['qpos_max_abs_diff']:.1e}.",
+            f"Compression: {comp['train_tuples']} DASS tuples of {s['expert']} into a {list(HIDDEN)} student "
+            f"(training loss {comp['train_loss']:.2e}, validation {comp['validation_loss']:.2e}, "
+            f"{comp['iterations']} iterations): {comp['file']}",
+            f"Robustness at 0 m/s, mean cumulative reward over {s['settings']['steps']} control steps "
+            f"(episodes that fell):",
+            "",
+            table_markdown(s["robustness"]),
+            "",
+            f"MuJoCo C (numpy runtime, {c['deploy_file']}): {c['episodes']} episodes, mean step tracking reward "
+            f"{c['mean_step_tracking_reward']:.3f} (MJX, no noise: "
+            f"{s['robustness'][STUDENT]['no_noise']['cumulative_reward'] / s['settings']['steps']:.3f} per step), "
+            f"{round(c['fall_rate'] * c['episodes'])} fell, mean {c['mean_episode_steps']:.0f} steps.",
+            f"Picture: {s['picture']['file'] or s['picture']['error']}",
+            "",
+            "Next:",
+            *[f"  {what}: {where}" for what, where in NEXT.items()],
+            "",
+            f"Wall time {s['wall_s']['total']:.0f} s; everything above is in {s['out']}/summary.json.",
+        ]
+    )
 
 
 def timed(walls: dict, name: str, fn, *a, **kw):
@@ -299,12 +374,23 @@ def run(args: Args) -> dict:
         expert, header, source = compress.load_expert(args.expert)
         env_params = env_lib.make_params(env_config(header, preset))
         ahead = compile_robustness_ahead(pool, env_params, expert, preset)
-        comp = timed(walls, "dass_and_student", compress_expert, env_params, expert, source, preset, out, args.seed)
+        comp = timed(
+            walls, "dass_and_student", compress_expert, env_params, expert, source, preset, out, args.seed
+        )
         student = comp.pop("student")
         simulation = physics.result()
         print(json.dumps({"simulation": simulation}, indent=1), flush=True)
-        c_part = pool.submit(timed, walls, "export_and_mujoco_c", in_mujoco_c, Path(comp["file"]),
-                             out / "student.deploy.npz", args.sim2sim_episodes, args.steps, args.seed)
+        c_part = pool.submit(
+            timed,
+            walls,
+            "export_and_mujoco_c",
+            in_mujoco_c,
+            Path(comp["file"]),
+            out / "student.deploy.npz",
+            args.sim2sim_episodes,
+            args.steps,
+            args.seed,
+        )
         ahead_sig = timed(walls, "robustness_compile_wait", ahead.result) if ahead is not None else None
         table = timed(walls, "robustness", robustness_table, env_params, expert, student, preset, args.seed)
         c_summary, recorded = c_part.result()
@@ -323,8 +409,10 @@ def run(args: Args) -> dict:
         "device": provenance.device_description(),
         "compile_cache": jax.config.jax_compilation_cache_dir,
         # the program compiled ahead (with the expert in the student's place) is the one that ran
-        "ahead_compile_matched": bool(signature(robustness_program(env_params, [expert, expert], preset))
-                                      == signature(robustness_program(env_params, [expert, student], preset))),
+        "ahead_compile_matched": bool(
+            signature(robustness_program(env_params, [expert, expert], preset))
+            == signature(robustness_program(env_params, [expert, student], preset))
+        ),
         "ahead_compiled": ahead_sig is not None,
         "wall_s": walls,
     }
@@ -334,12 +422,23 @@ def run(args: Args) -> dict:
 
 def check_args(args: Args) -> None:
     """Counts positive and the collection able to give its tuples, before anything compiles."""
-    for field in ("samples", "validation", "envs", "rollout_steps", "max_iterations", "episodes", "steps",
-                  "sim2sim_episodes", "frames"):
+    for field in (
+        "samples",
+        "validation",
+        "envs",
+        "rollout_steps",
+        "max_iterations",
+        "episodes",
+        "steps",
+        "sim2sim_episodes",
+        "frames",
+    ):
         require_positive(f"--{field.replace('_', '-')}", getattr(args, field))
     if args.samples + args.validation > args.envs * args.rollout_steps:
-        raise SystemExit(f"--samples + --validation ({args.samples + args.validation}) exceed the --envs * "
-                         f"--rollout-steps = {args.envs * args.rollout_steps} states the collection visits")
+        raise SystemExit(
+            f"--samples + --validation ({args.samples + args.validation}) exceed the --envs * "
+            f"--rollout-steps = {args.envs * args.rollout_steps} states the collection visits"
+        )
     if not args.expert.is_file():
         raise SystemExit(f"--expert {args.expert}: no such file")
 

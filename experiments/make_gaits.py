@@ -42,11 +42,15 @@ def main(argv=None) -> None:
         checks = reference.check_trajectory(traj)
         elapsed = time.perf_counter() - start
         # Frozen dataclass: rebuild it with the check numbers added to the generation config.
-        traj = reference.ReferenceTrajectory(traj.name, traj.design_speed, traj.dt, traj.qpos, traj.qvel,
-                                             {**traj.metadata, "checks": checks})
+        traj = reference.ReferenceTrajectory(
+            traj.name, traj.design_speed, traj.dt, traj.qpos, traj.qvel, {**traj.metadata, "checks": checks}
+        )
         traj.save_npz(args.out / f"gait_{name}.npz")
-        print(f"{name:10s}" + "".join(f"{fmt.format(checks[key]):>14s}" for key, _, fmt in COLUMNS)
-              + f"{elapsed:10.1f}")
+        print(
+            f"{name:10s}"
+            + "".join(f"{fmt.format(checks[key]):>14s}" for key, _, fmt in COLUMNS)
+            + f"{elapsed:10.1f}"
+        )
     print(f"saved to {args.out}")
 
 

@@ -69,20 +69,43 @@ from dass_mjx import evaluate as eval_lib
 from dass_mjx.design import Collection, Iteration
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
-EXPERTS = {name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")}  # shipped
+EXPERTS = {
+    name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")
+}  # shipped
 STABLE = (("stable_pelvis", 1.0),)
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
-FAST_ABOVE = reference.GAITS["fast"].speed_range[0]  # m/s: the fast gait (and so C_fast) serves the speeds above it
+FAST_ABOVE = reference.GAITS["fast"].speed_range[
+    0
+]  # m/s: the fast gait (and so C_fast) serves the speeds above it
 # F's weight: at E's 5 cm lift, 20 x 0.3 m short per 28-step cycle is about 0.2 per step against
 # the stable-pelvis term's 0.75. (5 x foot_clearance, about 0.05 per step, and blind to lifts below
 # 3 cm, left the gpu run's apex where E had it: docs/pipeline-gpu/F-touchdown.)
 F_LIFT_WEIGHT = 20.0
 ANGVEL = cm.OBS_SLICES["pelvis_ang_vel"]  # of the observation: the pelvis angular velocity (figure)
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
-REPORT_POLICIES = ("expert:in_place", "A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D",
-                   "D_sparse", "E_rl", "E", "F")
+REPORT_POLICIES = (
+    "expert:in_place",
+    "A",
+    "B_rl",
+    "B",
+    "B_finetune",
+    "C_mid",
+    "C_back",
+    "C_fast",
+    "C",
+    "D",
+    "D_sparse",
+    "E_rl",
+    "E",
+    "F",
+)
 MEASURED_REFS = {  # the report's measures besides every policy's robustness row, and whose
-    "stepping": ("expert:in_place", "B_rl", "B", "B_finetune"),  # does B keep stepping where fine-tuning forgets?
+    "stepping": (
+        "expert:in_place",
+        "B_rl",
+        "B",
+        "B_finetune",
+    ),  # does B keep stepping where fine-tuning forgets?
     "tracking": ("C", "D", "D_sparse"),  # speed per command over the grid
     "apex": ("E", "F"),  # swing-foot apex over the grid
     "states": ("expert:in_place", "B", "D", "E"),  # deterministic states at 0 m/s: Figs. 5 and 6
@@ -91,8 +114,22 @@ MEASURES = "measures"  # the folder of --out that keeps each policy's measures (
 INTERIM = "report-finished"  # the folder of --out where --measure-finished reports the finished policies
 FIGURE_OF = {"pelvis_angvel.png": "Fig. 5", "phase_portraits.png": "Fig. 6"}  # the paper's figures redrawn
 SITTING_OVER_EXIT = 75  # EX_TEMPFAIL: the sitting ended before the report; rerun to continue
-STAGES = ("A", "B_rl", "B", "B_finetune", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse", "E_rl", "E", "F",
-          "report")  # in the order Pipeline.run runs them
+STAGES = (
+    "A",
+    "B_rl",
+    "B",
+    "B_finetune",
+    "C_mid",
+    "C_back",
+    "C_fast",
+    "C",
+    "D",
+    "D_sparse",
+    "E_rl",
+    "E",
+    "F",
+    "report",
+)  # in the order Pipeline.run runs them
 POLICY_STAGES = STAGES[:-1]  # those that make a policy.npz
 
 
@@ -131,11 +168,26 @@ class Preset:
 
 PRESETS = {
     "cpu-smoke": Preset(
-        ppo=ppo.PPOConfig(num_envs=16, unroll_length=8, num_minibatches=2, update_epochs=2, actor_hidden=(64, 64),
-                          critic_hidden=(64, 64)),
-        iterations=10, guide_per_speed=90, guide_total=90, compress_per_speed=60, validation=30,
+        ppo=ppo.PPOConfig(
+            num_envs=16,
+            unroll_length=8,
+            num_minibatches=2,
+            update_epochs=2,
+            actor_hidden=(64, 64),
+            critic_hidden=(64, 64),
+        ),
+        iterations=10,
+        guide_per_speed=90,
+        guide_total=90,
+        compress_per_speed=60,
+        validation=30,
         collection=Collection(per_call=100, envs_per_speed=4, steps=40, survived_only=False),
-        sup_max_iterations=1000, sup_window=500, eval_episodes=2, eval_steps=40, grid_step=0.4, sparse_step=0.8,
+        sup_max_iterations=1000,
+        sup_window=500,
+        eval_episodes=2,
+        eval_steps=40,
+        grid_step=0.4,
+        sparse_step=0.8,
     ),
     # Between the two, for a machine without a GPU: the paper's tuple counts and 400-step
     # evaluations, PPO small enough for a CPU (32 robots, 300 iterations = 154 k env steps per
@@ -144,9 +196,17 @@ PRESETS = {
     # 0.2 m/s grid and 4 episodes per condition. About three hours on 2 cores, in sittings.
     "cpu": Preset(
         ppo=ppo.PPOConfig(num_envs=32, unroll_length=16, num_minibatches=4, update_epochs=4),
-        iterations=300, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        iterations=300,
+        guide_per_speed=3000,
+        guide_total=None,
+        compress_per_speed=600,
+        validation=300,
         collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
-        sup_max_iterations=20_000, sup_window=1000, eval_episodes=4, eval_steps=400, grid_step=0.2,
+        sup_max_iterations=20_000,
+        sup_window=1000,
+        eval_episodes=4,
+        eval_steps=400,
+        grid_step=0.2,
     ),
     "gpu": Preset(
         ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
@@ -154,9 +214,17 @@ PRESETS = {
         # goal from scratch in 23 to 26 M (benchmarks/results/time-to-walk-*); a guided run starts
         # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
         # RL term gets the rest to move the new reward.
-        iterations=100, guide_per_speed=3000, guide_total=None, compress_per_speed=600, validation=300,
+        iterations=100,
+        guide_per_speed=3000,
+        guide_total=None,
+        compress_per_speed=600,
+        validation=300,
         collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
-        sup_max_iterations=200_000, sup_window=1000, eval_episodes=32, eval_steps=400, portable_checkpoints=True,
+        sup_max_iterations=200_000,
+        sup_window=1000,
+        eval_episodes=32,
+        eval_steps=400,
+        portable_checkpoints=True,
     ),
 }
 
@@ -169,9 +237,16 @@ VARIANTS = {
     # stood on states 2.5x farther from its guide than the expert's own; one round outside the
     # pipeline made it step again: docs/pipeline-gpu/gpu-checks/B_rl-r1), and F's guide weight
     # falling from the paper's 10 to 1 (at w = 1 F lifted its feet to 12 cm, at 10 to 4.7 cm).
-    "gpu-relabel": ("gpu", {**{name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
-                               for name in ("B_rl", "C_mid", "C_back", "C_fast")},
-                            "F": {"dass_weight_final": 1.0}}),
+    "gpu-relabel": (
+        "gpu",
+        {
+            **{
+                name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
+                for name in ("B_rl", "C_mid", "C_back", "C_fast")
+            },
+            "F": {"dass_weight_final": 1.0},
+        },
+    ),
 }
 PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
 
@@ -182,9 +257,14 @@ def check_preset(p: Preset) -> None:
     if p.iterations < 1 or p.eval_episodes < 1 or p.eval_steps < 1 or p.sup_max_iterations < 1:
         raise ValueError("iterations, eval_episodes, eval_steps and sup_max_iterations must be >= 1")
     compress_keep = p.compress_per_speed + p.validation + 1  # A and B compress one speed
-    for name, keep in (("guide_per_speed", p.guide_per_speed), ("compress_per_speed + validation + 1", compress_keep)):
+    for name, keep in (
+        ("guide_per_speed", p.guide_per_speed),
+        ("compress_per_speed + validation + 1", compress_keep),
+    ):
         if keep > p.collection.per_call:
-            raise ValueError(f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives")
+            raise ValueError(
+                f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives"
+            )
     lo, hi = SPEED_RANGE
     for name, step in (("grid_step", p.grid_step), ("sparse_step", p.sparse_step)):
         n = (hi - lo) / step
@@ -217,11 +297,25 @@ def is_finished(out: Path, ref: str, experts: dict[str, Path]) -> bool:
 class Pipeline:
     """The stages over one output folder; every policy file is read back from its stage folder."""
 
-    def __init__(self, preset_name: str, out: Path, experts: dict[str, Path], log=print,
-                 time_budget_s: float | None = None, stop_after: str | None = None, rerun_changed: bool = False):
+    def __init__(
+        self,
+        preset_name: str,
+        out: Path,
+        experts: dict[str, Path],
+        log=print,
+        time_budget_s: float | None = None,
+        stop_after: str | None = None,
+        rerun_changed: bool = False,
+    ):
         if stop_after is not None and stop_after not in STAGES:
             raise ValueError(f"stop_after {stop_after!r}: expected one of {STAGES}")
-        self.name, self.p, self.out, self.experts, self.log = preset_name, PRESETS[preset_name], Path(out), experts, log
+        self.name, self.p, self.out, self.experts, self.log = (
+            preset_name,
+            PRESETS[preset_name],
+            Path(out),
+            experts,
+            log,
+        )
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.stop_after = stop_after
         self.rerun_changed = rerun_changed  # stages of another config: run again (moved aside), not refused
@@ -260,7 +354,9 @@ class Pipeline:
 
     # -- building blocks
     def tracking_experts(self, s: float) -> str:
-        return "expert:" + ("in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= FAST_ABOVE else "fast")
+        return "expert:" + (
+            "in_place" if s == 0 else "backward" if s < 0 else "forward" if s <= FAST_ABOVE else "fast"
+        )
 
     @staticmethod
     def c_part(s: float) -> str:
@@ -279,20 +375,34 @@ class Pipeline:
         return design.collect_grid(self.probe, policy_at, speeds, keep, self.p.collection, seed, action_std)
 
     def compress(self, stage_dir: Path, source: str, speeds, hidden, seed: int) -> dict:
-        data = self.collect(lambda s: source, speeds, self.p.compress_per_speed + self.p.validation // len(speeds)
-                            + 1, seed)
+        data = self.collect(
+            lambda s: source, speeds, self.p.compress_per_speed + self.p.validation // len(speeds) + 1, seed
+        )
         train_set, val = dass.split(data, self.p.validation, seed)
         return self.fit(stage_dir, train_set, val, hidden, seed, {"source": source, "speeds": list(speeds)})
 
     def fit(self, stage_dir, train_set, val, hidden, seed, extra) -> dict:
-        cfg = supervised.SupervisedConfig(hidden=tuple(hidden), max_iterations=self.p.sup_max_iterations,
-                                          window=self.p.sup_window, seed=seed)
-        student, fit = supervised.train_on_dataset(train_set, cfg, validation=val,
-                                                   log_std=-2.0 * np.ones(cm.ACTION_SIZE))
+        cfg = supervised.SupervisedConfig(
+            hidden=tuple(hidden),
+            max_iterations=self.p.sup_max_iterations,
+            window=self.p.sup_window,
+            seed=seed,
+        )
+        student, fit = supervised.train_on_dataset(
+            train_set, cfg, validation=val, log_std=-2.0 * np.ones(cm.ACTION_SIZE)
+        )
         dass.save_dataset(stage_dir / "dataset.npz", train_set)
-        supervised.save_student(stage_dir / "policy.npz", student, fit, cfg, train_set.checksum(), self.command, extra)
-        return {"outputs": ["policy.npz"], "datasets": ["dataset.npz"], "tuples": len(train_set), "train_loss": fit.train_loss,
-                "validation_loss": fit.validation_loss, "iterations": fit.iterations}
+        supervised.save_student(
+            stage_dir / "policy.npz", student, fit, cfg, train_set.checksum(), self.command, extra
+        )
+        return {
+            "outputs": ["policy.npz"],
+            "datasets": ["dataset.npz"],
+            "tuples": len(train_set),
+            "train_loss": fit.train_loss,
+            "validation_loss": fit.validation_loss,
+            "iterations": fit.iterations,
+        }
 
     def guide_set(self, refs_by_speed, speeds, seed: int) -> dass.Dataset:
         data = self.collect(refs_by_speed, speeds, self.p.guide_per_speed, seed)
@@ -323,93 +433,193 @@ class Pipeline:
 
     def relabeller(self, guides_by_speed: Callable[[float], str]) -> design.Relabeller:
         """Who labels a relabelling round's states: at each speed, the policy that guides it."""
-        return design.Relabeller(self.probe, guides=lambda s: self.policy(guides_by_speed(s)),
-                                 names=guides_by_speed, collection=self.p.collection)
+        return design.Relabeller(
+            self.probe,
+            guides=lambda s: self.policy(guides_by_speed(s)),
+            names=guides_by_speed,
+            collection=self.p.collection,
+        )
 
-    def iterate(self, stage_dir: Path, it: Iteration, make_guide: Callable[[], dass.Dataset] | None,
-                previous: str | None, seed: int, guides_by_speed: Callable[[float], str] | None = None) -> dict:
+    def iterate(
+        self,
+        stage_dir: Path,
+        it: Iteration,
+        make_guide: Callable[[], dass.Dataset] | None,
+        previous: str | None,
+        seed: int,
+        guides_by_speed: Callable[[float], str] | None = None,
+    ) -> dict:
         guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
         remaining = self.remaining_s()
-        base = train.TrainConfig(ppo=self.p.ppo, iterations=self.p.iterations,
-                                 checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations), eval_every=0, seed=seed,
-                                 checkpoint_env_state=not self.p.portable_checkpoints,
-                                 time_budget_s=None if remaining is None else max(remaining, 0.0))
+        base = train.TrainConfig(
+            ppo=self.p.ppo,
+            iterations=self.p.iterations,
+            checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations),
+            eval_every=0,
+            seed=seed,
+            checkpoint_env_state=not self.p.portable_checkpoints,
+            time_budget_s=None if remaining is None else max(remaining, 0.0),
+        )
         prev = self.policy(previous) if it.fine_tune else None
         relabeller = self.relabeller(guides_by_speed) if it.relabelling.rounds else None
-        _, history = design.design_iteration(it, base, stage_dir / "run", prev, guide, stage_dir / "policy.npz",
-                                             self.command, relabeller=relabeller)
+        _, history = design.design_iteration(
+            it,
+            base,
+            stage_dir / "run",
+            prev,
+            guide,
+            stage_dir / "policy.npz",
+            self.command,
+            relabeller=relabeller,
+        )
         first, last = history[0], history[-1]
         if last["iteration"] < self.p.iterations:  # stopped by the time budget: the stage stays pending
-            raise SittingOver(f"time budget reached in {stage_dir.name} at PPO iteration {last['iteration']} of "
-                              f"{self.p.iterations}")
+            raise SittingOver(
+                f"time budget reached in {stage_dir.name} at PPO iteration {last['iteration']} of "
+                f"{self.p.iterations}"
+            )
         keys = ("reward", "episode_length", "dass_loss", "tracking")
         rounds = [f"run/relabel/round-{k}.npz" for k in range(1, it.relabelling.rounds + 1)]
-        return {"outputs": ["policy.npz"], "datasets": (["guide.npz"] if guide is not None else []) + rounds,
-                "first": {k: first[k] for k in keys}, "last": {k: last[k] for k in keys},
-                "dass_tuples": len(guide) if guide is not None else 0, "iterations": last["iteration"]}
+        return {
+            "outputs": ["policy.npz"],
+            "datasets": (["guide.npz"] if guide is not None else []) + rounds,
+            "first": {k: first[k] for k in keys},
+            "last": {k: last[k] for k in keys},
+            "dass_tuples": len(guide) if guide is not None else 0,
+            "iterations": last["iteration"],
+        }
 
     # -- the stages
     def run(self) -> dict:
         start = time.perf_counter()
         zero, full = (0.0,), self.full
-        mid, back, fast = (tuple(s for s in full if self.c_part(s) == part) for part in ("C_mid", "C_back", "C_fast"))
-        guided = lambda reward, lo, hi, min_reward=0.3: Iteration(reward=reward, speed_range=(lo, hi),  # noqa: E731
-                                                                  min_reward=min_reward)
+        mid, back, fast = (
+            tuple(s for s in full if self.c_part(s) == part) for part in ("C_mid", "C_back", "C_fast")
+        )
 
-        self.stage("A", ["expert:in_place"], {"hidden": [16, 16], "speeds": zero},
-                   lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1))
+        def guided(reward, lo, hi, min_reward=0.3):
+            return Iteration(reward=reward, speed_range=(lo, hi), min_reward=min_reward)
+
+        self.stage(
+            "A",
+            ["expert:in_place"],
+            {"hidden": [16, 16], "speeds": zero},
+            lambda d: self.compress(d, "expert:in_place", zero, (16, 16), seed=1),
+        )
         it_b = guided(STABLE, 0.0, 0.0)
         it_b_rl = self.variant_of("B_rl", it_b)
-        self.stage("B_rl", ["expert:in_place"], {"iteration": it_b_rl.spec()},
-                   lambda d: self.iterate(d, it_b_rl, self.b_rl_guide, None, 2, lambda s: "expert:in_place"))
-        self.stage("B", ["B_rl"], {"hidden": [16, 16], "speeds": zero},
-                   lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3))
+        self.stage(
+            "B_rl",
+            ["expert:in_place"],
+            {"iteration": it_b_rl.spec()},
+            lambda d: self.iterate(d, it_b_rl, self.b_rl_guide, None, 2, lambda s: "expert:in_place"),
+        )
+        self.stage(
+            "B",
+            ["B_rl"],
+            {"hidden": [16, 16], "speeds": zero},
+            lambda d: self.compress(d, "B_rl", zero, (16, 16), seed=3),
+        )
         it_ft = dataclasses.replace(it_b, fine_tune=True, dass_weight=0.0)
-        self.stage("B_finetune", ["expert:in_place"], {"iteration": it_ft.spec()},
-                   lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4))
+        self.stage(
+            "B_finetune",
+            ["expert:in_place"],
+            {"iteration": it_ft.spec()},
+            lambda d: self.iterate(d, it_ft, None, "expert:in_place", 4),
+        )
         # each part's command range is that of the gait whose expert guides it
-        for name, speeds, gait, seed in (("C_mid", mid, "forward", 5), ("C_back", back, "backward", 6),
-                                         ("C_fast", fast, "fast", 7)):
+        for name, speeds, gait, seed in (
+            ("C_mid", mid, "forward", 5),
+            ("C_back", back, "backward", 6),
+            ("C_fast", fast, "fast", 7),
+        ):
             it_c = self.variant_of(name, guided(STABLE, *reference.GAITS[gait].speed_range))
             experts = sorted({self.tracking_experts(s) for s in speeds})
-            self.stage(name, experts, {"iteration": it_c.spec(), "guide_speeds": speeds},
-                       lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
-                           d, it_c, lambda: self.guide_set(self.tracking_experts, speeds, seed), None, seed,
-                           self.tracking_experts))
-        self.stage("C", ["C_mid", "C_back", "C_fast"], {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
-                   lambda d: self.distill(d, self.c_part, full, seed=8))
-        self.stage("D", ["C"], {"hidden": [64, 64], "speeds": full},
-                   lambda d: self.compress(d, "C", full, (64, 64), seed=9))
-        self.stage("D_sparse", ["C"], {"hidden": [64, 64], "speeds": self.sparse},
-                   lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10))
+            self.stage(
+                name,
+                experts,
+                {"iteration": it_c.spec(), "guide_speeds": speeds},
+                lambda d, it_c=it_c, speeds=speeds, seed=seed: self.iterate(
+                    d,
+                    it_c,
+                    lambda: self.guide_set(self.tracking_experts, speeds, seed),
+                    None,
+                    seed,
+                    self.tracking_experts,
+                ),
+            )
+        self.stage(
+            "C",
+            ["C_mid", "C_back", "C_fast"],
+            {"hidden": list(self.p.ppo.actor_hidden), "speeds": full},
+            lambda d: self.distill(d, self.c_part, full, seed=8),
+        )
+        self.stage(
+            "D",
+            ["C"],
+            {"hidden": [64, 64], "speeds": full},
+            lambda d: self.compress(d, "C", full, (64, 64), seed=9),
+        )
+        self.stage(
+            "D_sparse",
+            ["C"],
+            {"hidden": [64, 64], "speeds": self.sparse},
+            lambda d: self.compress(d, "C", self.sparse, (64, 64), seed=10),
+        )
         it_e = self.variant_of("E_rl", guided((("joint_accel", 1.0),), *SPEED_RANGE, min_reward=None))
-        self.stage("E_rl", ["D"], {"iteration": it_e.spec(), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11,
-                                          lambda s: "D"))
-        self.stage("E", ["E_rl"], {"hidden": [64, 64], "speeds": full},
-                   lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12))
-        it_f = self.variant_of("F", guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None))
-        self.stage("F", ["E"], {"iteration": it_f.spec(), "guide_speeds": full},
-                   lambda d: self.iterate(d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13,
-                                          lambda s: "E"))
+        self.stage(
+            "E_rl",
+            ["D"],
+            {"iteration": it_e.spec(), "guide_speeds": full},
+            lambda d: self.iterate(
+                d, it_e, lambda: self.guide_set(lambda s: "D", full, 11), None, 11, lambda s: "D"
+            ),
+        )
+        self.stage(
+            "E",
+            ["E_rl"],
+            {"hidden": [64, 64], "speeds": full},
+            lambda d: self.compress(d, "E_rl", full, (64, 64), seed=12),
+        )
+        it_f = self.variant_of(
+            "F", guided(STABLE + (("foot_lift", F_LIFT_WEIGHT),), *SPEED_RANGE, min_reward=None)
+        )
+        self.stage(
+            "F",
+            ["E"],
+            {"iteration": it_f.spec(), "guide_speeds": full},
+            lambda d: self.iterate(
+                d, it_f, lambda: self.guide_set(lambda s: "E", full, 13), None, 13, lambda s: "E"
+            ),
+        )
         policies = list(REPORT_POLICIES)
         self.stage("report", policies, {"policies": policies}, lambda d: self.report(d, policies))
-        summary = {"wall_s": time.perf_counter() - start,
-                   "stages": {k: {"skipped": v["skipped"], "wall_s": v["wall_s"]} for k, v in self.records.items()}}
+        summary = {
+            "wall_s": time.perf_counter() - start,
+            "stages": {k: {"skipped": v["skipped"], "wall_s": v["wall_s"]} for k, v in self.records.items()},
+        }
         (self.out / "pipeline.json").write_text(json.dumps(summary, indent=1))
         return summary
 
     def distill(self, stage_dir, by_part, speeds, seed: int) -> dict:
         data = self.collect(by_part, speeds, self.p.guide_per_speed, seed)
         train_set, val = dass.split(data, self.p.validation, seed)
-        return self.fit(stage_dir, train_set, val, self.p.ppo.actor_hidden, seed,
-                        {"sources": ["C_mid", "C_back", "C_fast"], "speeds": list(speeds)})
+        return self.fit(
+            stage_dir,
+            train_set,
+            val,
+            self.p.ppo.actor_hidden,
+            seed,
+            {"sources": ["C_mid", "C_back", "C_fast"], "speeds": list(speeds)},
+        )
 
     # -- the report
     def speeds_of(self, ref: str) -> tuple[float, ...]:
         """The speeds REF was trained on: an expert's are those it tracks in the guide sets."""
         if not is_policy_ref(ref):  # an unknown name must not fall back to the whole grid
-            raise ValueError(f"{ref!r} is neither a stage with a policy ({', '.join(POLICY_STAGES)}) nor 'expert:NAME'")
+            raise ValueError(
+                f"{ref!r} is neither a stage with a policy ({', '.join(POLICY_STAGES)}) nor 'expert:NAME'"
+            )
         if ref.startswith("expert:"):
             return tuple(s for s in self.full if self.tracking_experts(s) == ref)
         if ref in ("A", "B_rl", "B", "B_finetune"):
@@ -423,9 +633,16 @@ class Pipeline:
         """What a measure depends on: the policy file and the preset's evaluation settings. A
         measure stays valid while these do, whichever stage config around it changes."""
         p = self.p
-        spec = {"kind": kind, "policy": self.checksums([ref])[ref], "speeds": self.speeds_of(ref), "grid": self.full,
-                "episodes": p.eval_episodes, "steps": p.eval_steps, "pad_hidden": p.pad_hidden,
-                "collection": dataclasses.asdict(p.collection)}
+        spec = {
+            "kind": kind,
+            "policy": self.checksums([ref])[ref],
+            "speeds": self.speeds_of(ref),
+            "grid": self.full,
+            "episodes": p.eval_episodes,
+            "steps": p.eval_steps,
+            "pad_hidden": p.pad_hidden,
+            "collection": dataclasses.asdict(p.collection),
+        }
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
     def measure_path(self, kind: str, ref: str, suffix: str = ".json") -> Path:
@@ -450,8 +667,12 @@ class Pipeline:
 
     def measured(self, kind: str, ref: str, measure: Callable[[], dict]) -> dict:
         """A JSON measure, stored with the device that measured it."""
-        save = lambda path, v: path.write_text(json.dumps(  # noqa: E731
-            {"device": provenance.device_description(), "value": v}, default=_plain))
+
+        def save(path, v):
+            path.write_text(
+                json.dumps({"device": provenance.device_description(), "value": v}, default=_plain)
+            )
+
         kept = self.kept(kind, ref, ".json", measure, save, lambda path: json.loads(path.read_text()))
         self.measured_on.add(kept["device"])
         return kept["value"]
@@ -468,13 +689,19 @@ class Pipeline:
         gait = lambda r, speeds: design.gait_measures(at(r, speeds))  # noqa: E731
         deterministic = lambda r: self.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
         by_kind = {
-            "robustness": lambda r: self.measured("robustness", r, lambda: design.robustness_row(
-                self.probe, self.padded(r), p.eval_episodes, p.eval_steps, self.speeds_of(r))),
+            "robustness": lambda r: self.measured(
+                "robustness",
+                r,
+                lambda: design.robustness_row(
+                    self.probe, self.padded(r), p.eval_episodes, p.eval_steps, self.speeds_of(r)
+                ),
+            ),
             "stepping": lambda r: self.measured("stepping", r, lambda: gait(r, np.zeros(batch))),
             "tracking": lambda r: self.measured("tracking", r, lambda: eval_lib.per_speed(at(r, grid))),
             "apex": lambda r: self.measured("apex", r, lambda: gait(r, grid))["foot_lift_per_cycle_m"],
-            "states": lambda r: self.kept("states", r, ".npz", lambda: deterministic(r), dass.save_dataset,
-                                          dass.load_dataset),
+            "states": lambda r: self.kept(
+                "states", r, ".npz", lambda: deterministic(r), dass.save_dataset, dass.load_dataset
+            ),
         }
         m = {kind: {} for kind in by_kind}
         for r in refs:
@@ -487,7 +714,9 @@ class Pipeline:
         and the report of those policies in --out/report-finished (what the report stage will
         write, less what the unfinished policies would add)."""
         refs = [r for r in REPORT_POLICIES if is_finished(self.out, r, self.experts)]
-        self.write_report(self.out / INTERIM, self.measure(refs), missing=[r for r in REPORT_POLICIES if r not in refs])
+        self.write_report(
+            self.out / INTERIM, self.measure(refs), missing=[r for r in REPORT_POLICIES if r not in refs]
+        )
         return refs
 
     def report(self, d: Path, policies: list[str]) -> dict:
@@ -499,19 +728,33 @@ class Pipeline:
         its policies are measured (all of them, in the report stage)."""
         d.mkdir(parents=True, exist_ok=True)
         stepping, tracking, apex, states = m["stepping"], m["tracking"], m["apex"], m["states"]
-        angvel = {r.replace("expert:", ""): _by_phase(np.linalg.norm(states[r].obs[:, ANGVEL], axis=1),
-                                                      states[r].phase)
-                  for r in ("expert:in_place", "B") if r in states}
-        portraits = {f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
-                     for r in ("D", "E") if r in states}
+        angvel = {
+            r.replace("expert:", ""): _by_phase(
+                np.linalg.norm(states[r].obs[:, ANGVEL], axis=1), states[r].phase
+            )
+            for r in ("expert:in_place", "B")
+            if r in states
+        }
+        portraits = {
+            f"{r} (before)" if r == "D" else f"{r} (after)": design.unmirrored_motors(states[r])
+            for r in ("D", "E")
+            if r in states
+        }
         dt = self.probe.cfg.control_dt
-        accel = {r: design.motor_accel_rms(states[r], dt) for r in ("D", "E") if r in states}  # what E rewards
+        accel = {
+            r: design.motor_accel_rms(states[r], dt) for r in ("D", "E") if r in states
+        }  # what E rewards
         figures = {
-            "stepping.png": ({r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
-                             lambda v, path: design.plot_bars(v, "foot lift per gait cycle (m), 0 m/s", path)),
+            "stepping.png": (
+                {r.replace("expert:", ""): v["foot_lift_per_cycle_m"] for r, v in stepping.items()},
+                lambda v, path: design.plot_bars(v, "foot lift per gait cycle (m), 0 m/s", path),
+            ),
             "pelvis_angvel.png": (angvel, lambda v, path: design.plot_pelvis_angvel(v, path, dt=dt)),
             "phase_portraits.png": (portraits, design.plot_phase_portraits),
-            "foot_apex.png": (apex, lambda v, path: design.plot_bars(v, "swing apex per cycle (m)", path, line=0.20)),
+            "foot_apex.png": (
+                apex,
+                lambda v, path: design.plot_bars(v, "swing apex per cycle (m)", path, line=0.20),
+            ),
             "speed_tracking.png": (tracking, design.plot_speed_tracking),
         }
         drawn = []
@@ -519,10 +762,16 @@ class Pipeline:
             if data:
                 draw(data, d / name)
                 drawn.append(name)
-        summary = {"robustness": m["robustness"], "stepping_0ms": stepping, "speed_tracking": tracking,
-                   "foot_apex_m": apex, "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()},
-                   "motor_accel_rms_0ms": accel,
-                   "measured_on": sorted(self.measured_on), "not_finished": list(missing)}
+        summary = {
+            "robustness": m["robustness"],
+            "stepping_0ms": stepping,
+            "speed_tracking": tracking,
+            "foot_apex_m": apex,
+            "pelvis_angvel_mean": {k: float(np.mean(v)) for k, v in angvel.items()},
+            "motor_accel_rms_0ms": accel,
+            "measured_on": sorted(self.measured_on),
+            "not_finished": list(missing),
+        }
         (d / "summary.md").write_text(self.summary_markdown(summary, drawn))
         (d / "results.json").write_text(json.dumps(summary, indent=1, default=str))
         return {"outputs": ["summary.md", "results.json", *drawn], **summary}
@@ -534,35 +783,58 @@ class Pipeline:
             lines.append(f"**{TOO_SMALL_TO_WALK[self.name]}**\n")
         if s["not_finished"]:
             lines.append(f"Not finished yet, so not in this report: {', '.join(s['not_finished'])}.\n")
-        lines += [f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
-                  f"{p.eval_episodes} episodes per condition at the policy's speeds; episodes end only by falls.\n",
-                  design.robustness_markdown({k.replace('expert:', 'expert '): v for k, v in s["robustness"].items()})]
+        lines += [
+            f"Robustness (Table I conditions): cumulative tracking reward over {p.eval_steps} control steps, "
+            f"{p.eval_episodes} episodes per condition at the policy's speeds; episodes end only by falls.\n",
+            design.robustness_markdown(
+                {k.replace("expert:", "expert "): v for k, v in s["robustness"].items()}
+            ),
+        ]
         if s["stepping_0ms"]:
-            lines += ["\n## Stepping at 0 m/s (B vs the fine-tuning baseline)\n",
-                      "| policy | foot lift per cycle (m) | pelvis angular velocity (rad/s) | falls |", "|---|---|---|---|"]
+            lines += [
+                "\n## Stepping at 0 m/s (B vs the fine-tuning baseline)\n",
+                "| policy | foot lift per cycle (m) | pelvis angular velocity (rad/s) | falls |",
+                "|---|---|---|---|",
+            ]
             for r, m in s["stepping_0ms"].items():
-                lines.append(f"| {r} | {m['foot_lift_per_cycle_m']:.3f} | {m['pelvis_angvel']:.3f} | {m['fall_rate']:.2f} |")
+                lines.append(
+                    f"| {r} | {m['foot_lift_per_cycle_m']:.3f} | {m['pelvis_angvel']:.3f} | {m['fall_rate']:.2f} |"
+                )
         if s["speed_tracking"]:
-            lines += ["\n## Speed tracking (mean speed per command)\n",
-                      "| command | " + " | ".join(s["speed_tracking"]) + " |", "|---" * (1 + len(s["speed_tracking"])) + "|"]
+            lines += [
+                "\n## Speed tracking (mean speed per command)\n",
+                "| command | " + " | ".join(s["speed_tracking"]) + " |",
+                "|---" * (1 + len(s["speed_tracking"])) + "|",
+            ]
             for v in self.full:
-                cells = [f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})"
-                         for t in s["speed_tracking"].values()]
+                cells = [
+                    f"{t[_k(t, v)]['speed']:+.2f} (falls {t[_k(t, v)]['fall_rate']:.2f})"
+                    for t in s["speed_tracking"].values()
+                ]
                 lines.append(f"| {v:+.2f} | " + " | ".join(cells) + " |")
         if s["motor_accel_rms_0ms"]:
-            lines += ["\n## Motor acceleration at 0 m/s (D before, E after; E rewards low joint accelerations)\n",
-                      "RMS over the 10 motors of the velocity change between consecutive control steps of the "
-                      "deterministic state sets (those of the phase portraits).\n"]
+            lines += [
+                "\n## Motor acceleration at 0 m/s (D before, E after; E rewards low joint accelerations)\n",
+                "RMS over the 10 motors of the velocity change between consecutive control steps of the "
+                "deterministic state sets (those of the phase portraits).\n",
+            ]
             lines += [f"- {k}: {v:.1f} rad/s^2" for k, v in s["motor_accel_rms_0ms"].items()]
         if s["foot_apex_m"]:
             lines += ["\n## Foot apex (E before, F after; F asks for 0.20 m)\n"]
             lines += [f"- {k}: {v:.3f} m" for k, v in s["foot_apex_m"].items()]
-        runs = [f"- {k}: {json.dumps(v['summary']['last'])}" for k, v in self.records.items()
-                if "last" in v.get("summary", {})]
+        runs = [
+            f"- {k}: {json.dumps(v['summary']['last'])}"
+            for k, v in self.records.items()
+            if "last" in v.get("summary", {})
+        ]
         if runs:
             lines += ["\n## Stage runs\n", *runs]
         lines += [f"\nMeasured on: {', '.join(s['measured_on'])} (each measure's device: {MEASURES}/*.json)."]
-        lines += ["\nFigures: " + ", ".join(f"{f} ({FIGURE_OF[f]})" if f in FIGURE_OF else f for f in figures) + ".\n"]
+        lines += [
+            "\nFigures: "
+            + ", ".join(f"{f} ({FIGURE_OF[f]})" if f in FIGURE_OF else f for f in figures)
+            + ".\n"
+        ]
         return "\n".join(lines) + "\n"
 
 
@@ -589,7 +861,9 @@ class Args:
     forward: Path = EXPERTS["forward"]
     backward: Path = EXPERTS["backward"]
     fast: Path = EXPERTS["fast"]
-    time_budget_s: float | None = None  # end this sitting after this long (at a checkpoint); rerun to continue
+    time_budget_s: float | None = (
+        None  # end this sitting after this long (at a checkpoint); rerun to continue
+    )
     stop_after: Literal[STAGES] | None = None  # end this sitting once this stage is done (or found done)
     measure_finished: bool = False  # only measure (and report) the finished policies (no training), then stop
     # Run again the stages of --out made with another config (preset, input files): their folders are
@@ -598,9 +872,11 @@ class Args:
 
 
 # Said at the start of a run and in its report: a smoke run's falls are its scale, not the method.
-TOO_SMALL_TO_WALK = {"cpu-smoke": "cpu-smoke checks that every stage runs; its policies are too small to walk (10 PPO "
-                     "iterations of 16 robots, 60-tuple compressions) and fall in most episodes. Walking policies: "
-                     "python -m experiments.main (the shipped experts), docs/pipeline-cpu/, docs/pipeline-gpu/."}
+TOO_SMALL_TO_WALK = {
+    "cpu-smoke": "cpu-smoke checks that every stage runs; its policies are too small to walk (10 PPO "
+    "iterations of 16 robots, 60-tuple compressions) and fall in most episodes. Walking policies: "
+    "python -m experiments.main (the shipped experts), docs/pipeline-cpu/, docs/pipeline-gpu/."
+}
 
 
 def setup_jax() -> None:
@@ -621,19 +897,32 @@ def main(args: Args) -> dict:
     check_preset(PRESETS[args.preset])
     if args.preset in TOO_SMALL_TO_WALK:
         print(TOO_SMALL_TO_WALK[args.preset], flush=True)
-    experts = {"in_place": args.in_place, "forward": args.forward, "backward": args.backward, "fast": args.fast}
+    experts = {
+        "in_place": args.in_place,
+        "forward": args.forward,
+        "backward": args.backward,
+        "fast": args.fast,
+    }
     missing = [str(p) for p in experts.values() if not Path(p).is_file()]
     if missing:
         raise SystemExit(f"expert files not found: {missing}")
     if args.time_budget_s is not None and args.time_budget_s <= 0:
         raise SystemExit(f"--time-budget-s must be > 0, got {args.time_budget_s}")
     try:
-        run = Pipeline(args.preset, args.out, experts, time_budget_s=args.time_budget_s, stop_after=args.stop_after,
-                       rerun_changed=args.rerun_changed)
+        run = Pipeline(
+            args.preset,
+            args.out,
+            experts,
+            time_budget_s=args.time_budget_s,
+            stop_after=args.stop_after,
+            rerun_changed=args.rerun_changed,
+        )
         if args.measure_finished:
             refs = run.measure_finished()
-            print(f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}; "
-                  f"their report: {args.out / INTERIM}/summary.md")
+            print(
+                f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}; "
+                f"their report: {args.out / INTERIM}/summary.md"
+            )
             return {"measured": refs}
         summary = run.run()
     except SittingOver as stop:

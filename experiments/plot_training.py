@@ -25,8 +25,12 @@ def read_log(path: Path) -> dict[str, list[float]]:
         wall.append(offset + r["wall_s"])
     # An iteration in which no episode ended logs length 0: a gap in the curve, not a length.
     length = [r["episode_length"] if r["episode_length"] > 0 else float("nan") for r in rows]
-    return {"env_steps": [r["env_steps"] for r in rows], "wall_s": wall,
-            "reward": [r["reward"] for r in rows], "episode_length": length}
+    return {
+        "env_steps": [r["env_steps"] for r in rows],
+        "wall_s": wall,
+        "reward": [r["reward"] for r in rows],
+        "episode_length": length,
+    }
 
 
 def label_of(path: Path) -> str:

@@ -28,9 +28,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dass_mjx import sim2sim  # noqa: E402
+from dass_mjx.cli_checks import (  # noqa: E402
+    refuse_overwriting_inputs,
+    require_finite,
+    require_non_negative,
+    require_positive,  # noqa: E402
+)
 from dass_mjx.runtime import DeployedPolicy  # noqa: E402
-from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_non_negative  # noqa: E402
-from dass_mjx.cli_checks import require_positive  # noqa: E402
 from experiments.sim2sim import check_sim_args, deploy_file  # noqa: E402
 
 
@@ -57,8 +61,9 @@ def check_args(args: Args) -> None:
     if args.speed is not None:
         require_finite("--speed", args.speed)
     check_sim_args(args)
-    refuse_overwriting_inputs({"--out": args.out}, {"--deploy": args.deploy, "--policy": args.policy,
-                                                    "--model": args.model})
+    refuse_overwriting_inputs(
+        {"--out": args.out}, {"--deploy": args.deploy, "--policy": args.policy, "--model": args.model}
+    )
 
 
 def frame_indices(n_states: int, frames: int) -> np.ndarray:
@@ -72,9 +77,11 @@ def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Rend
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as err:  # EGL/OSMesa raise their own types; all mean "no GL context here"
-        raise SystemExit(f"no OpenGL context with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({type(err).__name__}: "
-                         f"{err}). Run where EGL (a GPU driver or Mesa EGL) or OSMesa exists, or set MUJOCO_GL "
-                         "to the one that does.") from err
+        raise SystemExit(
+            f"no OpenGL context with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({type(err).__name__}: "
+            f"{err}). Run where EGL (a GPU driver or Mesa EGL) or OSMesa exists, or set MUJOCO_GL "
+            "to the one that does."
+        ) from err
 
 
 def side_camera(pelvis_xy, yaw: float) -> mujoco.MjvCamera:
@@ -87,7 +94,9 @@ def side_camera(pelvis_xy, yaw: float) -> mujoco.MjvCamera:
     return cam
 
 
-def render_strip(model: mujoco.MjModel, qpos_frames: np.ndarray, yaw: float, width: int, height: int) -> np.ndarray:
+def render_strip(
+    model: mujoco.MjModel, qpos_frames: np.ndarray, yaw: float, width: int, height: int
+) -> np.ndarray:
     renderer = make_renderer(model, width, height)
     data = mujoco.MjData(model)
     images = []
@@ -128,8 +137,14 @@ def main(args: Args) -> dict:
     steps = frame_indices(len(episode["qpos"]), args.frames)
     strip = render_strip(model, episode["qpos"][steps], start.yaw, args.width, args.height)
     save_image(args.out, strip)
-    summary = {"out": str(args.out), "control_steps_shown": steps.tolist(), "episode_steps": episode["steps"],
-               "end": episode["end"], "mean_tracking": float(episode["tracking"].mean()), "speed": speed}
+    summary = {
+        "out": str(args.out),
+        "control_steps_shown": steps.tolist(),
+        "episode_steps": episode["steps"],
+        "end": episode["end"],
+        "mean_tracking": float(episode["tracking"].mean()),
+        "speed": speed,
+    }
     print(json.dumps(summary))
     return summary
 

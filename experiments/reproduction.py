@@ -33,7 +33,9 @@ def main(args: Args) -> int:
     provenance.write_text_atomic(args.out, json.dumps(table, indent=1) + "\n")
     provenance.write_text_atomic(args.out.with_suffix(".md"), reproduction.markdown(table) + "\n")
     if args.readme is not None:
-        provenance.write_text_atomic(args.readme, reproduction.with_readme_block(args.readme.read_text(), table))
+        provenance.write_text_atomic(
+            args.readme, reproduction.with_readme_block(args.readme.read_text(), table)
+        )
     held = sum(r["holds"] is True for r in table["claims"])
     print(f"wrote {args.out} and {args.out.with_suffix('.md')}: {held} of {len(table['claims'])} claims hold")
     return 0

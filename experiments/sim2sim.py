@@ -22,7 +22,6 @@ import json
 import tempfile
 from pathlib import Path
 
-
 from dass_mjx import sim2sim
 from dass_mjx.cli_checks import require_non_negative, require_positive
 from dass_mjx.runtime import DeployedPolicy
@@ -70,20 +69,24 @@ def deploy_file(args: Args, workdir: Path) -> Path:
 
 def main(args: Args) -> dict:
     check_args(args)
-    cfg = sim2sim.Sim2SimConfig(model=args.model, sim_dt=args.sim_dt, action_latency_ms=args.action_latency_ms,
-                                steps=args.steps)
+    cfg = sim2sim.Sim2SimConfig(
+        model=args.model, sim_dt=args.sim_dt, action_latency_ms=args.action_latency_ms, steps=args.steps
+    )
     with tempfile.TemporaryDirectory() as tmp:
         path = deploy_file(args, Path(tmp))
         if args.compare and args.policy is not None:
             result = sim2sim.compare_with_mjx(args.policy, path, args.episodes, args.seed, cfg)
             result["acceptance"] = {
                 "same_survival": result["same_survival"],
-                "tracking_within_tolerance": result["tracking_relative_difference"] <= args.tracking_tolerance,
+                "tracking_within_tolerance": result["tracking_relative_difference"]
+                <= args.tracking_tolerance,
                 "tracking_tolerance": args.tracking_tolerance,
             }
         else:
             policy = DeployedPolicy.load(path)
-            episodes = sim2sim.run_episodes(policy, sim2sim.sample_starts(policy, args.episodes, args.seed), cfg)
+            episodes = sim2sim.run_episodes(
+                policy, sim2sim.sample_starts(policy, args.episodes, args.seed), cfg
+            )
             result = {"deploy_file": str(args.deploy or args.policy), "sim2sim": sim2sim.summarize(episodes)}
     print(json.dumps(result, indent=1))
     return result

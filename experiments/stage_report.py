@@ -47,15 +47,23 @@ class Args:
 MEASURES = ("gait", "robustness", "accel")
 
 
-def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None,
-            measures=("gait", "robustness"), accel_speeds=(0.0,)) -> dict:
+def measure(
+    run: pl.Pipeline,
+    name: str,
+    episodes: int,
+    path: Path | None = None,
+    measures=("gait", "robustness"),
+    accel_speeds=(0.0,),
+) -> dict:
     """Stage or expert NAME at its speeds; its policy read from PATH when given."""
     policy = policy_of(run, name, path)
     speeds = run.speeds_of(name)
     batch, steps = 4 * episodes, run.p.eval_steps
     out = {"speeds": list(speeds)}
     if "gait" in measures:
-        out["gait"] = design.gait_measures(design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps))
+        out["gait"] = design.gait_measures(
+            design.episodes_at(run.probe, policy, np.resize(speeds, batch), batch, steps)
+        )
     if "robustness" in measures:
         out["robustness"] = design.robustness_row(run.probe, policy, episodes, steps, speeds)
     if "accel" in measures:
@@ -66,8 +74,15 @@ def measure(run: pl.Pipeline, name: str, episodes: int, path: Path | None = None
 def motor_accel_at(run: pl.Pipeline, policy: networks.Policy, speed: float) -> float:
     """RMS motor acceleration (rad/s^2) of the deterministic policy's states at one speed command,
     collected as the report collects its state sets."""
-    states = design.collect_grid(run.probe, lambda s: policy, (float(speed),), run.p.collection.per_call,
-                                 run.p.collection, 99, action_std=0.0)
+    states = design.collect_grid(
+        run.probe,
+        lambda s: policy,
+        (float(speed),),
+        run.p.collection.per_call,
+        run.p.collection,
+        99,
+        action_std=0.0,
+    )
     return design.motor_accel_rms(states, run.probe.cfg.control_dt)
 
 
@@ -86,8 +101,10 @@ def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
     refs = {ref: _parse(ref) for ref in stages}
     missing = [ref for ref, (name, path) in refs.items() if not _finished(out, name, path, pl.EXPERTS)]
     if missing:
-        raise SystemExit(f"not finished stages (no stage.json under {out}), unknown experts or missing "
-                         f"policy files: {missing}")
+        raise SystemExit(
+            f"not finished stages (no stage.json under {out}), unknown experts or missing "
+            f"policy files: {missing}"
+        )
     pl.setup_jax()
     return pl.Pipeline(preset, out, pl.EXPERTS), refs
 
@@ -116,17 +133,29 @@ def main(args: Args) -> dict:
     refuse_overwriting_inputs({"--json-out": args.json_out}, policy_files(args.stages))
     unknown = [ref for ref in args.stages if not pl.is_policy_ref(_parse(ref)[0])]
     if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
-        raise SystemExit(f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
-                         f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz")
+        raise SystemExit(
+            f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
+            f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz"
+        )
     run, refs = open_run(args.out, args.stages, args.preset)
-    result = {"command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]), "preset": args.preset,
-              "episodes": args.episodes, "eval_steps": run.p.eval_steps, "device": provenance.device_description()}
-    return measure_each(result, refs, lambda name, path: measure(run, name, args.episodes, path, args.measures,
-                                                                 args.accel_speeds), args.json_out)
+    result = {
+        "command": " ".join(["python -m experiments.stage_report", *sys.argv[1:]]),
+        "preset": args.preset,
+        "episodes": args.episodes,
+        "eval_steps": run.p.eval_steps,
+        "device": provenance.device_description(),
+    }
+    return measure_each(
+        result,
+        refs,
+        lambda name, path: measure(run, name, args.episodes, path, args.measures, args.accel_speeds),
+        args.json_out,
+    )
 
 
-def measure_each(result: dict, refs: dict, measure_one: Callable[[str, Path | None], dict],
-                 json_out: Path | None) -> dict:
+def measure_each(
+    result: dict, refs: dict, measure_one: Callable[[str, Path | None], dict], json_out: Path | None
+) -> dict:
     """result["stages"][ref] = measure_one(name, path) for each ref, printed as it comes (a long run
     shows its progress); then the whole result printed as JSON and written to json_out."""
     result["stages"] = {}

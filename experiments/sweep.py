@@ -44,7 +44,10 @@ class Args:
 def members_of(args: Args, base_reward) -> list[population.Member]:
     lrs = [(("actor_lr", lr),) for lr in args.actor_lr] or [()]
     rewards = [(("reward", reward_with_speed(base_reward, w)),) for w in args.speed_weight] or [()]
-    return [population.Member(seed=s, hparams=lr, env=r) for s, lr, r in itertools.product(args.seeds, lrs, rewards)]
+    return [
+        population.Member(seed=s, hparams=lr, env=r)
+        for s, lr, r in itertools.product(args.seeds, lrs, rewards)
+    ]
 
 
 def reward_with_speed(reward, w: float) -> tuple[tuple[str, float], ...]:
@@ -56,8 +59,11 @@ def reward_with_speed(reward, w: float) -> tuple[tuple[str, float], ...]:
 
 def check_args(args: Args) -> None:
     """Every flag, before anything compiles."""
-    for flag, value in (("--iterations", args.iterations), ("--num-envs", args.num_envs),
-                        ("--eval-envs", args.eval_envs)):
+    for flag, value in (
+        ("--iterations", args.iterations),
+        ("--num-envs", args.num_envs),
+        ("--eval-envs", args.eval_envs),
+    ):
         if value is not None:
             cli_checks.require_positive(flag, value)
     cli_checks.require_not_empty("--seeds", args.seeds)
@@ -84,7 +90,9 @@ def main(args: Args) -> dict:
 
     def log(it, records):
         best = max(r["tracking"] for r in records)
-        print(f"iteration {it}: {records[0]['iteration_s']:.2f} s, best rollout tracking {best:.3f}", flush=True)
+        print(
+            f"iteration {it}: {records[0]['iteration_s']:.2f} s, best rollout tracking {best:.3f}", flush=True
+        )
 
     t0 = time.perf_counter()
     ts, histories = population.train(cfg, members, log=log)
@@ -93,8 +101,12 @@ def main(args: Args) -> dict:
 
     # every member judged on the expert's goal, in one stacked rollout (the same robots for each)
     t1 = time.perf_counter()
-    ep = eval_lib.run_episodes(env_lib.make_params(cfg.env), networks.stack_policies(policies),
-                               jax.random.PRNGKey(1), eval_envs * len(members))
+    ep = eval_lib.run_episodes(
+        env_lib.make_params(cfg.env),
+        networks.stack_policies(policies),
+        jax.random.PRNGKey(1),
+        eval_envs * len(members),
+    )
     summaries = [eval_lib.summarize(g) for g in eval_lib.split_groups(ep, len(members))]
     eval_s = time.perf_counter() - t1
     goal = eval_lib.GoalCheck()
@@ -102,23 +114,52 @@ def main(args: Args) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i, (m, history, summary) in enumerate(zip(members, histories, summaries)):
-        member_cfg = dataclasses.replace(cfg, seed=m.seed, env=dataclasses.replace(cfg.env, **dict(m.env)),
-                                         ppo=dataclasses.replace(cfg.ppo, **dict(m.hparams)))
-        path = provenance.save_trained_policy(args.out / f"member-{i}.npz", policies[i], member_cfg, history,
-                                              command, extra={"sweep_member": i})
-        rows.append({"member": i, "label": m.label(), "seed": m.seed, "hparams": dict(m.hparams),
-                     "env": {k: v for k, v in m.env}, "policy": path.name, "diverged": history[-1]["diverged"],
-                     "final": {k: history[-1][k] for k in ("reward", "tracking", "episode_length", "loss")},
-                     "evaluation": summary, "goal_met": goal.passed(summary)})
-        print(f"member {i} ({m.label()}): falls {summary['fall_rate']:.2f}, tracking "
-              f"{summary['mean_step_tracking_reward']:.3f}, speed error {summary['mean_speed_error']:.3f}"
-              f"{'  goal met' if rows[-1]['goal_met'] else ''}", flush=True)
-    result = {"command": command, "device": provenance.device_description(), "expert": args.expert,
-              "preset": args.preset, "iterations": cfg.iterations, "num_envs_per_member": cfg.ppo.num_envs,
-              "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size, "train_s": train_s, "eval_s": eval_s,
-              "first_iteration_s": histories[0][0]["iteration_s"], "members": rows}
+        member_cfg = dataclasses.replace(
+            cfg,
+            seed=m.seed,
+            env=dataclasses.replace(cfg.env, **dict(m.env)),
+            ppo=dataclasses.replace(cfg.ppo, **dict(m.hparams)),
+        )
+        path = provenance.save_trained_policy(
+            args.out / f"member-{i}.npz", policies[i], member_cfg, history, command, extra={"sweep_member": i}
+        )
+        rows.append(
+            {
+                "member": i,
+                "label": m.label(),
+                "seed": m.seed,
+                "hparams": dict(m.hparams),
+                "env": {k: v for k, v in m.env},
+                "policy": path.name,
+                "diverged": history[-1]["diverged"],
+                "final": {k: history[-1][k] for k in ("reward", "tracking", "episode_length", "loss")},
+                "evaluation": summary,
+                "goal_met": goal.passed(summary),
+            }
+        )
+        print(
+            f"member {i} ({m.label()}): falls {summary['fall_rate']:.2f}, tracking "
+            f"{summary['mean_step_tracking_reward']:.3f}, speed error {summary['mean_speed_error']:.3f}"
+            f"{'  goal met' if rows[-1]['goal_met'] else ''}",
+            flush=True,
+        )
+    result = {
+        "command": command,
+        "device": provenance.device_description(),
+        "expert": args.expert,
+        "preset": args.preset,
+        "iterations": cfg.iterations,
+        "num_envs_per_member": cfg.ppo.num_envs,
+        "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size,
+        "train_s": train_s,
+        "eval_s": eval_s,
+        "first_iteration_s": histories[0][0]["iteration_s"],
+        "members": rows,
+    }
     provenance.write_text_atomic(args.out / "results.json", json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}/results.json and {len(rows)} policies ({train_s:.0f} s training, {eval_s:.0f} s evaluation)")
+    print(
+        f"wrote {args.out}/results.json and {len(rows)} policies ({train_s:.0f} s training, {eval_s:.0f} s evaluation)"
+    )
     return result
 
 

@@ -24,6 +24,8 @@ quiet.install()  # MuJoCo C's warnings to the log, not into MUJOCO_LOG.TXT in th
 
 import jax  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache"))
+jax.config.update(
+    "jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache")
+)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

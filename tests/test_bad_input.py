@@ -27,7 +27,11 @@ def _small_policy(tmp_path, name="p.npz", metadata=None):
     actor = networks.actor_net((8,)).init(jax.random.PRNGKey(0), jp.zeros((1, 85)))
     norm = networks.fitted_normalizer(np.random.default_rng(0).normal(size=(16, 85)).astype(np.float32))
     policy = networks.Policy(actor, norm, jp.full((10,), -2.0), (8,))
-    meta = {"config": {"env": {"gaits": ["forward"], "speed_range": [0.2, 0.4]}}} if metadata is None else metadata
+    meta = (
+        {"config": {"env": {"gaits": ["forward"], "speed_range": [0.2, 0.4]}}}
+        if metadata is None
+        else metadata
+    )
     return networks.save_policy(tmp_path / name, policy, meta), policy
 
 
@@ -55,9 +59,12 @@ def test_checks_name_the_flag_and_the_value():
 def test_an_output_naming_an_input_is_refused(tmp_path):
     policy = tmp_path / "p.npz"
     with pytest.raises(SystemExit, match=r"--out .*p.npz is the file given as --policy"):
-        cli_checks.refuse_overwriting_inputs({"--out": tmp_path / "sub" / ".." / "p.npz"}, {"--policy": policy})
-    cli_checks.refuse_overwriting_inputs({"--out": tmp_path / "q.npz", "--json-out": None}, {"--policy": policy,
-                                                                                           "--guide": None})
+        cli_checks.refuse_overwriting_inputs(
+            {"--out": tmp_path / "sub" / ".." / "p.npz"}, {"--policy": policy}
+        )
+    cli_checks.refuse_overwriting_inputs(
+        {"--out": tmp_path / "q.npz", "--json-out": None}, {"--policy": policy, "--guide": None}
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -86,10 +93,18 @@ def test_evaluate_refuses_bad_flags_before_reading_or_compiling(monkeypatch, arg
 
 def _fake_episodes(params, policy, key, num_envs, steps=None, tasks=None, action_std=0.0):
     n = num_envs
-    return {"speed_command": np.full(n, 0.3, np.float32), "fell": np.zeros(n, bool), "steps": np.full(n, steps),
-            "cumulative_reward": np.ones(n), "mean_reward": np.ones(n), "mean_tracking": np.full(n, 0.9),
-            "mean_speed": np.full(n, 0.3), "pelvis_angvel": np.zeros(n), "non_finite": np.zeros(n, bool),
-            "non_finite_actions": np.zeros(n, int)}
+    return {
+        "speed_command": np.full(n, 0.3, np.float32),
+        "fell": np.zeros(n, bool),
+        "steps": np.full(n, steps),
+        "cumulative_reward": np.ones(n),
+        "mean_reward": np.ones(n),
+        "mean_tracking": np.full(n, 0.9),
+        "mean_speed": np.full(n, 0.3),
+        "pelvis_angvel": np.zeros(n),
+        "non_finite": np.zeros(n, bool),
+        "non_finite_actions": np.zeros(n, int),
+    }
 
 
 def test_evaluate_record_appends_beside_the_policy_and_keeps_the_file(tmp_path, monkeypatch):
@@ -107,8 +122,13 @@ def test_evaluate_record_appends_beside_the_policy_and_keeps_the_file(tmp_path, 
     record = json.loads(sidecar.read_text())
     checksum = networks.load_policy(path)[1]["checksum"]
     assert record["policy"] == "p.npz" and [e["episodes"] for e in record["evaluations"]] == [2, 4]
-    assert all(e["policy_checksum"] == checksum and e["non_finite_actions"] == 0 for e in record["evaluations"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.npz", "p.npz.evaluations.json"]  # no temporary left
+    assert all(
+        e["policy_checksum"] == checksum and e["non_finite_actions"] == 0 for e in record["evaluations"]
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "p.npz",
+        "p.npz.evaluations.json",
+    ]  # no temporary left
 
 
 def test_record_in_place_keeps_earlier_evaluations_and_the_checksum(tmp_path):
@@ -139,12 +159,17 @@ def test_a_broken_evaluations_file_is_named_and_left_alone(tmp_path):
 
 def test_summarize_reports_non_finite_episodes_and_actions():
     ep = _fake_episodes(None, None, None, 4, steps=1)
-    ep.update(fell=np.ones(4, bool), non_finite=np.array([True, True, False, True]),
-              non_finite_actions=np.array([1, 1, 0, 1]))
+    ep.update(
+        fell=np.ones(4, bool),
+        non_finite=np.array([True, True, False, True]),
+        non_finite_actions=np.array([1, 1, 0, 1]),
+    )
     summary = eval_lib.summarize(ep)
     assert summary["non_finite_episodes"] == 3 and summary["non_finite_actions"] == 3
     clean = eval_lib.summarize(_fake_episodes(None, None, None, 4, steps=400))
-    assert eval_lib.GoalCheck().passed(clean) and not eval_lib.GoalCheck().passed({**clean, "non_finite_actions": 1})
+    assert eval_lib.GoalCheck().passed(clean) and not eval_lib.GoalCheck().passed(
+        {**clean, "non_finite_actions": 1}
+    )
 
 
 def test_a_nan_policy_evaluates_as_non_finite_not_as_tracking(tmp_path):
@@ -153,7 +178,9 @@ def test_a_nan_policy_evaluates_as_non_finite_not_as_tracking(tmp_path):
     from dass_mjx import env as env_lib
 
     _, policy = _small_policy(tmp_path)
-    nan_policy = policy.replace(log_std=policy.log_std, actor=jax.tree.map(lambda x: x * jp.nan, policy.actor))
+    nan_policy = policy.replace(
+        log_std=policy.log_std, actor=jax.tree.map(lambda x: x * jp.nan, policy.actor)
+    )
     params = env_lib.make_params(env_lib.EnvConfig(gaits=("forward",), speed_range=(0.3, 0.3), max_steps=2))
     ep = eval_lib.run_episodes(params, nan_policy, jax.random.PRNGKey(0), 2, 2)
     assert ep["non_finite_actions"].tolist() == [1, 1] and ep["non_finite"].tolist() == [True, True]
@@ -204,9 +231,14 @@ def test_render_refuses_bad_flags_before_loading(monkeypatch, argv, message):
         render.main(tyro.cli(render.Args, args=["--policy", str(EXPERT), *argv]))
 
 
-@pytest.mark.parametrize("argv, message", [(["--seeds", "0"], "--seeds must be > 0, got 0"),
-                                           (["--max-iterations", "0"], "--max-iterations must be > 0, got 0"),
-                                           (["--out", str(EXPERT)], "--out .* is the file given as --forward")])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seeds", "0"], "--seeds must be > 0, got 0"),
+        (["--max-iterations", "0"], "--max-iterations must be > 0, got 0"),
+        (["--out", str(EXPERT)], "--out .* is the file given as --forward"),
+    ],
+)
 def test_distill_refuses_bad_flags_before_loading(monkeypatch, argv, message):
     from experiments import distill
 
@@ -230,18 +262,27 @@ def test_stage_report_and_guide_gap_refuse_to_overwrite_their_inputs(tmp_path, m
     with pytest.raises(SystemExit, match=r"--relabel-out .*guide.npz is the file given as --guide"):
         guide_gap.main(guide_gap.Args(out=tmp_path, stages=("B_rl",), guide=guide, relabel_out=guide))
     with pytest.raises(SystemExit, match=r"--json-out .*out.json is the file given as --relabel-out"):
-        guide_gap.main(guide_gap.Args(out=tmp_path, stages=("B_rl",), relabel_out=tmp_path / "out.json",
-                                      json_out=tmp_path / "out.json"))
+        guide_gap.main(
+            guide_gap.Args(
+                out=tmp_path,
+                stages=("B_rl",),
+                relabel_out=tmp_path / "out.json",
+                json_out=tmp_path / "out.json",
+            )
+        )
     assert guide.read_bytes() == b"a guide set"
 
 
-@pytest.mark.parametrize("change, match", [
-    (dict(grid_step=0.0), r"--grid-step must be > 0, got 0.0"),
-    (dict(tuples_per_speed=0), r"--tuples-per-speed must be > 0, got 0"),
-    (dict(iterations=0), r"--iterations must be > 0, got 0"),
-    (dict(speed_range=(float("nan"), float("nan"))), r"--speed-range must be finite"),
-    (dict(dass_weight=-1.0), r"--dass-weight must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(grid_step=0.0), r"--grid-step must be > 0, got 0.0"),
+        (dict(tuples_per_speed=0), r"--tuples-per-speed must be > 0, got 0"),
+        (dict(iterations=0), r"--iterations must be > 0, got 0"),
+        (dict(speed_range=(float("nan"), float("nan"))), r"--speed-range must be finite"),
+        (dict(dass_weight=-1.0), r"--dass-weight must be >= 0"),
+    ],
+)
 def test_iterate_refuses_bad_flags_before_loading_anything(tmp_path, change, match):
     from experiments import iterate
 

@@ -24,7 +24,9 @@ def _load(results_dir, name):
 def test_quick_suite_writes_real_numbers(tmp_path, monkeypatch):
     # dass and policy-latency write under the names of committed results: those files must stay as
     # they are (others, e.g. a benchmark run beside this test, may legitimately change).
-    guarded = [p for p in common.RESULTS_DIR.glob("*.json") if p.name.startswith(("dass-", "policy-latency-"))]
+    guarded = [
+        p for p in common.RESULTS_DIR.glob("*.json") if p.name.startswith(("dass-", "policy-latency-"))
+    ]
     committed = {p.name: p.stat().st_mtime_ns for p in guarded}
     monkeypatch.delenv(common.RESULTS_DIR_ENV, raising=False)
     try:
@@ -39,7 +41,9 @@ def test_quick_suite_writes_real_numbers(tmp_path, monkeypatch):
     assert env_row["control_steps_per_s"] > 0 and env_row["raw_physics_steps_per_s"] > 0
     assert env_row["env_physics_steps_per_s"] == env_row["control_steps_per_s"] * env_row["substeps"]
     # The ratio is a timing: under load either side can run slow, so only its definition is checked.
-    assert env_row["ratio"] == pytest.approx(env_row["env_physics_steps_per_s"] / env_row["raw_physics_steps_per_s"])
+    assert env_row["ratio"] == pytest.approx(
+        env_row["env_physics_steps_per_s"] / env_row["raw_physics_steps_per_s"]
+    )
 
     (train_row,) = _load(tmp_path, "training-quick")["results"]
     assert train_row["impl"] == "ours" and train_row["steps_per_s"] > 0 and train_row["loss_finite"]
@@ -64,14 +68,19 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     records = summary.load(common.RESULTS_DIR)
 
     def by_card(name):
-        return {r["device"]["device_kind"]: r for p, r in records
-                if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == name}
+        return {
+            r["device"]["device_kind"]: r
+            for p, r in records
+            if r["device"]["backend"] == "gpu" and summary._base_name(r, p) == name
+        }
 
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n{summary.README_START}\nstale\n{summary.README_END}\nrest\n")
     summary.write_readme(readme, common.RESULTS_DIR)
     text = readme.read_text()
-    assert text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
+    assert (
+        text.startswith("intro\n") and text.endswith(f"{summary.README_END}\nrest\n") and "stale" not in text
+    )
     lines = text.splitlines()
 
     def row_of(label, card):
@@ -80,13 +89,19 @@ def test_readme_performance_block_comes_from_the_gpu_results(tmp_path):
     for card, rec in by_card("training").items():  # each card's rows have that card's benchmark cases
         cases = [r for r in rec["results"] if "expert" not in r]
         row = row_of("PPO env steps/s incl. learning, (256, 256)", card)
-        assert all(f"{r['impl']} {r['steps_per_s'] / 1e3:.1f} k at {r['num_envs']}" in row
-                   for r in cases if r["hidden"] == [256, 256])
+        assert all(
+            f"{r['impl']} {r['steps_per_s'] / 1e3:.1f} k at {r['num_envs']}" in row
+            for r in cases
+            if r["hidden"] == [256, 256]
+        )
         for r in (r for r in cases if r["hidden"] != [256, 256]):  # the width sweep: its own row
             assert f"{'x'.join(map(str, r['hidden']))} {r['steps_per_s'] / 1e3:.1f} k" in row_of(
-                "PPO env steps/s incl. learning by network width", card)
+                "PPO env steps/s incl. learning by network width", card
+            )
     dass_by_card = by_card("dass")
-    assert len(dass_by_card) > 1 and len(by_card("training")) > 1  # results from two cards: each row names its own
+    assert (
+        len(dass_by_card) > 1 and len(by_card("training")) > 1
+    )  # results from two cards: each row names its own
     for card, rec in dass_by_card.items():
         row = next(line for line in lines if line.startswith(f"| DASS tuples/s, {card} |"))
         assert all(f"at {c['envs']} envs" in row for c in rec["collection"])
@@ -99,9 +114,11 @@ def test_training_append_replaces_only_rerun_cases(tmp_path, monkeypatch):
     from benchmarks import training
 
     monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
-    old = [dict(impl="brax", num_envs=8192, hidden=[256, 256], steps_per_s=1.0),
-           dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=2.0, expert="in_place"),
-           dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=3.0)]
+    old = [
+        dict(impl="brax", num_envs=8192, hidden=[256, 256], steps_per_s=1.0),
+        dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=2.0, expert="in_place"),
+        dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=3.0),
+    ]
     common.result_path("training").write_text(json.dumps({"results": old}))
     new = dict(impl="ours", num_envs=4096, hidden=[256, 256], steps_per_s=4.0)
     rows = common.merged_rows("training", [new], training._key)
@@ -130,14 +147,34 @@ def test_training_rows_get_rollout_ratio_from_the_same_gpu_only():
 
     def dev(kind, backend="gpu"):
         return {"device_kind": kind, "backend": backend, "jax": "x", "mujoco": "y"}
-    env = {"name": "env-overhead", "device": dev("H100"), "results": [{"batch": 4096, "control_steps_per_s": 50.0}]}
-    cpu_env = {"name": "env-overhead", "device": dev("cpu", "cpu"), "results": [{"batch": 16, "control_steps_per_s": 9.0}]}
-    train = {"name": "training", "device": dev("H100"),
-             "results": [{"num_envs": 4096, "steps_per_s": 40.0}, {"num_envs": 8192, "steps_per_s": 70.0}]}
+
+    env = {
+        "name": "env-overhead",
+        "device": dev("H100"),
+        "results": [{"batch": 4096, "control_steps_per_s": 50.0}],
+    }
+    cpu_env = {
+        "name": "env-overhead",
+        "device": dev("cpu", "cpu"),
+        "results": [{"batch": 16, "control_steps_per_s": 9.0}],
+    }
+    train = {
+        "name": "training",
+        "device": dev("H100"),
+        "results": [{"num_envs": 4096, "steps_per_s": 40.0}, {"num_envs": 8192, "steps_per_s": 70.0}],
+    }
     other = {"name": "training", "device": dev("H200"), "results": [{"num_envs": 4096, "steps_per_s": 45.0}]}
-    cpu = {"name": "training", "device": dev("cpu", "cpu"), "results": [{"num_envs": 16, "steps_per_s": 10.0}]}
-    out = dict((p.name, r) for p, r in summary.with_rollout_ratios(
-        [(Path(f"{i}.json"), r) for i, r in enumerate([env, cpu_env, train, other, cpu])]))
+    cpu = {
+        "name": "training",
+        "device": dev("cpu", "cpu"),
+        "results": [{"num_envs": 16, "steps_per_s": 10.0}],
+    }
+    out = dict(
+        (p.name, r)
+        for p, r in summary.with_rollout_ratios(
+            [(Path(f"{i}.json"), r) for i, r in enumerate([env, cpu_env, train, other, cpu])]
+        )
+    )
     assert out["2.json"]["results"][0]["rollout_ratio"] == pytest.approx(0.8)
     assert "rollout_ratio" not in out["2.json"]["results"][1]  # no env-overhead case at 8192
     assert "rollout_ratio" not in out["3.json"]["results"][0]  # another card's env-overhead is not used
@@ -149,9 +186,11 @@ def test_time_to_walk_figure_gives_mean_and_spread_only_over_seeds_that_met_the_
     from benchmarks import summary, time_to_walk
 
     ev = [{"wall_s": 100.0, "mean_step_tracking_reward": 0.5, "mean_speed_error": 0.3, "fall_rate": 1.0}]
-    runs = [{"seed": 0, "goal_met": True, "wall_s_to_goal": 480.0, "evaluations": ev},
-            {"seed": 1, "goal_met": True, "wall_s_to_goal": 720.0, "evaluations": ev},
-            {"seed": 2, "goal_met": False, "wall_s_to_goal": None, "evaluations": ev}]
+    runs = [
+        {"seed": 0, "goal_met": True, "wall_s_to_goal": 480.0, "evaluations": ev},
+        {"seed": 1, "goal_met": True, "wall_s_to_goal": 720.0, "evaluations": ev},
+        {"seed": 2, "goal_met": False, "wall_s_to_goal": None, "evaluations": ev},
+    ]
     rec = {"runs": runs, "results": time_to_walk.summarize(runs)}
     text = summary._time_to_walk_figure(rec)
     assert text.startswith("seed 0: 8.0 min, seed 1: 12.0 min, seed 2: not met")
@@ -160,8 +199,15 @@ def test_time_to_walk_figure_gives_mean_and_spread_only_over_seeds_that_met_the_
     assert "mean" not in summary._time_to_walk_figure({"runs": one, "results": time_to_walk.summarize(one)})
 
 
-@pytest.mark.parametrize("bad, named", [(dict(batch_sizes=()), "--batch-sizes"), (dict(batch_sizes=(0, 4)), "--batch-sizes"),
-                                        (dict(steps=0), "--steps"), (dict(speeds=()), "--speeds")])
+@pytest.mark.parametrize(
+    "bad, named",
+    [
+        (dict(batch_sizes=()), "--batch-sizes"),
+        (dict(batch_sizes=(0, 4)), "--batch-sizes"),
+        (dict(steps=0), "--steps"),
+        (dict(speeds=()), "--speeds"),
+    ],
+)
 def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
     from benchmarks import dass as dass_bench
 
@@ -177,7 +223,11 @@ def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path / "results"))
     out = ["--quick", "--out", str(tmp_path / "runs")]
     first = time_to_walk.main(out)["runs"][0]
-    assert first["sittings"] == 1 and first["iterations"] == 2 and [e["iteration"] for e in first["evaluations"]] == [2]
+    assert (
+        first["sittings"] == 1
+        and first["iterations"] == 2
+        and [e["iteration"] for e in first["evaluations"]] == [2]
+    )
     assert "empty compile cache" in first["protocol"]
     with pytest.raises(SystemExit, match="no earlier sitting"):
         time_to_walk.main(out + ["--resume", "--out", str(tmp_path / "elsewhere")])
@@ -185,7 +235,9 @@ def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     (second,) = record["runs"]
     assert second["sittings"] == 2 and second["iterations"] == 4 and "2 sittings" in second["protocol"]
     walls = [e["wall_s"] for e in second["evaluations"]]
-    assert [e["iteration"] for e in second["evaluations"]] == [2, 4] and walls[0] == first["evaluations"][0]["wall_s"]
+    assert [e["iteration"] for e in second["evaluations"]] == [2, 4] and walls[0] == first["evaluations"][0][
+        "wall_s"
+    ]
     assert walls[1] > walls[0]  # the second sitting's clock starts where the first stopped
     (written,) = (tmp_path / "results").glob("time-to-walk-*.json")
     assert record["results"]["seeds"] == 1 and json.loads(written.read_text())["runs"][0]["sittings"] == 2
@@ -198,10 +250,18 @@ def test_a_quick_run_never_writes_into_the_committed_results(monkeypatch, capsys
     from benchmarks import summary
 
     seen = {}
-    monkeypatch.setattr(suite, "RUNNERS", {name: (lambda quick, name=name: seen.setdefault(name, (
-        quick, common.results_dir()))) for name in suite.SUITE})
+    monkeypatch.setattr(
+        suite,
+        "RUNNERS",
+        {
+            name: (lambda quick, name=name: seen.setdefault(name, (quick, common.results_dir())))
+            for name in suite.SUITE
+        },
+    )
     monkeypatch.setattr(summary, "write_summary", lambda results_dir: seen.setdefault("summary", results_dir))
-    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(common.RESULTS_DIR))  # even a caller's setting is overridden
+    monkeypatch.setenv(
+        common.RESULTS_DIR_ENV, str(common.RESULTS_DIR)
+    )  # even a caller's setting is overridden
     suite.main(["--quick", "--only", "dass", "policy_latency"])
     quick, where = seen["dass"]
     assert quick and seen["policy_latency"] == (True, where) and seen["summary"] == where
@@ -209,6 +269,8 @@ def test_a_quick_run_never_writes_into_the_committed_results(monkeypatch, capsys
     assert f"smoke run: results go to {where}" in capsys.readouterr().out
     where.rmdir()
     seen.clear()
-    with pytest.raises(SystemExit, match="--results-dir .* with --quick: a smoke run would overwrite the committed"):
+    with pytest.raises(
+        SystemExit, match="--results-dir .* with --quick: a smoke run would overwrite the committed"
+    ):
         suite.main(["--quick", "--results-dir", str(common.RESULTS_DIR / ".." / "results")])
     assert seen == {}  # refused before any benchmark ran

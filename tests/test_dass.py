@@ -124,8 +124,12 @@ def test_too_few_survivors_are_pooled_over_more_rollouts(params, policy):
     assert len(pairs) == len(pooled)
     assert pooled.episode.max() >= 2 * 2 * (COLLECT.steps + 1)  # some tuples from a later rollout
     # Without survived_only one rollout always suffices; max_rollouts is then never used.
-    assert dass.collect(params, policy, dataclasses.replace(shaky, survived_only=False),
-                        max_rollouts=8).sources[0]["rollouts"] == 1
+    assert (
+        dass.collect(params, policy, dataclasses.replace(shaky, survived_only=False), max_rollouts=8).sources[
+            0
+        ]["rollouts"]
+        == 1
+    )
     with pytest.raises(dass.CollectionError, match="max_rollouts"):
         dass.collect(params, policy, shaky, max_rollouts=0)
 
@@ -198,10 +202,14 @@ BAD_FILES = {
         "observation size",
     ),
     "layout": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_size": 84}, f)), "observation layout"),
-    "layout_version": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_layout": "cassie-obs/0"}, f)),
-                       "observation layout 'cassie-obs/0'"),
-    "blocks": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_blocks": h["obs_blocks"][::-1]}, f)),
-               "observation blocks differ from cassie_model.policy_layout's: block 0 is 'ref_joint_vel'"),
+    "layout_version": (
+        lambda p: rewrite(p, lambda h, f: ({**h, "obs_layout": "cassie-obs/0"}, f)),
+        "observation layout 'cassie-obs/0'",
+    ),
+    "blocks": (
+        lambda p: rewrite(p, lambda h, f: ({**h, "obs_blocks": h["obs_blocks"][::-1]}, f)),
+        "observation blocks differ from cassie_model.policy_layout's: block 0 is 'ref_joint_vel'",
+    ),
     "lengths": (
         lambda p: rewrite(p, lambda h, f: _with_checksum(h, {**f, "speed": f["speed"][:-1]})),
         "mismatched array lengths",
@@ -218,8 +226,13 @@ def test_a_dataset_file_of_before_the_shared_layout_names_loads(tmp_path):
     path = dass.save_dataset(tmp_path / "d.npz", synthetic())
     assert dass.dataset_header(path)["obs_blocks"] == [list(b) for b in cm.OBS_BLOCKS]
     assert dass.dataset_header(path)["obs_layout"] == cm.OBS_LAYOUT == dass.OBS_LAYOUT
-    rewrite(path, lambda h, f: ({**{k: v for k, v in h.items() if k != "obs_blocks"}, "obs_layout": "dass-mjx-obs/1"},
-                                f))
+    rewrite(
+        path,
+        lambda h, f: (
+            {**{k: v for k, v in h.items() if k != "obs_blocks"}, "obs_layout": "dass-mjx-obs/1"},
+            f,
+        ),
+    )
     assert dass.load_dataset(path).checksum() == synthetic().checksum()
 
 
@@ -342,15 +355,23 @@ def test_stacked_policies_meet_the_same_robots_as_each_alone(tmp_path, params, p
     to the widest, an exact function for ReLU MLPs); each must score what it scores alone. The
     narrow one comes from a file, as compress stacks them (its normalizer differs in type)."""
     actor = networks.actor_net((8, 8)).init(jax.random.PRNGKey(5), jp.zeros((1, E.OBS_SIZE)))
-    narrow = networks.Policy(jax.tree.map(lambda w: 0.3 * w, actor), policy.normalizer, policy.log_std, (8, 8))
+    narrow = networks.Policy(
+        jax.tree.map(lambda w: 0.3 * w, actor), policy.normalizer, policy.log_std, (8, 8)
+    )
     narrow, _ = networks.load_policy(networks.save_policy(tmp_path / "narrow.npz", narrow))
     key, kw = jax.random.PRNGKey(0), dict(episodes=1, seeds=2, speeds=(0.4,), steps=4)
     together = ev.robustness_many(params, [policy, narrow], key, **kw)
-    for alone, both in zip((ev.robustness(params, policy, key, **kw), ev.robustness(params, narrow, key, **kw)), together):
+    for alone, both in zip(
+        (ev.robustness(params, policy, key, **kw), ev.robustness(params, narrow, key, **kw)), together
+    ):
         for name in ev.ROBUSTNESS_CONDITIONS:
-            np.testing.assert_allclose(both[name]["seed_means"], alone[name]["seed_means"], rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(
+                both[name]["seed_means"], alone[name]["seed_means"], rtol=1e-4, atol=1e-5
+            )
             assert both[name]["fall_rate"] == alone[name]["fall_rate"]
     # different policies do differ on those robots (the stack is not one policy twice)
     assert together[0]["no_noise"]["seed_means"] != together[1]["no_noise"]["seed_means"]
     with pytest.raises(ValueError, match="depths"):
-        networks.stack_policies([policy, networks.Policy(actor, policy.normalizer, policy.log_std, (8, 8, 8))])
+        networks.stack_policies(
+            [policy, networks.Policy(actor, policy.normalizer, policy.log_std, (8, 8, 8))]
+        )

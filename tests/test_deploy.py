@@ -58,8 +58,12 @@ def test_numpy_mlp_matches_jax_policy(deployed):
     policy, _ = networks.load_policy(EXPERT)
     rng = np.random.default_rng(0)
     # Around the normalizer's mean, and far out (the +-10 clip must act the same way).
-    obs = np.asarray(policy.normalizer.mean) + np.asarray(policy.normalizer.std) * rng.normal(size=(32, 85)) * \
-        np.r_[np.ones(16), 20 * np.ones(16)][:, None]
+    obs = (
+        np.asarray(policy.normalizer.mean)
+        + np.asarray(policy.normalizer.std)
+        * rng.normal(size=(32, 85))
+        * np.r_[np.ones(16), 20 * np.ones(16)][:, None]
+    )
     obs = obs.astype(np.float32)
     expected = np.asarray(policy.mean_action(jp.asarray(obs)))
     got = np.stack([deployed.mean_action(o) for o in obs])
@@ -75,11 +79,15 @@ def test_observation_matches_env_observe(deployed, env_params, phase):
         origin = rng.normal(size=2)
         f32 = lambda x: jp.asarray(x, jp.float32)  # noqa: E731
         robot = E.robot_observation(f32(qpos), f32(qvel), f32(accel), f32(yaw))
-        expected = E.observe(env_params, robot, jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin), f32(speed))
+        expected = E.observe(
+            env_params, robot, jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin), f32(speed)
+        )
         got = deployed.observation(qpos, qvel, accel, phase, cycle, yaw, origin, speed)
         np.testing.assert_allclose(got, np.asarray(expected), atol=2e-5)
         # The reference the sim-to-sim reward and targets use, against the env's.
-        eq, ev = E.reference_state(env_params, f32(speed), jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin))
+        eq, ev = E.reference_state(
+            env_params, f32(speed), jp.int32(phase), jp.int32(cycle), f32(yaw), f32(origin)
+        )
         rq, rv = deployed.reference_state(speed, phase, cycle, yaw, origin)
         np.testing.assert_allclose(rq, np.asarray(eq), atol=1e-4)
         np.testing.assert_allclose(rv, np.asarray(ev), atol=1e-4)
@@ -94,8 +102,9 @@ def test_pd_targets_unmirror_the_action(deployed):
         if phase >= 14:
             action = cm.mirror_motor(action)
         ref = deployed.gaits[0].qpos[phase + 1, L.motor_qpos]
-        np.testing.assert_allclose(deployed.pd_targets(qpos, qvel, accel, phase, 0, 0.2, np.zeros(2), 0.4),
-                                   action + ref, atol=1e-6)
+        np.testing.assert_allclose(
+            deployed.pd_targets(qpos, qvel, accel, phase, 0, 0.2, np.zeros(2), 0.4), action + ref, atol=1e-6
+        )
     ctrl = R.Controller(deployed, speed=0.4, yaw=0.2)
     ctrl.reset(phase=27)
     ctrl.act(qpos, qvel, accel)
@@ -106,8 +115,12 @@ def test_pd_torque_matches_cassie_model(deployed):
     rng = np.random.default_rng(2)
     for _ in range(20):
         target, pos, vel = rng.normal(size=10), rng.normal(size=10), 20 * rng.normal(size=10)
-        np.testing.assert_allclose(deployed.pd_torque(target, pos, vel), cm.pd_motor_command(target, pos, vel),
-                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            deployed.pd_torque(target, pos, vel),
+            cm.pd_motor_command(target, pos, vel),
+            rtol=1e-12,
+            atol=1e-12,
+        )
 
 
 def test_tracking_reward_matches_rewards_tracking(deployed):
@@ -117,10 +130,19 @@ def test_tracking_reward_matches_rewards_tracking(deployed):
         ref_qpos, _ = deployed.reference_state(0.4, (i + 1) % 28, 0, 0.5, np.zeros(2))
         qpos[0:2] = ref_qpos[0:2] + 0.3 * rng.normal(size=2)
         yaw = rng.uniform(-np.pi, np.pi)
-        inputs = rewards.RewardInputs(qpos=jp.asarray(qpos), qvel=jp.asarray(qvel), ref_qpos=jp.asarray(ref_qpos),
-                                      ref_qvel=jp.zeros(L.nv), yaw=jp.asarray(yaw), speed=jp.asarray(0.4),
-                                      motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2),
-                                      cycle_end=jp.bool_(False), cycle_lift=jp.zeros(2))
+        inputs = rewards.RewardInputs(
+            qpos=jp.asarray(qpos),
+            qvel=jp.asarray(qvel),
+            ref_qpos=jp.asarray(ref_qpos),
+            ref_qvel=jp.zeros(L.nv),
+            yaw=jp.asarray(yaw),
+            speed=jp.asarray(0.4),
+            motor_accel=jp.zeros(10),
+            touchdown=jp.zeros(2, bool),
+            swing_apex=jp.zeros(2),
+            cycle_end=jp.bool_(False),
+            cycle_lift=jp.zeros(2),
+        )
         expected = float(rewards.tracking(inputs))
         assert deployed.tracking_reward(qpos, qvel, ref_qpos, yaw) == pytest.approx(expected, abs=1e-5)
 
@@ -160,12 +182,20 @@ def test_tampered_settings_fail_the_checksum(deploy_path, tmp_path):
 
 
 def test_wrong_schema_and_layout_are_named(deploy_path, tmp_path):
-    bad = _rewrite(deploy_path, tmp_path / "s.npz", edit_header=lambda h: h.update(schema="dass-mjx-deploy/2"),
-                   fix_checksum=True)
+    bad = _rewrite(
+        deploy_path,
+        tmp_path / "s.npz",
+        edit_header=lambda h: h.update(schema="dass-mjx-deploy/2"),
+        fix_checksum=True,
+    )
     with pytest.raises(R.DeployFileError, match="schema 'dass-mjx-deploy/2'"):
         R.DeployedPolicy.load(bad)
-    bad = _rewrite(deploy_path, tmp_path / "o.npz", edit_header=lambda h: h.update(obs_layout="cassie-obs/0"),
-                   fix_checksum=True)
+    bad = _rewrite(
+        deploy_path,
+        tmp_path / "o.npz",
+        edit_header=lambda h: h.update(obs_layout="cassie-obs/0"),
+        fix_checksum=True,
+    )
     with pytest.raises(R.DeployFileError, match="obs_layout"):
         R.DeployedPolicy.load(bad)
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
@@ -175,7 +205,9 @@ def test_wrong_schema_and_layout_are_named(deploy_path, tmp_path):
         R.DeployedPolicy.load(tmp_path / "missing.npz")
 
 
-def test_obs_blocks_are_written_and_checked_and_older_files_without_them_load(deploy_path, deployed, tmp_path):
+def test_obs_blocks_are_written_and_checked_and_older_files_without_them_load(
+    deploy_path, deployed, tmp_path
+):
     assert deployed.header["obs_blocks"] == [[name, size] for name, size in cm.OBS_BLOCKS]
     assert (deployed.header["obs_size"], deployed.header["action_size"]) == (cm.OBS_SIZE, cm.ACTION_SIZE)
 
@@ -184,24 +216,39 @@ def test_obs_blocks_are_written_and_checked_and_older_files_without_them_load(de
         b[2], b[3] = b[3], b[2]
 
     bad = _rewrite(deploy_path, tmp_path / "b.npz", edit_header=swapped, fix_checksum=True)
-    with pytest.raises(R.DeployFileError, match=r"obs_blocks: block 2 is 'pelvis_lin_vel' of size 3, this layout "
-                                                r"has 'motor_pos' of size 10"):
+    with pytest.raises(
+        R.DeployFileError,
+        match=r"obs_blocks: block 2 is 'pelvis_lin_vel' of size 3, this layout "
+        r"has 'motor_pos' of size 10",
+    ):
         R.DeployedPolicy.load(bad)
-    bad = _rewrite(deploy_path, tmp_path / "n.npz", edit_header=lambda h: h["obs_blocks"].pop(), fix_checksum=True)
-    with pytest.raises(R.DeployFileError, match=r"obs_blocks: 14 blocks, this layout has 15 \(the file lacks "
-                                                r"\['ref_joint_vel'\]\)"):
+    bad = _rewrite(
+        deploy_path, tmp_path / "n.npz", edit_header=lambda h: h["obs_blocks"].pop(), fix_checksum=True
+    )
+    with pytest.raises(
+        R.DeployFileError,
+        match=r"obs_blocks: 14 blocks, this layout has 15 \(the file lacks "
+        r"\['ref_joint_vel'\]\)",
+    ):
         R.DeployedPolicy.load(bad)
-    bad = _rewrite(deploy_path, tmp_path / "s.npz", edit_header=lambda h: h.update(obs_size=84), fix_checksum=True)
+    bad = _rewrite(
+        deploy_path, tmp_path / "s.npz", edit_header=lambda h: h.update(obs_size=84), fix_checksum=True
+    )
     with pytest.raises(R.DeployFileError, match="obs_size 84, this runtime expects 85"):
         R.DeployedPolicy.load(bad)
     # A file written before obs_blocks existed (same schema, same obs_layout) loads and acts the same.
-    old = R.DeployedPolicy.load(_rewrite(deploy_path, tmp_path / "old.npz", edit_header=lambda h: h.pop("obs_blocks"),
-                                         fix_checksum=True))
+    old = R.DeployedPolicy.load(
+        _rewrite(
+            deploy_path, tmp_path / "old.npz", edit_header=lambda h: h.pop("obs_blocks"), fix_checksum=True
+        )
+    )
     assert "obs_blocks" not in old.header
     rng = np.random.default_rng(0)
     qpos, qvel, accel = _random_state(deployed, rng, 17)
-    np.testing.assert_array_equal(old.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4),
-                                  deployed.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4))
+    np.testing.assert_array_equal(
+        old.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4),
+        deployed.pd_targets(qpos, qvel, accel, 17, 0, 0.3, np.zeros(2), 0.4),
+    )
 
 
 def test_observation_blocks_hold_what_their_names_say(deployed):
@@ -217,8 +264,12 @@ def test_observation_blocks_hold_what_their_names_say(deployed):
     np.testing.assert_allclose(obs[s["pelvis_ang_vel"]], qvel[3:6])
     np.testing.assert_allclose(obs[s["pelvis_accel"]], accel)
     np.testing.assert_allclose(obs[s["passive_pos"]], qpos[L.passive_qpos])
-    assert obs.shape == (cm.OBS_SIZE,) and s["reference"].stop == cm.OBS_SIZE == len(E.REF_QPOS_OBS) + \
-        len(E.REF_QVEL_OBS) + cm.ROBOT_OBS_SIZE
+    assert (
+        obs.shape == (cm.OBS_SIZE,)
+        and s["reference"].stop
+        == cm.OBS_SIZE
+        == len(E.REF_QPOS_OBS) + len(E.REF_QVEL_OBS) + cm.ROBOT_OBS_SIZE
+    )
 
 
 def test_wrong_input_sizes_and_speeds_are_named(deployed):
@@ -231,12 +282,16 @@ def test_wrong_input_sizes_and_speeds_are_named(deployed):
 
 
 def test_runtime_and_sim2sim_import_without_jax():
-    code = ("import sys; import dass_mjx.runtime, dass_mjx.sim2sim; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax')]; assert not bad, bad")
+    code = (
+        "import sys; import dass_mjx.runtime, dass_mjx.sim2sim; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax')]; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
     # The runtime alone (the robot computer's side) needs numpy only: no MuJoCo either.
-    code = ("import sys; import dass_mjx.runtime; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'mujoco')]; assert not bad, bad")
+    code = (
+        "import sys; import dass_mjx.runtime; "
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'mujoco')]; assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)
 
 
@@ -246,8 +301,10 @@ def test_runtime_and_sim2sim_import_without_jax():
 
 def test_sim2sim_options_run(deployed):
     start = S.EpisodeStart(speed=0.4, phase=5, yaw=0.7)
-    for cfg in (S.Sim2SimConfig(steps=3, sim_dt=0.0005, action_latency_ms=2.0),
-                S.Sim2SimConfig(steps=3, model=cm.MODEL_XML, action_latency_ms=1.0)):
+    for cfg in (
+        S.Sim2SimConfig(steps=3, sim_dt=0.0005, action_latency_ms=2.0),
+        S.Sim2SimConfig(steps=3, model=cm.MODEL_XML, action_latency_ms=1.0),
+    ):
         model = S.load_model(deployed, cfg)
         ep = S.run_episode(model, deployed, start, cfg, record=True)
         assert ep["steps"] == 3 and ep["qpos"].shape == (4, L.nq) and np.all(ep["tracking"] > 0.3)
@@ -280,8 +337,11 @@ def test_sim2sim_agrees_with_mjx_evaluation(comparison):
     assert comparison["tracking_relative_difference"] <= 0.10
 
 
-@pytest.mark.skipif(not EXPERT_WALKS, reason="the shipped forward expert does not meet the walking goal yet "
-                                             "(its metadata has no goal_passed); it falls after ~45 steps")
+@pytest.mark.skipif(
+    not EXPERT_WALKS,
+    reason="the shipped forward expert does not meet the walking goal yet "
+    "(its metadata has no goal_passed); it falls after ~45 steps",
+)
 def test_walking_expert_survives_sim2sim(comparison):
     assert comparison["sim2sim"]["fall_rate"] == 0.0 and comparison["same_survival"]
     assert min(comparison["per_episode_steps"]["sim2sim"]) == comparison["steps"] == 400
@@ -296,7 +356,9 @@ def test_non_finite_inputs_raise_naming_the_input(deployed):
     qpos, qvel, accel = _random_state(deployed, rng, 3)
     bad_qvel = qvel.copy()
     bad_qvel[[4, 9]] = np.nan, np.inf
-    with pytest.raises(R.ObservationError, match=r"non-finite input \(NaN or inf\): qvel at indices \[4, 9\]$"):
+    with pytest.raises(
+        R.ObservationError, match=r"non-finite input \(NaN or inf\): qvel at indices \[4, 9\]$"
+    ):
         deployed.observation(qpos, bad_qvel, accel, 3, 0, 0.0, np.zeros(2), 0.4)
     bad_accel = accel.copy()
     bad_accel[2] = np.nan
@@ -327,14 +389,22 @@ def _nan_first_weight(arrays):
 
 DEPLOY_CONTENT = {
     "NaN weight": (_nan_first_weight, "array layer_0/weight has 1 non-finite values"),
-    "zero obs_std": (lambda a: a.update(obs_std=np.zeros_like(a["obs_std"])),
-                     r"array obs_std has values <= 0 at \[0, 1,"),
-    "short bias": (lambda a: a.update({"layer_1/bias": a["layer_1/bias"][:-1]}),
-                   r"array layer_1/bias has shape \(255,\), the header says \(256,\)"),
-    "missing gait": (lambda a: a.pop("gait/forward/qvel"),
-                     r"array gait/forward/qvel is missing \(expected shape \(28, 32\)\)"),
-    "NaN gait": (lambda a: a["gait/forward/qpos"].__setitem__((3, 3), np.nan),
-                 "array gait/forward/qpos has 1 non-finite"),
+    "zero obs_std": (
+        lambda a: a.update(obs_std=np.zeros_like(a["obs_std"])),
+        r"array obs_std has values <= 0 at \[0, 1,",
+    ),
+    "short bias": (
+        lambda a: a.update({"layer_1/bias": a["layer_1/bias"][:-1]}),
+        r"array layer_1/bias has shape \(255,\), the header says \(256,\)",
+    ),
+    "missing gait": (
+        lambda a: a.pop("gait/forward/qvel"),
+        r"array gait/forward/qvel is missing \(expected shape \(28, 32\)\)",
+    ),
+    "NaN gait": (
+        lambda a: a["gait/forward/qpos"].__setitem__((3, 3), np.nan),
+        "array gait/forward/qpos has 1 non-finite",
+    ),
     "zero gear": (lambda a: a.update(gear=np.zeros_like(a["gear"])), "array gear has values <= 0"),
 }
 
@@ -353,7 +423,9 @@ def test_header_unlike_the_arrays_is_named(deploy_path, tmp_path):
         h["network"] = {**h["network"], "hidden": [256, 128]}
 
     bad = _rewrite(deploy_path, tmp_path / "h.npz", edit_header=wider, fix_checksum=True)
-    with pytest.raises(R.DeployFileError, match=r"layer_1/weight has shape \(256, 256\), the header says \(256, 128\)"):
+    with pytest.raises(
+        R.DeployFileError, match=r"layer_1/weight has shape \(256, 256\), the header says \(256, 128\)"
+    ):
         R.DeployedPolicy.load(bad)
 
 
@@ -402,5 +474,7 @@ def test_sim2sim_counts_a_refused_torque_command_as_non_finite(deployed, monkeyp
     """MuJoCo replaces a NaN ctrl by 0 and warns: the state stays finite, the robot would just fall."""
     monkeypatch.chdir(tmp_path)  # MuJoCo appends its warning to MUJOCO_LOG.TXT in the working directory
     monkeypatch.setattr(R.DeployedPolicy, "pd_torque", lambda self, target, pos, vel: np.full(10, np.nan))
-    (episode,) = S.run_episodes(deployed, [S.EpisodeStart(speed=0.4, phase=0, yaw=0.0)], S.Sim2SimConfig(steps=5))
+    (episode,) = S.run_episodes(
+        deployed, [S.EpisodeStart(speed=0.4, phase=0, yaw=0.0)], S.Sim2SimConfig(steps=5)
+    )
     assert episode["end"] == "non_finite" and episode["steps"] == 1 and episode["tracking"].tolist() == [0.0]

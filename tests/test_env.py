@@ -58,9 +58,19 @@ def test_determinism_and_vmap_equals_single(params, run):
 def _inputs_from_reference(params, phase, joint_error=0.0):
     q, v = E.reference_state(params, jp.float32(0.4), phase, 0, jp.float32(0.3), jp.zeros(2))
     noisy = q.at[L.motor_qpos].add(joint_error)
-    return rewards.RewardInputs(qpos=noisy, qvel=v, ref_qpos=q, ref_qvel=v, yaw=jp.float32(0.3), speed=jp.float32(0.4),
-                                motor_accel=jp.zeros(10), touchdown=jp.zeros(2, bool), swing_apex=jp.zeros(2),
-                                cycle_end=jp.bool_(False), cycle_lift=jp.zeros(2))
+    return rewards.RewardInputs(
+        qpos=noisy,
+        qvel=v,
+        ref_qpos=q,
+        ref_qvel=v,
+        yaw=jp.float32(0.3),
+        speed=jp.float32(0.4),
+        motor_accel=jp.zeros(10),
+        touchdown=jp.zeros(2, bool),
+        swing_apex=jp.zeros(2),
+        cycle_end=jp.bool_(False),
+        cycle_lift=jp.zeros(2),
+    )
 
 
 def test_tracking_reward_maximal_on_reference_and_falls_with_error(params):
@@ -75,7 +85,9 @@ def test_speed_reward_peaks_at_the_command_in_the_heading_frame(params):
 
     def at(vx, vy=0.0):  # velocity given in the heading frame, rotated into the world
         c, s = np.cos(0.3), np.sin(0.3)
-        return float(rewards.speed(x.replace(qvel=x.qvel.at[0:2].set(jp.array([c * vx - s * vy, s * vx + c * vy])))))
+        return float(
+            rewards.speed(x.replace(qvel=x.qvel.at[0:2].set(jp.array([c * vx - s * vy, s * vx + c * vy]))))
+        )
 
     assert at(0.4) == pytest.approx(1.0, abs=1e-5)
     assert at(0.3) == pytest.approx(np.exp(-0.01 / rewards.SPEED_KERNEL), rel=1e-4)
@@ -137,7 +149,9 @@ def test_push_and_mass_perturbations(params, run):
     reset, _ = run
     task = E.default_task(params, 0.4).replace(push_force=jp.float32(50.0), push_period=jp.float32(3.0))
     # One robot of the shared compiled reset, given the push task (eager, an MJX reset took 2 minutes here).
-    s = jax.tree.map(lambda x: x[0], reset(params, jax.random.split(jax.random.PRNGKey(7), 4))).replace(task=task)
+    s = jax.tree.map(lambda x: x[0], reset(params, jax.random.split(jax.random.PRNGKey(7), 4))).replace(
+        task=task
+    )
     f_off = E._push_force(params, s, 1.0)
     f_on = E._push_force(params, s, 3.1)
     assert float(jp.abs(f_off).sum()) == 0.0
@@ -147,13 +161,16 @@ def test_push_and_mass_perturbations(params, run):
     assert float(ratio) == pytest.approx(1.2, rel=1e-6)
 
 
-@pytest.mark.parametrize("change, match", [
-    (dict(gaits=("forward",), speed_range=(0.0, 1.0)), "outside the gaits' speed range"),
-    (dict(reward=(("tracking", 1.0), ("nope", 1.0))), "unknown term 'nope'"),
-    (dict(push_duration=-0.1), "push_duration must be >= 0"),
-    (dict(gaits=("sideways",)), "unknown gait"),
-    (dict(obs_delay_ms=20.0), "obs_delay_ms"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(gaits=("forward",), speed_range=(0.0, 1.0)), "outside the gaits' speed range"),
+        (dict(reward=(("tracking", 1.0), ("nope", 1.0))), "unknown term 'nope'"),
+        (dict(push_duration=-0.1), "push_duration must be >= 0"),
+        (dict(gaits=("sideways",)), "unknown gait"),
+        (dict(obs_delay_ms=20.0), "obs_delay_ms"),
+    ],
+)
 def test_bad_env_config_is_rejected(change, match):
     with pytest.raises(E.ConfigError, match=match):
         dataclasses.replace(E.EnvConfig(), **change).validate()
@@ -185,8 +202,12 @@ def test_foot_lift_penalizes_each_foot_short_of_the_height_once_per_cycle(params
     assert float(rewards.foot_lift(x)) == 0.0  # mid-cycle: nothing
     end = x.replace(cycle_end=jp.bool_(True))
     assert float(rewards.foot_lift(end)) == pytest.approx(-0.15)  # only the low foot, by its shortfall
-    assert float(rewards.foot_lift(end.replace(cycle_lift=jp.zeros(2)))) == pytest.approx(-0.4)  # standing pays in full
-    assert float(rewards.foot_lift(end.replace(cycle_lift=jp.full(2, jp.inf)))) == 0.0  # a cycle entered mid-way
+    assert float(rewards.foot_lift(end.replace(cycle_lift=jp.zeros(2)))) == pytest.approx(
+        -0.4
+    )  # standing pays in full
+    assert (
+        float(rewards.foot_lift(end.replace(cycle_lift=jp.full(2, jp.inf)))) == 0.0
+    )  # a cycle entered mid-way
 
 
 def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_point(params, run):
@@ -195,7 +216,9 @@ def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_poin
     height at the end of a control step); the reward is 0 except at the end of a judged cycle,
     where it is minus the feet's shortfall from 20 cm, at most that of the cycle's last state."""
     reset, step = run
-    lift_params = E.make_params(dataclasses.replace(params.cfg, reward=(("foot_lift", 1.0),), min_reward=None))
+    lift_params = E.make_params(
+        dataclasses.replace(params.cfg, reward=(("foot_lift", 1.0),), min_reward=None)
+    )
     s = reset(lift_params, jax.random.split(jax.random.PRNGKey(9), 4))
     assert np.all(np.isinf(np.asarray(s.cycle_lift)))
     judged, prev, paid = np.zeros(4, bool), np.asarray(s.cycle_lift), 0
@@ -209,7 +232,9 @@ def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_poin
         short = lift_params.cfg.clearance_height - np.maximum(prev, heights)  # the cycle's max is no lower
         bound = np.maximum(short, 0.0).sum(axis=1)
         paid += int(np.sum(ended & judged))
-        assert np.all(reward[ended & judged] < 0) and np.all(-reward[ended & judged] <= bound[ended & judged] + 1e-6)
+        assert np.all(reward[ended & judged] < 0) and np.all(
+            -reward[ended & judged] <= bound[ended & judged] + 1e-6
+        )
         going = ~ended & judged
         assert np.all(lift[going] >= prev[going]) and np.all(lift[going] >= heights[going] - 1e-6)
         assert np.all(np.isinf(lift[~ended & ~judged]))

@@ -20,8 +20,17 @@ from dass_mjx import networks  # noqa: E402
 from dass_mjx.runtime import DeployedPolicy  # noqa: E402
 from experiments import main as job  # noqa: E402
 
-TINY = {"samples": 40, "validation": 20, "envs": 4, "rollout_steps": 20, "max_iterations": 400, "episodes": 1,
-        "steps": 20, "sim2sim_episodes": 2, "frames": 2}
+TINY = {
+    "samples": 40,
+    "validation": 20,
+    "envs": 4,
+    "rollout_steps": 20,
+    "max_iterations": 400,
+    "episodes": 1,
+    "steps": 20,
+    "sim2sim_episodes": 2,
+    "frames": 2,
+}
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +58,12 @@ def ran(tmp_path_factory):
         summary = job.run(job.Args(out=out, **TINY))
     finally:
         patch.undo()
-    return {"out": out, "summary": summary, "returned": returned,
-            "file": json.loads((out / "summary.json").read_text())}
+    return {
+        "out": out,
+        "summary": summary,
+        "returned": returned,
+        "file": json.loads((out / "summary.json").read_text()),
+    }
 
 
 def test_student_file_exists_and_loads_with_the_experts_env(ran):
@@ -104,20 +117,38 @@ def test_summary_json_holds_what_the_pieces_returned(ran):
     assert f["simulation"] == {"stand_in": True} and f["settings"]["steps"] == TINY["steps"]
     # the robustness program compiled ahead is the one the run used (else it compiles twice)
     assert f["ahead_compile_matched"] is True and isinstance(f["ahead_compiled"], bool)
-    assert set(f["wall_s"]) >= {"physics", "dass_and_student", "robustness", "export_and_mujoco_c", "picture", "total"}
+    assert set(f["wall_s"]) >= {
+        "physics",
+        "dass_and_student",
+        "robustness",
+        "export_and_mujoco_c",
+        "picture",
+        "total",
+    }
 
 
 def test_report_names_the_numbers_of_the_summary(ran):
-    s = dict(ran["summary"], simulation={"pd_hold_in_air": {"motor_error_rad": 0.01}, "drop": {"max_closure_m": 0.003},
-                                        "mjx_vs_c_100_steps": {"qpos_max_abs_diff": 1e-5}})
+    s = dict(
+        ran["summary"],
+        simulation={
+            "pd_hold_in_air": {"motor_error_rad": 0.01},
+            "drop": {"max_closure_m": 0.003},
+            "mjx_vs_c_100_steps": {"qpos_max_abs_diff": 1e-5},
+        },
+    )
     text = job.report(s)
     assert f"{s['mujoco_c']['mean_step_tracking_reward']:.3f}" in text
     assert "experiments.pipeline --preset cpu-smoke" in text and "docs/" in text
 
 
-@pytest.mark.parametrize("argv, message", [(["--episodes", "0"], "--episodes must be > 0"),
-                                           (["--samples", "5000"], "exceed the --envs * --rollout-steps"),
-                                           (["--expert", "/no/such.npz"], "no such file")])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--episodes", "0"], "--episodes must be > 0"),
+        (["--samples", "5000"], "exceed the --envs * --rollout-steps"),
+        (["--expert", "/no/such.npz"], "no such file"),
+    ],
+)
 def test_bad_flags_are_refused_before_anything_compiles(argv, message):
     with pytest.raises(SystemExit, match=re.escape(message)):
         job.check_args(job.parse(argv))
@@ -143,8 +174,15 @@ def test_no_warp_message_and_no_mujoco_log_file(tmp_path):
     """mujoco.mjx's "Failed to import warp" lines are not printed, and a MuJoCo C warning goes to
     stderr through logging, not into MUJOCO_LOG.TXT of the working directory; MuJoCo still counts it."""
     repo = Path(__file__).resolve().parent.parent
-    done = subprocess.run([sys.executable, "-c", QUIET_CHECK], cwd=tmp_path, capture_output=True, text=True, check=False,
-                          env={**os.environ, "PYTHONPATH": str(repo)}, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-c", QUIET_CHECK],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=False,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     assert "Failed to import" not in done.stdout + done.stderr
     assert "bad ctrl warnings: 1" in done.stdout and "Nan, Inf or huge value in CTRL" in done.stderr

@@ -19,8 +19,10 @@ MAX_BYTES = 4_000_000  # docs/ holds compact results only: run outputs go to res
 
 def test_the_manifest_lists_every_shipped_file_with_its_checksum():
     problems = provenance.check_manifest(DOCS)
-    assert not problems, (f"docs/ differs from docs/{provenance.MANIFEST}: {problems}; if the change is meant, "
-                          "write the manifest again (see this file's docstring)")
+    assert not problems, (
+        f"docs/ differs from docs/{provenance.MANIFEST}: {problems}; if the change is meant, "
+        "write the manifest again (see this file's docstring)"
+    )
 
 
 def test_docs_stay_small():
@@ -44,7 +46,10 @@ def test_check_manifest_names_every_missing_changed_and_unlisted_file(tmp_path):
     (tmp_path / "run" / "gone.json").unlink()
     (tmp_path / "run" / "A" / "metrics.jsonl").write_text("{}\n")
     assert provenance.check_manifest(tmp_path / "run") == [
-        "missing: gone.json", "changed: A/policy.npz", "not listed: A/metrics.jsonl"]
+        "missing: gone.json",
+        "changed: A/policy.npz",
+        "not listed: A/metrics.jsonl",
+    ]
     path.write_text(path.read_text() + "not a line\n")
     with pytest.raises(ValueError, match=r"MANIFEST.sha256:4: expected"):
         provenance.check_manifest(tmp_path / "run")

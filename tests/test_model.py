@@ -148,8 +148,12 @@ def test_motor_model_numpy_and_jax_agree():
     np_out = robot.pd_motor_command(target, pos, vel)
     jax_out = robot.pd_motor_command(jnp.asarray(target), jnp.asarray(pos), jnp.asarray(vel), xp=jnp)
     np.testing.assert_allclose(np.asarray(jax_out), np_out, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(robot.torque_speed_limit(jnp.asarray(vel), xp=jnp)),
-                               robot.torque_speed_limit(vel), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(robot.torque_speed_limit(jnp.asarray(vel), xp=jnp)),
+        robot.torque_speed_limit(vel),
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
 def test_motor_model_saturates_at_torque_limit():
@@ -165,10 +169,14 @@ def test_torque_limit_vanishes_at_no_load_speed():
     no_load_joint_speed = robot.NO_LOAD_SPEED / robot.GEAR
     for v in (no_load_joint_speed, -no_load_joint_speed, 1.5 * no_load_joint_speed):
         np.testing.assert_allclose(robot.torque_speed_limit(v), 0.0, atol=1e-12)
-        np.testing.assert_allclose(robot.pd_motor_command(np.full(10, 10.0), np.zeros(10), v), 0.0, atol=1e-12)
+        np.testing.assert_allclose(
+            robot.pd_motor_command(np.full(10, 10.0), np.zeros(10), v), 0.0, atol=1e-12
+        )
     # Half the no-load speed is the knee of clip(2 tau_max (1 - |w|/w_max), 0, tau_max).
     np.testing.assert_allclose(robot.torque_speed_limit(0.5 * no_load_joint_speed), robot.MOTOR_TORQUE_LIMIT)
-    np.testing.assert_allclose(robot.torque_speed_limit(0.75 * no_load_joint_speed), 0.5 * robot.MOTOR_TORQUE_LIMIT)
+    np.testing.assert_allclose(
+        robot.torque_speed_limit(0.75 * no_load_joint_speed), 0.5 * robot.MOTOR_TORQUE_LIMIT
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -227,7 +235,9 @@ def _contact_bodies(model: mujoco.MjModel) -> set[str]:
     data = home_data(model)
     data.qpos[2] = 0.35
     mujoco.mj_forward(model, data)
-    names = {model.body(model.geom_bodyid[g]).name for c in data.contact[: data.ncon] for g in (c.geom1, c.geom2)}
+    names = {
+        model.body(model.geom_bodyid[g]).name for c in data.contact[: data.ncon] for g in (c.geom1, c.geom2)
+    }
     return names - {"world"}
 
 

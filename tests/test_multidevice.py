@@ -43,14 +43,19 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_four_devices_give_the_same_update_as_one():
-    flags = [os.environ.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=4",
-             "--xla_cpu_multi_thread_eigen=false"]  # the caller's flags (conftest's) kept
+    flags = [
+        os.environ.get("XLA_FLAGS", ""),
+        "--xla_force_host_platform_device_count=4",
+        "--xla_cpu_multi_thread_eigen=false",
+    ]  # the caller's flags (conftest's) kept
     env = dict(os.environ, XLA_FLAGS=" ".join(flags).strip(), JAX_PLATFORMS="cpu")
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=1200)
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=1200
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
-    out = json.loads(line[len("RESULT "):])
+    out = json.loads(line[len("RESULT ") :])
     one, four = out["1"], out["4"]
     assert one["env_devices"] == 1 and four["env_devices"] == 4  # the envs really were split over 4 devices
     assert abs(one["reward"] - four["reward"]) < 1e-4  # same rollouts

@@ -15,10 +15,10 @@ import pytest
 onnx = pytest.importorskip("onnx", reason='the onnx extra: pip install -e ".[onnx]"')
 ort = pytest.importorskip("onnxruntime", reason='the onnx extra: pip install -e ".[onnx]"')
 
-import cassie_model as cm
-from dass_mjx import export, networks, onnx_export
-from dass_mjx import runtime as R
-from experiments import export as export_cli
+import cassie_model as cm  # noqa: E402 (after the importorskips)
+from dass_mjx import export, networks, onnx_export  # noqa: E402 (after the importorskips)
+from dass_mjx import runtime as R  # noqa: E402 (after the importorskips)
+from experiments import export as export_cli  # noqa: E402 (after the importorskips)
 
 EXPERT = Path(__file__).resolve().parent.parent / "dass_mjx" / "data" / "experts" / "in_place.npz"
 RANDOM_HIDDEN = (48, 24, 16)  # another width and depth than the experts' (256, 256)
@@ -50,7 +50,7 @@ def _observations(deployed, n=64, seed=0):
     far = np.r_[np.ones(n // 2), 40 * np.ones(n - n // 2)][:, None]
     obs = deployed.obs_mean + deployed.obs_std * rng.normal(size=(n, R.OBS_SIZE)) * far
     z = np.abs((obs - deployed.obs_mean) / deployed.obs_std)
-    assert (z[: n // 2] < deployed.obs_clip).mean() > 0.99 and (z[n // 2:] > deployed.obs_clip).mean() > 0.7
+    assert (z[: n // 2] < deployed.obs_clip).mean() > 0.99 and (z[n // 2 :] > deployed.obs_clip).mean() > 0.7
     return obs.astype(np.float32)
 
 
@@ -70,7 +70,7 @@ def test_onnx_matches_the_numpy_runtime(exported):
     for i, (w, b) in enumerate(deployed.layers):
         unclipped = unclipped @ w + b
         unclipped = np.maximum(unclipped, 0) if i < len(deployed.layers) - 1 else np.tanh(unclipped)
-    assert np.abs(unclipped - got)[len(obs) // 2:].max() > 1e-2
+    assert np.abs(unclipped - got)[len(obs) // 2 :].max() > 1e-2
     one = _session(onnx_path).run(["action"], {"obs": obs[:1]})[0]  # dynamic batch: one robot at a time
     np.testing.assert_allclose(one[0], expected[0], atol=1e-5, rtol=0)
 
@@ -79,8 +79,13 @@ def test_graph_io_metadata_and_checker(exported):
     policy, onnx_path, deployed = exported
     model = onnx.load(str(onnx_path))
     onnx.checker.check_model(model, full_check=True)
-    assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == ["action"]
-    dims = lambda v: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+    assert [i.name for i in model.graph.input] == ["obs"] and [o.name for o in model.graph.output] == [
+        "action"
+    ]
+
+    def dims(v):
+        return [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim]
+
     assert dims(model.graph.input[0]) == ["batch", 85] and dims(model.graph.output[0]) == ["batch", 10]
     assert model.opset_import[0].version == onnx_export.OPSET and model.ir_version == onnx_export.IR_VERSION
     meta = {p.key: p.value for p in model.metadata_props}
@@ -91,7 +96,9 @@ def test_graph_io_metadata_and_checker(exported):
     assert meta["policy_schema"] == header["schema"] and meta["policy_file"] == Path(policy).name
     assert meta["obs_layout"] == R.OBS_LAYOUT and meta["action_layout"] == R.ACTION_LAYOUT
     assert json.loads(meta["obs_blocks"]) == deployed.header["obs_blocks"] == [list(b) for b in cm.OBS_BLOCKS]
-    assert float(meta["obs_clip"]) == deployed.obs_clip and json.loads(meta["hidden"]) == list(header["hidden"])
+    assert float(meta["obs_clip"]) == deployed.obs_clip and json.loads(meta["hidden"]) == list(
+        header["hidden"]
+    )
     assert (meta["input"], meta["output"]) == ("obs", "action")
 
 
@@ -109,8 +116,10 @@ def test_documented_caller_loop_gives_the_runtime_pd_targets(exported):
         obs = deployed.observation(qpos, qvel, accel, phase, cycle, yaw, origin, speed)
         action = session.run(["action"], {"obs": obs[None].astype(np.float32)})[0][0]
         nxt, ncycle = deployed.next_phase(phase, cycle)
-        target = deployed.unmirror_action(action, phase) + deployed.reference_state(speed, nxt, ncycle, yaw,
-                                                                                     origin)[0][motors]
+        target = (
+            deployed.unmirror_action(action, phase)
+            + deployed.reference_state(speed, nxt, ncycle, yaw, origin)[0][motors]
+        )
         expected = deployed.pd_targets(qpos, qvel, accel, phase, cycle, yaw, origin, speed)
         np.testing.assert_allclose(target, expected, atol=1e-5, rtol=0)
 
@@ -134,6 +143,8 @@ def test_missing_onnx_names_the_extra(tmp_path, monkeypatch):
 
 
 def test_importing_the_exporters_needs_no_onnx():
-    code = ("import sys; sys.modules['onnx'] = None; sys.modules['onnxruntime'] = None\n"
-            "import dass_mjx, dass_mjx.onnx_export, experiments.export")
+    code = (
+        "import sys; sys.modules['onnx'] = None; sys.modules['onnxruntime'] = None\n"
+        "import dass_mjx, dass_mjx.onnx_export, experiments.export"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parent.parent)

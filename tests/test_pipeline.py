@@ -47,7 +47,9 @@ def test_stage_skips_when_config_matches_and_reruns_otherwise(tmp_path):
     design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None, rerun_changed=True)
     assert fn.calls == 2
     aside = tmp_path / "s.replaced-1"  # the old folder, every file kept
-    assert design.read_record(aside / design.STAGE_FILE)["config"] == {"a": 1} and (aside / "out.txt").exists()
+    assert (
+        design.read_record(aside / design.STAGE_FILE)["config"] == {"a": 1} and (aside / "out.txt").exists()
+    )
     (tmp_path / "s" / "out.txt").unlink()  # missing output
     design.run_stage(tmp_path, "s", {"a": 2}, fn, log=lambda m: None)
     assert fn.calls == 3
@@ -126,23 +128,38 @@ def _teacher_guide() -> dass.Dataset:
     teacher, obs = _random_policy((16,), seed=5)
     obs = jp.concatenate([obs, obs[: SMOKE.guide_total - obs.shape[0]] + 0.1])
     n = obs.shape[0]
-    return dass.make_dataset([{"test": True}], obs=obs, action=teacher.mean_action(obs), speed=np.zeros(n),
-                             phase=np.zeros(n), episode=np.arange(n), step=np.zeros(n), episode_fell=np.zeros(n),
-                             source=np.zeros(n))
+    return dass.make_dataset(
+        [{"test": True}],
+        obs=obs,
+        action=teacher.mean_action(obs),
+        speed=np.zeros(n),
+        phase=np.zeros(n),
+        episode=np.arange(n),
+        step=np.zeros(n),
+        episode_fell=np.zeros(n),
+        source=np.zeros(n),
+    )
 
 
 def test_padding_keeps_the_policy_function():
     policy, obs = _random_policy((16, 16))
     padded = networks.pad_policy(policy, (64, 64))
-    np.testing.assert_allclose(np.asarray(padded.mean_action(obs)), np.asarray(policy.mean_action(obs)), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(padded.mean_action(obs)), np.asarray(policy.mean_action(obs)), atol=1e-6
+    )
     with pytest.raises(ValueError):
         networks.pad_policy(policy, (8, 8))
 
 
 def test_foot_lift_per_cycle_tells_stepping_from_standing():
     t = np.arange(design.CYCLE * 3)
-    swing = np.stack([np.maximum(np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1,
-                      np.maximum(-np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1], -1)
+    swing = np.stack(
+        [
+            np.maximum(np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1,
+            np.maximum(-np.sin(2 * np.pi * t / design.CYCLE), 0) * 0.1,
+        ],
+        -1,
+    )
     heights = np.stack([swing, np.zeros_like(swing)], axis=1)  # (steps, 2 envs, 2 feet)
     lift = design.foot_lift_per_cycle(heights, np.array([len(t), len(t)]))
     assert lift[0] == pytest.approx(0.1, abs=0.005) and lift[1] == 0.0
@@ -150,10 +167,17 @@ def test_foot_lift_per_cycle_tells_stepping_from_standing():
 
 def _state_set(obs, episode, step, phase) -> dass.Dataset:
     n = len(obs)
-    return dass.Dataset(obs=np.asarray(obs, np.float32), action=np.zeros((n, 10), np.float32),
-                        speed=np.zeros(n, np.float32), phase=np.asarray(phase), episode=np.asarray(episode, np.int32),
-                        step=np.asarray(step, np.int32), episode_fell=np.zeros(n, bool),
-                        source=np.zeros(n, np.int32), sources=({},))
+    return dass.Dataset(
+        obs=np.asarray(obs, np.float32),
+        action=np.zeros((n, 10), np.float32),
+        speed=np.zeros(n, np.float32),
+        phase=np.asarray(phase),
+        episode=np.asarray(episode, np.int32),
+        step=np.asarray(step, np.int32),
+        episode_fell=np.zeros(n, bool),
+        source=np.zeros(n, np.int32),
+        sources=({},),
+    )
 
 
 def test_motor_accel_rms_differences_consecutive_steps_of_one_episode_only():
@@ -165,7 +189,9 @@ def test_motor_accel_rms_differences_consecutive_steps_of_one_episode_only():
     obs = np.zeros((20, 85))
     obs[:, 21:31] = (2.0 * steps * dt + 300.0 * episode)[:, None]
     keep = np.random.default_rng(0).permutation(np.setdiff1d(steps, [3, 4, 15]))  # pairs survive around gaps
-    ds = _state_set(obs[keep], episode[keep], steps[keep], np.zeros(len(keep), int))  # first half: not mirrored
+    ds = _state_set(
+        obs[keep], episode[keep], steps[keep], np.zeros(len(keep), int)
+    )  # first half: not mirrored
     assert design.motor_accel_rms(ds, dt) == pytest.approx(2.0, rel=1e-4)
     with pytest.raises(ValueError, match="no two consecutive steps"):
         design.motor_accel_rms(_state_set(obs[::2], episode[::2], steps[::2], np.zeros(10, int)), dt)
@@ -184,19 +210,24 @@ TINY = train.TrainConfig(ppo=SMOKE.ppo, iterations=6, checkpoint_every=6, eval_e
 def test_fine_tuning_starts_from_the_policy():
     hidden = SMOKE.ppo.actor_hidden
     policy, _ = _random_policy(hidden, seed=3)
-    cfg = design.iteration_train_config(dataclasses.replace(TINY_IT, fine_tune=True, dass_weight=0.0), TINY, hidden)
+    cfg = design.iteration_train_config(
+        dataclasses.replace(TINY_IT, fine_tune=True, dass_weight=0.0), TINY, hidden
+    )
     env_params = env_lib.make_params(cfg.env)
     ts = train.start_from_policy(ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(0)), policy)
     obs = ts.env_state.obs
-    np.testing.assert_allclose(np.asarray(ts.policy(hidden).mean_action(obs)), np.asarray(policy.mean_action(obs)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(ts.policy(hidden).mean_action(obs)), np.asarray(policy.mean_action(obs)), atol=1e-6
+    )
     with pytest.raises(ppo.ConfigError, match="hidden"):
         train.start_from_policy(ts, _random_policy((8,))[0])
 
 
 def test_dass_guided_iteration_reduces_the_dass_loss(tmp_path):
     guide = _teacher_guide()
-    _, history = design.design_iteration(TINY_IT, TINY, tmp_path / "run", None, guide, tmp_path / "policy.npz", "test")
+    _, history = design.design_iteration(
+        TINY_IT, TINY, tmp_path / "run", None, guide, tmp_path / "policy.npz", "test"
+    )
     losses = [h["dass_loss"] for h in history]
     # Iteration 1 normalizes with the initial statistics; from iteration 2 the normalizer has seen
     # rollouts (random DASS states then look far off), and from there the regression must pull in.
@@ -224,11 +255,15 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
 
     with pytest.raises(pipeline.SittingOver, match=f"iteration 1 of {SMOKE.iterations}"):
         pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
-    assert (tmp_path / "B_rl" / design.PENDING_FILE).is_file() and not (tmp_path / "B_rl" / design.STAGE_FILE).exists()
+    assert (tmp_path / "B_rl" / design.PENDING_FILE).is_file() and not (
+        tmp_path / "B_rl" / design.STAGE_FILE
+    ).exists()
     with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):  # a spent budget starts nothing
         pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
     pipe.deadline = None  # the next sitting: no budget
-    record = pipe.stage("B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, collected_again, None, seed=2))
+    record = pipe.stage(
+        "B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, collected_again, None, seed=2)
+    )
     assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
     assert record["summary"]["dass_tuples"] == len(guide)
     np.testing.assert_array_equal(dass.load_dataset(tmp_path / "B_rl" / "guide.npz").obs, guide.obs)
@@ -260,11 +295,20 @@ def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_on
     got = pipe.measured("robustness", "A", measure)
     assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and len(calls) == 1  # kept, not measured again
     stored = json.loads(next((tmp_path / "measures").glob("robustness-A-*.json")).read_text())
-    assert stored["value"] == got and stored["device"].startswith("CPU") and pipe.measured_on == {stored["device"]}
-    assert pipe.measured("stepping", "A", measure) == {"mean": 0.5, "per_speed": {"0.4": [0, 1]}}  # another kind
+    assert (
+        stored["value"] == got
+        and stored["device"].startswith("CPU")
+        and pipe.measured_on == {stored["device"]}
+    )
+    assert pipe.measured("stepping", "A", measure) == {
+        "mean": 0.5,
+        "per_speed": {"0.4": [0, 1]},
+    }  # another kind
     (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again
     assert pipe.measured("robustness", "A", measure)["mean"] == 0.75 and len(calls) == 3
-    assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list((tmp_path / "measures").glob("*.tmp*"))
+    assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list(
+        (tmp_path / "measures").glob("*.tmp*")
+    )
 
 
 def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simulating(tmp_path, monkeypatch):
@@ -275,9 +319,15 @@ def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simu
     row, stepping, states = (first[k]["expert:in_place"] for k in ("robustness", "stepping", "states"))
     assert set(row) == {"no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N"}
     steps = pipe.p.eval_steps
-    assert all(0 < c["mean"] <= steps and 0 <= c["fall_rate"] <= 1 for c in row.values())  # reward per step <= 1
-    assert row["no_noise"]["mean"] > 0.9 * steps and row["no_noise"]["fall_rate"] == 0  # the expert tracks its gait
-    assert stepping["fall_rate"] == 0 and stepping["foot_lift_per_cycle_m"] > 0.005  # the expert steps in place
+    assert all(
+        0 < c["mean"] <= steps and 0 <= c["fall_rate"] <= 1 for c in row.values()
+    )  # reward per step <= 1
+    assert (
+        row["no_noise"]["mean"] > 0.9 * steps and row["no_noise"]["fall_rate"] == 0
+    )  # the expert tracks its gait
+    assert (
+        stepping["fall_rate"] == 0 and stepping["foot_lift_per_cycle_m"] > 0.005
+    )  # the expert steps in place
     assert len(states) == pipe.p.collection.per_call and np.all(np.isfinite(states.obs))
     assert not first["tracking"] and not first["apex"]  # only C, D, D_sparse and E, F have those
     kept = sorted(f.name.split("-")[0] for f in (tmp_path / pipeline.MEASURES).iterdir())
@@ -298,25 +348,44 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
     for name, done in (("A", True), ("B_rl", True), ("B", False), ("F", True)):
         (tmp_path / name).mkdir()
         (tmp_path / name / ("stage.json" if done else "pending.json")).write_text("{}")
-    asked, row = [], {c: {"mean": 300.0, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+    asked, row = (
+        [],
+        {c: {"mean": 300.0, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS},
+    )
 
     def measure(self, refs):  # what the report reads, without simulating: a robustness row and F's apex
         asked.append(refs)
-        return {"robustness": {r: row for r in refs}, "stepping": {}, "tracking": {}, "apex": {"F": 0.21}, "states": {}}
+        return {
+            "robustness": {r: row for r in refs},
+            "stepping": {},
+            "tracking": {},
+            "apex": {"F": 0.21},
+            "states": {},
+        }
 
     monkeypatch.setattr(pipeline.Pipeline, "measure", measure)
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
-    assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [["expert:in_place", "A", "B_rl", "F"]]
+    assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [
+        ["expert:in_place", "A", "B_rl", "F"]
+    ]
     # and reports them: the measured policies' rows and figures, the unfinished ones named as missing
     report = tmp_path / pipeline.INTERIM
     summary = (report / "summary.md").read_text()
     assert sorted(f.name for f in report.glob("*.png")) == ["foot_apex.png"]
-    assert "| B_rl | 300.0 +- 1.0" in summary and "- F: 0.210 m" in summary and "## Speed tracking" not in summary
+    assert (
+        "| B_rl | 300.0 +- 1.0" in summary
+        and "- F: 0.210 m" in summary
+        and "## Speed tracking" not in summary
+    )
     missing = [r for r in pipeline.REPORT_POLICIES if r not in ("expert:in_place", "A", "B_rl", "F")]
     assert f"Not finished yet, so not in this report: {', '.join(missing)}." in summary
     assert json.loads((report / "results.json").read_text())["not_finished"] == missing
     no_experts = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
-    assert no_experts.measure_finished() == ["A", "B_rl", "F"]  # an expert with no shipped file is not a finished policy
+    assert no_experts.measure_finished() == [
+        "A",
+        "B_rl",
+        "F",
+    ]  # an expert with no shipped file is not a finished policy
 
 
 def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
@@ -326,18 +395,35 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     gait = {"foot_lift_per_cycle_m": 0.05, "pelvis_angvel": 0.3, "fall_rate": 0.0}
     per_speed = {round(float(v), 3): {"speed": 0.9 * v, "tracking": 0.8, "fall_rate": 0.0} for v in pipe.full}
     n = 4 * design.CYCLE
-    states = _state_set(np.random.default_rng(0).normal(size=(n, 85)), np.zeros(n), np.arange(n), np.arange(n) % design.CYCLE)
-    m = {"robustness": {r: row for r in pipeline.REPORT_POLICIES},
-         **{kind: {r: {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}[kind] for r in refs}
-            for kind, refs in pipeline.MEASURED_REFS.items()}}
+    states = _state_set(
+        np.random.default_rng(0).normal(size=(n, 85)), np.zeros(n), np.arange(n), np.arange(n) % design.CYCLE
+    )
+    m = {
+        "robustness": {r: row for r in pipeline.REPORT_POLICIES},
+        **{
+            kind: {
+                r: {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}[kind]
+                for r in refs
+            }
+            for kind, refs in pipeline.MEASURED_REFS.items()
+        },
+    }
     out = pipe.write_report(tmp_path / "report", m)
-    drawn = {"stepping.png", "pelvis_angvel.png", "phase_portraits.png", "foot_apex.png", "speed_tracking.png"}
+    drawn = {
+        "stepping.png",
+        "pelvis_angvel.png",
+        "phase_portraits.png",
+        "foot_apex.png",
+        "speed_tracking.png",
+    }
     assert set(out["outputs"]) == {"summary.md", "results.json", *drawn} and out["not_finished"] == []
     assert {f.name for f in (tmp_path / "report").glob("*.png")} == drawn
     summary = (tmp_path / "report" / "summary.md").read_text()
     assert "Not finished" not in summary and "| expert in_place | 350.0 +- 2.0 (falls 0.25) |" in summary
     assert "| B_finetune | 0.050 | 0.300 | 0.00 |" in summary and "- F: 0.200 m" in summary
-    assert f"| {pipe.full[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.full[-1]:+.2f} (falls 0.00)"] * 3) in summary
+    assert (
+        f"| {pipe.full[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.full[-1]:+.2f} (falls 0.00)"] * 3) in summary
+    )
     assert "pelvis_angvel.png (Fig. 5)" in summary and "phase_portraits.png (Fig. 6)" in summary
     accel = design.motor_accel_rms(states, pipe.probe.cfg.control_dt)  # one state set for both: equal
     assert out["motor_accel_rms_0ms"] == {"D": accel, "E": accel} and f"- E: {accel:.1f} rad/s^2" in summary
@@ -348,9 +434,15 @@ def test_every_preset_passes_its_check(name):
     pipeline.check_preset(PRESETS[name])
 
 
-@pytest.mark.parametrize("change, named", [(dict(guide_per_speed=10**6), "guide_per_speed"),
-                                           (dict(validation=10**6), "compress_per_speed"),
-                                           (dict(grid_step=0.3), "grid_step"), (dict(iterations=0), "iterations")])
+@pytest.mark.parametrize(
+    "change, named",
+    [
+        (dict(guide_per_speed=10**6), "guide_per_speed"),
+        (dict(validation=10**6), "compress_per_speed"),
+        (dict(grid_step=0.3), "grid_step"),
+        (dict(iterations=0), "iterations"),
+    ],
+)
 def test_a_bad_preset_is_named_before_compiling(change, named):
     with pytest.raises(ValueError, match=named):
         pipeline.check_preset(dataclasses.replace(PRESETS["cpu-smoke"], **change))
@@ -369,12 +461,25 @@ def test_a_bad_preset_is_named_before_compiling(change, named):
 # above (design_iteration, measure, the time budget); MJX compiles would cost this run many minutes.
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED_EXPERTS = {name: REPO / path for name, path in pipeline.EXPERTS.items()}  # package data, not run output
+SHIPPED_EXPERTS = {
+    name: REPO / path for name, path in pipeline.EXPERTS.items()
+}  # package data, not run output
 EXPECTED_INPUTS = {  # each stage reads the policies of these (Fig. 3 of the paper)
-    "A": ["expert:in_place"], "B_rl": ["expert:in_place"], "B": ["B_rl"], "B_finetune": ["expert:in_place"],
-    "C_mid": ["expert:forward", "expert:in_place"], "C_back": ["expert:backward"], "C_fast": ["expert:fast"],
-    "C": ["C_mid", "C_back", "C_fast"], "D": ["C"], "D_sparse": ["C"], "E_rl": ["D"], "E": ["E_rl"], "F": ["E"],
-    "report": list(pipeline.REPORT_POLICIES)}
+    "A": ["expert:in_place"],
+    "B_rl": ["expert:in_place"],
+    "B": ["B_rl"],
+    "B_finetune": ["expert:in_place"],
+    "C_mid": ["expert:forward", "expert:in_place"],
+    "C_back": ["expert:backward"],
+    "C_fast": ["expert:fast"],
+    "C": ["C_mid", "C_back", "C_fast"],
+    "D": ["C"],
+    "D_sparse": ["C"],
+    "E_rl": ["D"],
+    "E": ["E_rl"],
+    "F": ["E"],
+    "report": list(pipeline.REPORT_POLICIES),
+}
 
 
 def _stub_collect(env_params, policies, speeds, keep, c, seed, action_std=None, source=None):
@@ -385,30 +490,55 @@ def _stub_collect(env_params, policies, speeds, keep, c, seed, action_std=None, 
         obs = np.random.default_rng(seed + i).normal(size=(keep, env_lib.OBS_SIZE)).astype(np.float32)
         action = np.asarray(policies(float(s)).mean_action(jp.asarray(obs)))
         step = np.arange(keep)
-        sets.append(dass.make_dataset([{"stub": "collect", "speed": float(s), "seed": seed + i}], obs=obs,
-                                      action=action, speed=np.full(keep, s), phase=step % design.CYCLE,
-                                      episode=np.zeros(keep), step=step, episode_fell=np.zeros(keep),
-                                      source=np.zeros(keep)))
+        sets.append(
+            dass.make_dataset(
+                [{"stub": "collect", "speed": float(s), "seed": seed + i}],
+                obs=obs,
+                action=action,
+                speed=np.full(keep, s),
+                phase=step % design.CYCLE,
+                episode=np.zeros(keep),
+                step=step,
+                episode_fell=np.zeros(keep),
+                source=np.zeros(keep),
+            )
+        )
     return dass.union(sets)
 
 
-def _stub_design_iteration(it, base, out_dir, previous, dass_set, policy_out, command, resume=True,
-                           progress=False, relabeller=None):
+def _stub_design_iteration(
+    it, base, out_dir, previous, dass_set, policy_out, command, resume=True, progress=False, relabeller=None
+):
     """design.design_iteration without PPO: the previous policy nudged (fine-tuning) or a fresh one
     fitted to the guide's observations, seeded; a metrics log and a checkpoint folder as a run leaves."""
     cfg = design.iteration_train_config(it, base, previous.hidden if previous is not None else None)
     key = jax.random.PRNGKey(cfg.seed)
     if it.fine_tune:
         leaves, tree = jax.tree.flatten(previous.actor)
-        noise = [1e-3 * jax.random.normal(k, x.shape) for k, x in zip(jax.random.split(key, len(leaves)), leaves)]
-        policy = dataclasses.replace(previous, actor=jax.tree.unflatten(tree, [x + n for x, n in zip(leaves, noise)]))
+        noise = [
+            1e-3 * jax.random.normal(k, x.shape) for k, x in zip(jax.random.split(key, len(leaves)), leaves)
+        ]
+        policy = dataclasses.replace(
+            previous, actor=jax.tree.unflatten(tree, [x + n for x, n in zip(leaves, noise)])
+        )
     else:
         hidden = cfg.ppo.actor_hidden
         actor = networks.actor_net(hidden).init(key, jp.zeros((1, env_lib.OBS_SIZE)))
-        policy = networks.Policy(actor, networks.fitted_normalizer(jp.asarray(dass_set.obs)), jp.full((10,), -2.0),
-                                 tuple(hidden))
-    history = [{"iteration": k, "reward": 0.5 + 0.01 * k, "episode_length": 40.0, "dass_loss": 1.0 / k,
-                "tracking": 0.6, "env_steps": k * 128, "wall_s": 0.1 * k} for k in range(1, cfg.iterations + 1)]
+        policy = networks.Policy(
+            actor, networks.fitted_normalizer(jp.asarray(dass_set.obs)), jp.full((10,), -2.0), tuple(hidden)
+        )
+    history = [
+        {
+            "iteration": k,
+            "reward": 0.5 + 0.01 * k,
+            "episode_length": 40.0,
+            "dass_loss": 1.0 / k,
+            "tracking": 0.6,
+            "env_steps": k * 128,
+            "wall_s": 0.1 * k,
+        }
+        for k in range(1, cfg.iterations + 1)
+    ]
     (Path(out_dir) / "checkpoints" / str(cfg.iterations)).mkdir(parents=True, exist_ok=True)
     (Path(out_dir) / "checkpoints" / str(cfg.iterations) / "state").write_text("stub checkpoint")
     (Path(out_dir) / "metrics.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
@@ -422,9 +552,15 @@ def _stub_episodes(probe, policy, speeds, batch, steps, seed=0):
     speeds = np.asarray(speeds, np.float32)
     n, t = len(speeds), np.arange(steps)
     swing = 0.05 * np.maximum(np.sin(2 * np.pi * t / design.CYCLE), 0)
-    return {"foot_height": np.broadcast_to(np.stack([swing, swing[::-1]], -1)[:, None], (steps, n, 2)).copy(),
-            "steps": np.full(n, steps), "pelvis_angvel": np.full(n, 0.3), "fell": np.zeros(n, bool),
-            "mean_speed": 0.9 * speeds, "mean_tracking": np.full(n, 0.8), "speed_command": speeds}
+    return {
+        "foot_height": np.broadcast_to(np.stack([swing, swing[::-1]], -1)[:, None], (steps, n, 2)).copy(),
+        "steps": np.full(n, steps),
+        "pelvis_angvel": np.full(n, 0.3),
+        "fell": np.zeros(n, bool),
+        "mean_speed": 0.9 * speeds,
+        "mean_tracking": np.full(n, 0.8),
+        "speed_command": speeds,
+    }
 
 
 def _stub_robustness(probe, policy, episodes, steps, speeds, seed=0):
@@ -435,8 +571,13 @@ def _no_simulation(*_, **__):
     raise AssertionError("a finished stage or a kept measure was computed again")
 
 
-NO_SIMULATION = [(design, "collect_grid"), (design, "design_iteration"), (design, "episodes_at"),
-                 (design, "robustness_row"), (supervised, "train_on_dataset")]
+NO_SIMULATION = [
+    (design, "collect_grid"),
+    (design, "design_iteration"),
+    (design, "episodes_at"),
+    (design, "robustness_row"),
+    (supervised, "train_on_dataset"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -446,11 +587,17 @@ def tiny_run(tmp_path_factory) -> Path:
     supervised fits and the report's figures."""
     out = tmp_path_factory.mktemp("tiny") / "pipeline"
     with pytest.MonkeyPatch.context() as mp:
-        for name, stub in (("collect_grid", _stub_collect), ("design_iteration", _stub_design_iteration),
-                           ("episodes_at", _stub_episodes), ("robustness_row", _stub_robustness)):
+        for name, stub in (
+            ("collect_grid", _stub_collect),
+            ("design_iteration", _stub_design_iteration),
+            ("episodes_at", _stub_episodes),
+            ("robustness_row", _stub_robustness),
+        ):
             mp.setattr(design, name, stub)
         summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None).run()
-    assert list(summary["stages"]) == list(pipeline.STAGES) and not any(s["skipped"] for s in summary["stages"].values())
+    assert list(summary["stages"]) == list(pipeline.STAGES) and not any(
+        s["skipped"] for s in summary["stages"].values()
+    )
     return out
 
 
@@ -479,25 +626,47 @@ def test_tiny_run_is_one_consistent_chain(tiny_run):
         assert sorted(record["config"]["inputs"]) == sorted(EXPECTED_INPUTS[name]), name
         for ref, checksum in record["config"]["inputs"].items():
             path = pipeline.policy_file(tiny_run, ref, SHIPPED_EXPERTS)
-            assert design.file_checksum(path) == checksum, f"{name} read another {ref} than the one in the run"
+            assert design.file_checksum(path) == checksum, (
+                f"{name} read another {ref} than the one in the run"
+            )
         assert all((tiny_run / name / f).is_file() for f in record["outputs"] + record["datasets"]), name
         if name != "report":
-            policy, header = networks.load_policy(tiny_run / name / "policy.npz")  # schema and checksum checked
+            policy, header = networks.load_policy(
+                tiny_run / name / "policy.npz"
+            )  # schema and checksum checked
             assert np.isfinite(np.asarray(policy.log_std)).all() and header.get("checksum")
             hidden[name] = tuple(policy.hidden)
-    assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {"A": (16, 16), "B": (16, 16), "D": (64, 64),
-                                                                       "D_sparse": (64, 64), "E": (64, 64)}
-    assert hidden["B_finetune"] == networks.load_policy(SHIPPED_EXPERTS["in_place"])[0].hidden  # the expert's size
+    assert {n: hidden[n] for n in ("A", "B", "D", "D_sparse", "E")} == {
+        "A": (16, 16),
+        "B": (16, 16),
+        "D": (64, 64),
+        "D_sparse": (64, 64),
+        "E": (64, 64),
+    }
+    assert (
+        hidden["B_finetune"] == networks.load_policy(SHIPPED_EXPERTS["in_place"])[0].hidden
+    )  # the expert's size
     # what a stage learned from is the policy it names: B's tuples are B_rl's actions, F's guide E's
     run = pipeline.Pipeline("cpu-smoke", tiny_run, SHIPPED_EXPERTS, log=lambda m: None)
-    for stage, tuples, source in (("B", "dataset.npz", "B_rl"), ("D", "dataset.npz", "C"), ("F", "guide.npz", "E")):
+    for stage, tuples, source in (
+        ("B", "dataset.npz", "B_rl"),
+        ("D", "dataset.npz", "C"),
+        ("F", "guide.npz", "E"),
+    ):
         data = dass.load_dataset(tiny_run / stage / tuples)
-        np.testing.assert_allclose(data.action, np.asarray(run.padded(source).mean_action(jp.asarray(data.obs))),
-                                   atol=1e-5, err_msg=f"{stage} did not learn from {source}")
+        np.testing.assert_allclose(
+            data.action,
+            np.asarray(run.padded(source).mean_action(jp.asarray(data.obs))),
+            atol=1e-5,
+            err_msg=f"{stage} did not learn from {source}",
+        )
     # the B_rl stage's config is the one the preset builds from its iteration
     it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
-    expected = {"preset": dataclasses.asdict(PRESETS["cpu-smoke"]), "inputs": run.checksums(["expert:in_place"]),
-                "stage": {"iteration": it_b.spec()}}
+    expected = {
+        "preset": dataclasses.asdict(PRESETS["cpu-smoke"]),
+        "inputs": run.checksums(["expert:in_place"]),
+        "stage": {"iteration": it_b.spec()},
+    }
     assert design._jsonable(expected) == stages["B_rl"]["config"]
     # each policy is measured at the speeds it was trained on, an expert at those it guides
     full = tuple(run.full)
@@ -506,8 +675,12 @@ def test_tiny_run_is_one_consistent_chain(tiny_run):
     assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= pipeline.FAST_ABOVE)
     assert run.speeds_of("expert:fast") == run.speeds_of("C_fast") and tuple(run.speeds_of("D")) == full
     # the report read every policy's measures, kept under measures/ by policy file and settings
-    expected = {run.measure_path(kind, r).name for r in pipeline.REPORT_POLICIES for kind in pipeline.measure_kinds(r)
-                if kind != "states"}
+    expected = {
+        run.measure_path(kind, r).name
+        for r in pipeline.REPORT_POLICIES
+        for kind in pipeline.measure_kinds(r)
+        if kind != "states"
+    }
     assert {f.name for f in (tiny_run / pipeline.MEASURES).glob("*.json")} == expected
     assert (tiny_run / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu-smoke)")
 
@@ -519,14 +692,16 @@ def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, mo
     out = _shipped_copy(tiny_run, tmp_path / "copy")
     for module, name in NO_SIMULATION:
         monkeypatch.setattr(module, name, _no_simulation)
-    summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
+    summary = pipeline.Pipeline(
+        "cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
+    ).run()
     assert list(summary["stages"]) == list(pipeline.STAGES)
     assert all(s["skipped"] for s in summary["stages"].values())
     # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
     run = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
     with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
         run.run()
-    assert list(run.records) == list(pipeline.STAGES[:pipeline.STAGES.index("D_sparse") + 1])
+    assert list(run.records) == list(pipeline.STAGES[: pipeline.STAGES.index("D_sparse") + 1])
     with pytest.raises(ValueError, match="'Dsparse'"):
         pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, stop_after="Dsparse")
     # A changed policy file reruns what reads it, not what it came from: E replaced by D's policy.
@@ -534,7 +709,7 @@ def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, mo
     changed = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
     with pytest.raises(pipeline.SittingOver, match="before stage F"):
         changed.run()
-    assert list(changed.records) == list(pipeline.STAGES[:pipeline.STAGES.index("F")])
+    assert list(changed.records) == list(pipeline.STAGES[: pipeline.STAGES.index("F")])
     assert all(r["skipped"] for r in changed.records.values())
 
 
@@ -546,11 +721,16 @@ def _run_in_progress(tiny_run, tmp_path) -> Path:
     return tmp_path / "run"
 
 
-def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes(tiny_run, tmp_path):
+def test_stage_report_refuses_unfinished_stages_unknown_experts_missing_files_and_no_episodes(
+    tiny_run, tmp_path
+):
     from experiments import stage_report
 
-    args = stage_report.Args(out=_run_in_progress(tiny_run, tmp_path), preset="cpu-smoke",
-                             stages=("B_rl", "C_mid", "expert:sideways", "B_rl=no/such/policy.npz"))
+    args = stage_report.Args(
+        out=_run_in_progress(tiny_run, tmp_path),
+        preset="cpu-smoke",
+        stages=("B_rl", "C_mid", "expert:sideways", "B_rl=no/such/policy.npz"),
+    )
     with pytest.raises(SystemExit, match=r"\['C_mid', 'expert:sideways', 'B_rl=no/such/policy.npz'\]"):
         stage_report.main(args)
     with pytest.raises(SystemExit, match="--episodes"):
@@ -569,14 +749,21 @@ def test_stage_report_measures_a_policy_file_as_the_named_stage(tiny_run, monkey
     from experiments import stage_report
 
     seen = []
-    monkeypatch.setattr(design, "episodes_at", lambda probe, policy, speeds, batch, steps:
-                        seen.append((policy, np.asarray(speeds), batch, steps)))
+    monkeypatch.setattr(
+        design,
+        "episodes_at",
+        lambda probe, policy, speeds, batch, steps: seen.append((policy, np.asarray(speeds), batch, steps)),
+    )
     monkeypatch.setattr(design, "gait_measures", lambda episodes: {})
-    monkeypatch.setattr(design, "robustness_row", lambda probe, policy, episodes, steps, speeds:
-                        {"speeds": list(speeds), "episodes": episodes})
+    monkeypatch.setattr(
+        design,
+        "robustness_row",
+        lambda probe, policy, episodes, steps, speeds: {"speeds": list(speeds), "episodes": episodes},
+    )
     other = tiny_run / "F" / "policy.npz"  # another policy of the same size
-    result = stage_report.main(stage_report.Args(out=tiny_run, preset="cpu-smoke", stages=("B_rl", f"B_rl={other}"),
-                                                 episodes=2))
+    result = stage_report.main(
+        stage_report.Args(out=tiny_run, preset="cpu-smoke", stages=("B_rl", f"B_rl={other}"), episodes=2)
+    )
     assert list(result["stages"]) == ["B_rl", f"B_rl={other}"]
     assert all(r["robustness"] == {"speeds": [0.0], "episodes": 2} for r in result["stages"].values())
     pad = PRESETS["cpu-smoke"].pad_hidden
@@ -584,9 +771,15 @@ def test_stage_report_measures_a_policy_file_as_the_named_stage(tiny_run, monkey
         expected = networks.pad_policy(networks.load_policy(path)[0], pad)
         for got, want in zip(jax.tree.leaves(policy), jax.tree.leaves(expected)):
             np.testing.assert_array_equal(got, want)
-        assert (batch, steps) == (8, PRESETS["cpu-smoke"].eval_steps) and np.all(speeds == 0.0) and speeds.shape == (8,)
+        assert (
+            (batch, steps) == (8, PRESETS["cpu-smoke"].eval_steps)
+            and np.all(speeds == 0.0)
+            and speeds.shape == (8,)
+        )
     first, second = (jax.tree.leaves(p[0].actor) for p in seen)
-    assert not all(np.array_equal(a, b) for a, b in zip(first, second))  # two different policies were measured
+    assert not all(
+        np.array_equal(a, b) for a, b in zip(first, second)
+    )  # two different policies were measured
 
 
 def test_training_log_of_a_resumed_stage_reads_as_one_run(tmp_path):
@@ -594,14 +787,26 @@ def test_training_log_of_a_resumed_stage_reads_as_one_run(tmp_path):
     ended log length 0. plot_training lays the sittings end to end and leaves those gaps."""
     from experiments import plot_training
 
-    rows = [{"iteration": k, "env_steps": 1000 * k, "wall_s": 2.0 * (k if k <= 30 else k - 30),
-             "reward": 0.5, "episode_length": 0.0 if k in (12, 45) else 20.0 + k, "dass_loss": 0.1, "tracking": 0.8}
-            for k in range(1, 51)]
+    rows = [
+        {
+            "iteration": k,
+            "env_steps": 1000 * k,
+            "wall_s": 2.0 * (k if k <= 30 else k - 30),
+            "reward": 0.5,
+            "episode_length": 0.0 if k in (12, 45) else 20.0 + k,
+            "dass_loss": 0.1,
+            "tracking": 0.8,
+        }
+        for k in range(1, 51)
+    ]
     path = tmp_path / "B_rl" / "metrics.jsonl"
     path.parent.mkdir()
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     log = plot_training.read_log(path)
-    assert plot_training.label_of(path) == "B_rl" and plot_training.label_of(Path("forward-metrics.jsonl")) == "forward"
+    assert (
+        plot_training.label_of(path) == "B_rl"
+        and plot_training.label_of(Path("forward-metrics.jsonl")) == "forward"
+    )
     assert rows[30]["wall_s"] < rows[29]["wall_s"]  # the second sitting's clock restarted
     assert all(b > a for a, b in zip(log["wall_s"], log["wall_s"][1:]))
     assert log["wall_s"][30] == pytest.approx(rows[29]["wall_s"] + rows[30]["wall_s"])
@@ -611,15 +816,31 @@ def test_training_log_of_a_resumed_stage_reads_as_one_run(tmp_path):
     assert plot_training.main(plot_training.Args(logs=(path,), out=tmp_path / "curves.png")).is_file()
 
 
-@pytest.mark.parametrize("argv, named", [(["--num-envs", "0"], "num.envs"), (["--preset", "tpu"], "--preset"),
-                                         (["--reward", "height:x"], "--reward")])
+@pytest.mark.parametrize(
+    "argv, named",
+    [
+        (["--num-envs", "0"], "num.envs"),
+        (["--preset", "tpu"], "--preset"),
+        (["--reward", "height:x"], "--reward"),
+    ],
+)
 def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
     import tyro
 
     from experiments import iterate
 
-    args = tyro.cli(iterate.Args, args=["--previous", str(REPO / pipeline.EXPERTS["in_place"]), "--out",
-                                        str(tmp_path / "it"), "--preset", "cpu", *argv])
+    args = tyro.cli(
+        iterate.Args,
+        args=[
+            "--previous",
+            str(REPO / pipeline.EXPERTS["in_place"]),
+            "--out",
+            str(tmp_path / "it"),
+            "--preset",
+            "cpu",
+            *argv,
+        ],
+    )
     with pytest.raises((ppo.ConfigError, SystemExit), match=named):
         iterate.main(args)
     assert not (tmp_path / "it").exists()  # nothing collected or trained
@@ -671,7 +892,9 @@ def test_guide_gap_of_the_guiding_expert_is_zero_and_of_another_policy_not(tiny_
     assert labelled.sources[0]["states_of"] == "A"
     assert np.mean(np.sum((labelled.action - walked.action) ** 2, axis=-1)) > 1e-4
     # The loss both columns use: each of the 10 motors 1 off gives 10.
-    assert supervised.policy_loss(expert, labelled.obs, labelled.action + 1.0) == pytest.approx(10.0, rel=1e-5)
+    assert supervised.policy_loss(expert, labelled.obs, labelled.action + 1.0) == pytest.approx(
+        10.0, rel=1e-5
+    )
 
 
 def test_guide_gap_names_a_bad_argument_before_collecting(tiny_run, tmp_path):
@@ -695,8 +918,12 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     paper = pipeline.Pipeline("gpu", tmp_path / "paper", SHIPPED_EXPERTS, log=lambda m: None)
     assert all(paper.variant_of(name, it) == it for name in pipeline.STAGES)
     assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - {"relabelling", "dass_weight_final"}
-    gpu_variant = pipeline.Pipeline("gpu-relabel", tmp_path / "gpu-variant", SHIPPED_EXPERTS, log=lambda m: None)
-    assert gpu_variant.variant_of("B_rl", it).relabelling.rounds == 1 and gpu_variant.variant_of("A", it) == it
+    gpu_variant = pipeline.Pipeline(
+        "gpu-relabel", tmp_path / "gpu-variant", SHIPPED_EXPERTS, log=lambda m: None
+    )
+    assert (
+        gpu_variant.variant_of("B_rl", it).relabelling.rounds == 1 and gpu_variant.variant_of("A", it) == it
+    )
     assert gpu_variant.variant_of("F", it).dass_weight_final == 1.0
     assert "relabelling" in gpu_variant.variant_of("C_mid", it).spec()
     assert pipeline.PRESETS["gpu-relabel"] == pipeline.PRESETS["gpu"]
@@ -718,9 +945,13 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     with monkeypatch.context() as m:
         m.setattr(design, "run_stage", compare)
         pipeline.Pipeline("smoke-relabel", out, SHIPPED_EXPERTS, log=lambda m: None).run()
-    assert differ == {"B_rl": ["stage.iteration.relabelling"], "C_mid": ["stage.iteration.relabelling"],
-                      "C_back": ["stage.iteration.relabelling"], "C_fast": ["stage.iteration.relabelling"],
-                      "F": ["stage.iteration.dass_weight_final"]}
+    assert differ == {
+        "B_rl": ["stage.iteration.relabelling"],
+        "C_mid": ["stage.iteration.relabelling"],
+        "C_back": ["stage.iteration.relabelling"],
+        "C_fast": ["stage.iteration.relabelling"],
+        "F": ["stage.iteration.dass_weight_final"],
+    }
     for module, name in NO_SIMULATION:
         monkeypatch.setattr(module, name, _no_simulation)
     variant = pipeline.Pipeline("smoke-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)

@@ -22,7 +22,9 @@ def small_policy(seed=0):
 
 
 def mean_action(policy, obs):
-    return np.asarray(networks.actor_net(policy.hidden).apply(policy.actor, networks.normalize(obs, policy.normalizer)))
+    return np.asarray(
+        networks.actor_net(policy.hidden).apply(policy.actor, networks.normalize(obs, policy.normalizer))
+    )
 
 
 def test_round_trip_keeps_the_function_and_metadata(tmp_path):
@@ -40,7 +42,10 @@ def test_record_metadata_adds_entries_and_keeps_the_weights(tmp_path):
     before = networks.load_policy(path)[1]["checksum"]
     networks.record_metadata(path, evaluation={"falls": 0})
     header = networks.load_policy(path)[1]
-    assert header["checksum"] == before and header["metadata"] == {"command": "test", "evaluation": {"falls": 0}}
+    assert header["checksum"] == before and header["metadata"] == {
+        "command": "test",
+        "evaluation": {"falls": 0},
+    }
 
 
 def _without_header(path):
@@ -55,22 +60,34 @@ BAD = {
     "truncated": (lambda p: p.write_bytes(p.read_bytes()[:200]), "truncated or corrupted"),
     "garbage": (lambda p: p.write_bytes(b"not an npz"), "not a readable dass-mjx policy file"),
     "no header": (lambda p: p.write_bytes(_without_header(p)), "not a readable"),
-    "schema": (lambda p: rewrite(p, lambda h, f: ({**h, "schema": "dass-mjx-policy/9"}, f)),
-               "schema 'dass-mjx-policy/9', expected 'dass-mjx-policy/2'"),
-    "weights changed": (lambda p: rewrite(p, lambda h, f: (h, {**f, "log_std": f["log_std"] + 1.0})),
-                        "checksum mismatch"),
+    "schema": (
+        lambda p: rewrite(p, lambda h, f: ({**h, "schema": "dass-mjx-policy/9"}, f)),
+        "schema 'dass-mjx-policy/9', expected 'dass-mjx-policy/2'",
+    ),
+    "weights changed": (
+        lambda p: rewrite(p, lambda h, f: (h, {**f, "log_std": f["log_std"] + 1.0})),
+        "checksum mismatch",
+    ),
     # Schema 2: the checksum covers the header settings and the training config too.
     "hidden edited": (lambda p: rewrite(p, lambda h, f: ({**h, "hidden": [8, 4]}, f)), "checksum mismatch"),
     "obs_clip edited": (lambda p: rewrite(p, lambda h, f: ({**h, "obs_clip": 5.0}, f)), "checksum mismatch"),
-    "gaits edited": (lambda p: rewrite(p, lambda h, f: (_with_env(h, gaits=["backward"]), f)), "checksum mismatch"),
-    "control_dt edited": (lambda p: rewrite(p, lambda h, f: (_with_env(h, control_dt=0.02), f)),
-                          "checksum mismatch"),
+    "gaits edited": (
+        lambda p: rewrite(p, lambda h, f: (_with_env(h, gaits=["backward"]), f)),
+        "checksum mismatch",
+    ),
+    "control_dt edited": (
+        lambda p: rewrite(p, lambda h, f: (_with_env(h, control_dt=0.02), f)),
+        "checksum mismatch",
+    ),
 }
 
 
 def _with_env(header, **env):
     config = header["metadata"]["config"]
-    return {**header, "metadata": {**header["metadata"], "config": {**config, "env": {**config["env"], **env}}}}
+    return {
+        **header,
+        "metadata": {**header["metadata"], "config": {**config, "env": {**config["env"], **env}}},
+    }
 
 
 @pytest.mark.parametrize("case", sorted(BAD))
@@ -100,9 +117,13 @@ def test_evaluating_a_student_asks_for_its_gaits(tmp_path):
     _, header = networks.load_policy(path)
     with pytest.raises(SystemExit, match="--gaits"):
         evaluate.env_config_of(header, evaluate.Args(policy=path))
-    cfg = evaluate.env_config_of(header, evaluate.Args(policy=path, gaits=("in_place",), speed_range=(0.0, 0.0)))
+    cfg = evaluate.env_config_of(
+        header, evaluate.Args(policy=path, gaits=("in_place",), speed_range=(0.0, 0.0))
+    )
     assert cfg.gaits == ("in_place",) and tuple(cfg.speed_range) == (0.0, 0.0)
-    expert = networks.load_policy(Path(__file__).resolve().parents[1] / "dass_mjx/data/experts/backward.npz")[1]
+    expert = networks.load_policy(Path(__file__).resolve().parents[1] / "dass_mjx/data/experts/backward.npz")[
+        1
+    ]
     assert evaluate.env_config_of(expert, evaluate.Args(policy=path)).gaits == ("backward",)
 
 
@@ -116,14 +137,24 @@ def test_provenance_changes_keep_the_checksum_behaviour_changes_do_not(tmp_path)
     policy = small_policy()
     meta = {"command": "a", "config": {"env": {"gaits": ["forward"]}}}
     base = networks.load_policy(networks.save_policy(tmp_path / "a.npz", policy, meta))[1]
-    notes = networks.load_policy(networks.save_policy(tmp_path / "b.npz", policy, {**meta, "command": "b",
-                                                                                   "evaluation": {"falls": 3}}))[1]
-    other_env = networks.load_policy(networks.save_policy(tmp_path / "c.npz", policy,
-                                                          {**meta, "config": {"env": {"gaits": ["backward"]}}}))[1]
+    notes = networks.load_policy(
+        networks.save_policy(tmp_path / "b.npz", policy, {**meta, "command": "b", "evaluation": {"falls": 3}})
+    )[1]
+    other_env = networks.load_policy(
+        networks.save_policy(tmp_path / "c.npz", policy, {**meta, "config": {"env": {"gaits": ["backward"]}}})
+    )[1]
     assert base["schema"] == networks.POLICY_SCHEMA == "dass-mjx-policy/2"
     assert notes["checksum"] == base["checksum"] != other_env["checksum"]
-    assert set(networks.behaviour_fields(base)) == {"schema", "hidden", "activation", "out", "obs_size",
-                                                    "action_size", "obs_clip", "config"}
+    assert set(networks.behaviour_fields(base)) == {
+        "schema",
+        "hidden",
+        "activation",
+        "out",
+        "obs_size",
+        "action_size",
+        "obs_clip",
+        "config",
+    }
 
 
 def _set(name, value):
@@ -132,30 +163,49 @@ def _set(name, value):
 
 def _refresh_checksum(mutate):
     """Damage the contents, then give the file a valid checksum: only the content checks can catch it."""
+
     def apply(header, flat):
         header, flat = mutate(header, flat)
         return {**header, "checksum": networks.policy_checksum(flat, header)}, flat
+
     return apply
 
 
 CONTENT = {
-    "NaN weight": (_set("actor/params/hidden_0/kernel", lambda k: np.where(np.arange(k.size).reshape(k.shape) == 3,
-                                                                           np.nan, k).astype(k.dtype)),
-                   r"array actor/params/hidden_0/kernel has 1 non-finite values"),
+    "NaN weight": (
+        _set(
+            "actor/params/hidden_0/kernel",
+            lambda k: np.where(np.arange(k.size).reshape(k.shape) == 3, np.nan, k).astype(k.dtype),
+        ),
+        r"array actor/params/hidden_0/kernel has 1 non-finite values",
+    ),
     "inf log_std": (_set("log_std", lambda a: np.full_like(a, np.inf)), "array log_std has 10 non-finite"),
-    "zero obs_std": (_set("obs_std", lambda a: np.where(np.arange(a.size) == 7, 0.0, a).astype(a.dtype)),
-                     r"array obs_std has values <= 0 at \[7\]"),
+    "zero obs_std": (
+        _set("obs_std", lambda a: np.where(np.arange(a.size) == 7, 0.0, a).astype(a.dtype)),
+        r"array obs_std has values <= 0 at \[7\]",
+    ),
     "negative obs_std": (_set("obs_std", lambda a: -a), r"array obs_std has values <= 0 at \[0, 1,"),
-    "wrong shape": (_set("actor/params/out/bias", lambda a: a[:9]),
-                    r"array actor/params/out/bias has shape \(9,\), the header says \(10,\)"),
-    "missing array": (lambda h, f: (h, {k: v for k, v in f.items() if k != "obs_mean"}),
-                      r"array obs_mean is missing \(expected shape \(85,\)\)"),
-    "hidden unlike the arrays": (lambda h, f: ({**h, "hidden": [8, 6]}, f),
-                                 r"array actor/params/hidden_1/kernel has shape \(8, 8\), the header says \(8, 6\)"),
-    "extra layer": (lambda h, f: (h, {**f, "actor/params/hidden_2/bias": np.zeros(8, np.float32)}),
-                    r"arrays \['actor/params/hidden_2/bias'\] are not part of a policy of hidden sizes \[8, 8\]"),
+    "wrong shape": (
+        _set("actor/params/out/bias", lambda a: a[:9]),
+        r"array actor/params/out/bias has shape \(9,\), the header says \(10,\)",
+    ),
+    "missing array": (
+        lambda h, f: (h, {k: v for k, v in f.items() if k != "obs_mean"}),
+        r"array obs_mean is missing \(expected shape \(85,\)\)",
+    ),
+    "hidden unlike the arrays": (
+        lambda h, f: ({**h, "hidden": [8, 6]}, f),
+        r"array actor/params/hidden_1/kernel has shape \(8, 8\), the header says \(8, 6\)",
+    ),
+    "extra layer": (
+        lambda h, f: (h, {**f, "actor/params/hidden_2/bias": np.zeros(8, np.float32)}),
+        r"arrays \['actor/params/hidden_2/bias'\] are not part of a policy of hidden sizes \[8, 8\]",
+    ),
     "obs_clip": (lambda h, f: ({**h, "obs_clip": 5.0}, f), "header obs_clip is 5.0, this code runs 10.0"),
-    "activation": (lambda h, f: ({**h, "activation": "tanh"}, f), "header activation is 'tanh', this code runs 'relu'"),
+    "activation": (
+        lambda h, f: ({**h, "activation": "tanh"}, f),
+        "header activation is 'tanh', this code runs 'relu'",
+    ),
 }
 
 

@@ -14,13 +14,25 @@ from dass_mjx import population, ppo, train
 # against (the persistent cache keeps it between the files)
 CFG = train.TrainConfig(
     env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
-    ppo=ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, update_epochs=1, actor_hidden=(16,),
-                      critic_hidden=(16,)),
-    iterations=2, checkpoint_every=1, eval_every=0)
+    ppo=ppo.PPOConfig(
+        num_envs=4,
+        unroll_length=4,
+        num_minibatches=2,
+        update_epochs=1,
+        actor_hidden=(16,),
+        critic_hidden=(16,),
+    ),
+    iterations=2,
+    checkpoint_every=1,
+    eval_every=0,
+)
 MEMBERS = (
     population.Member(seed=0, hparams=(("actor_lr", 3e-4),)),
-    population.Member(seed=1, hparams=(("actor_lr", 1e-3), ("gamma", 0.95)),
-                      env=(("reward", (("tracking", 0.5), ("stable_pelvis", 0.5))), ("min_reward", 0.2))),
+    population.Member(
+        seed=1,
+        hparams=(("actor_lr", 1e-3), ("gamma", 0.95)),
+        env=(("reward", (("tracking", 0.5), ("stable_pelvis", 0.5))), ("min_reward", 0.2)),
+    ),
 )
 
 
@@ -34,7 +46,9 @@ def _alone(m: population.Member, iterations: int):
     step = train.jitted_iteration(CFG.ppo, mesh)
     dass = train.put(ppo.DassData.empty(), replicated)
     for it in range(iterations):
-        hp = train.put(ppo.HParams.of(CFG.ppo, dass_weight=CFG.dass_weight_at(it), **dict(m.hparams)), replicated)
+        hp = train.put(
+            ppo.HParams.of(CFG.ppo, dass_weight=CFG.dass_weight_at(it), **dict(m.hparams)), replicated
+        )
         ts, metrics = step(params, hp, ts, dass)
     return ts, metrics
 
@@ -46,32 +60,43 @@ def test_each_member_equals_its_own_run_and_the_sweep_compiles_once():
     for i, m in enumerate(MEMBERS):
         alone, metrics = _alone(m, CFG.iterations)
         mine = population.member(ts, i)
-        for a, b in zip(jax.tree.leaves((alone.actor, alone.critic, alone.log_std)),
-                        jax.tree.leaves((mine.actor, mine.critic, mine.log_std))):
+        for a, b in zip(
+            jax.tree.leaves((alone.actor, alone.critic, alone.log_std)),
+            jax.tree.leaves((mine.actor, mine.critic, mine.log_std)),
+        ):
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
         assert histories[i][-1]["iteration"] == 2 and not histories[i][-1]["diverged"]
         np.testing.assert_allclose(histories[i][-1]["loss"], float(metrics["loss"]), rtol=1e-4, atol=1e-5)
     # the members differ: their actors are not the same network
-    assert not np.allclose(jax.tree.leaves(population.member(ts, 0).actor)[0],
-                           jax.tree.leaves(population.member(ts, 1).actor)[0])
+    assert not np.allclose(
+        jax.tree.leaves(population.member(ts, 0).actor)[0], jax.tree.leaves(population.member(ts, 1).actor)[0]
+    )
 
 
-@pytest.mark.parametrize("members, named", [
-    ((), "at least one member"),
-    ((population.Member(hparams=(("num_envs", 8),)),), "'num_envs' is not a traced hyperparameter"),
-    ((population.Member(hparams=(("actor_lr", float("nan")),)),), "actor_lr = nan is not finite"),
-    ((population.Member(env=(("gaits", ("backward",)),)),), "'gaits' shapes the program"),
-])
+@pytest.mark.parametrize(
+    "members, named",
+    [
+        ((), "at least one member"),
+        ((population.Member(hparams=(("num_envs", 8),)),), "'num_envs' is not a traced hyperparameter"),
+        ((population.Member(hparams=(("actor_lr", float("nan")),)),), "actor_lr = nan is not finite"),
+        ((population.Member(env=(("gaits", ("backward",)),)),), "'gaits' shapes the program"),
+    ],
+)
 def test_a_bad_population_is_named_before_compiling(members, named):
     with pytest.raises(ppo.ConfigError, match=named):
         population.check_members(members)
 
 
-@pytest.mark.parametrize("changes, named", [
-    ({"seeds": ()}, "--seeds needs at least one value"), ({"actor_lr": (0.0,)}, "--actor-lr must be > 0"),
-    ({"speed_weight": (1.5,)}, "--speed-weight must be within"), ({"iterations": 0}, "--iterations must be > 0"),
-    ({"speed_weight": (float("nan"),)}, "--speed-weight must be finite"),
-])
+@pytest.mark.parametrize(
+    "changes, named",
+    [
+        ({"seeds": ()}, "--seeds needs at least one value"),
+        ({"actor_lr": (0.0,)}, "--actor-lr must be > 0"),
+        ({"speed_weight": (1.5,)}, "--speed-weight must be within"),
+        ({"iterations": 0}, "--iterations must be > 0"),
+        ({"speed_weight": (float("nan"),)}, "--speed-weight must be finite"),
+    ],
+)
 def test_the_sweep_refuses_bad_flags_before_compiling(changes, named):
     from experiments import sweep
 
@@ -85,4 +110,9 @@ def test_a_sweep_member_mixes_the_speed_term_into_its_reward():
     assert sweep.reward_with_speed((("tracking", 1.0),), 0.25) == (("tracking", 0.75), ("speed", 0.25))
     assert sweep.reward_with_speed((("tracking", 1.0),), 0.0) == (("tracking", 1.0),)
     members = sweep.members_of(sweep.Args(seeds=(7, 8), actor_lr=(2e-4, 6e-4)), (("tracking", 1.0),))
-    assert [(m.seed, dict(m.hparams)["actor_lr"]) for m in members] == [(7, 2e-4), (7, 6e-4), (8, 2e-4), (8, 6e-4)]
+    assert [(m.seed, dict(m.hparams)["actor_lr"]) for m in members] == [
+        (7, 2e-4),
+        (7, 6e-4),
+        (8, 2e-4),
+        (8, 6e-4),
+    ]

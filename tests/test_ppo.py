@@ -17,11 +17,21 @@ def test_gae_matches_a_plain_loop():
     T, N = 6, 3
     rng = np.random.default_rng(0)
     reward, value = rng.normal(size=(T, N)).astype(np.float32), rng.normal(size=(T, N)).astype(np.float32)
-    done = np.zeros((T, N), bool); done[2, 0] = True; done[4, 1] = True
-    trunc = np.zeros((T, N), bool); trunc[4, 1] = True
+    done = np.zeros((T, N), bool)
+    done[2, 0] = True
+    done[4, 1] = True
+    trunc = np.zeros((T, N), bool)
+    trunc[4, 1] = True
     last = rng.normal(size=N).astype(np.float32)
-    tr = ppo.Transition(obs=None, action=None, log_prob=None, value=jp.asarray(value), reward=jp.asarray(reward),
-                        done=jp.asarray(done), truncated=jp.asarray(trunc))
+    tr = ppo.Transition(
+        obs=None,
+        action=None,
+        log_prob=None,
+        value=jp.asarray(value),
+        reward=jp.asarray(reward),
+        done=jp.asarray(done),
+        truncated=jp.asarray(trunc),
+    )
     adv, target = ppo.gae(ppo.HParams.of(cfg), tr, jp.asarray(last))
     expected = np.zeros((T, N))
     for n in range(N):
@@ -30,7 +40,12 @@ def test_gae_matches_a_plain_loop():
             nxt = last[n] if t == T - 1 else value[t + 1, n]
             if done[t, n]:
                 nxt = value[t, n] if trunc[t, n] else 0.0
-            a = reward[t, n] + cfg.gamma * nxt - value[t, n] + cfg.gamma * cfg.gae_lambda * (1 - done[t, n]) * a
+            a = (
+                reward[t, n]
+                + cfg.gamma * nxt
+                - value[t, n]
+                + cfg.gamma * cfg.gae_lambda * (1 - done[t, n]) * a
+            )
             expected[t, n] = a
     np.testing.assert_allclose(np.asarray(adv), expected, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(target), expected + value, rtol=1e-5, atol=1e-5)
@@ -46,8 +61,13 @@ def _loss_setup(**cfg_changes):
     norm = networks.fitted_normalizer(obs)
     mean = networks.actor_net(cfg.actor_hidden).apply(actor, networks.normalize(obs, norm))
     action = mean + 0.1 * jax.random.normal(jax.random.fold_in(k, 2), mean.shape)
-    mb = {"obs": obs, "action": action, "log_prob": ppo.gaussian_log_prob(action, mean, log_std),
-          "advantage": jax.random.normal(jax.random.fold_in(k, 3), (32,)), "target": jp.zeros(32)}
+    mb = {
+        "obs": obs,
+        "action": action,
+        "log_prob": ppo.gaussian_log_prob(action, mean, log_std),
+        "advantage": jax.random.normal(jax.random.fold_in(k, 3), (32,)),
+        "target": jp.zeros(32),
+    }
     dass = ppo.DassData(obs[:8], jp.zeros((8, 10)), jp.int32(8))
     return cfg, (actor, log_std), critic, norm, mb, dass
 
@@ -85,12 +105,15 @@ def test_one_loss_for_ppo_dass_and_imitation():
     assert all(float(jp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g_critic))
 
 
-@pytest.mark.parametrize("change, match", [
-    (dict(num_envs=10, unroll_length=3, num_minibatches=4), "must divide the batch"),
-    (dict(actor_lr=-1e-3), "actor_lr must be > 0"),
-    (dict(rl_weight=0.0, dass_weight=0.0), "nothing to learn"),
-    (dict(gamma=1.5), "gamma"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(num_envs=10, unroll_length=3, num_minibatches=4), "must divide the batch"),
+        (dict(actor_lr=-1e-3), "actor_lr must be > 0"),
+        (dict(rl_weight=0.0, dass_weight=0.0), "nothing to learn"),
+        (dict(gamma=1.5), "gamma"),
+    ],
+)
 def test_bad_hyperparameters_fail_before_compile(change, match):
     with pytest.raises(ppo.ConfigError, match=match):
         dataclasses.replace(ppo.PPOConfig(), **change).validate()
@@ -109,9 +132,17 @@ def test_unknown_preset_and_expert():
 
 TINY = train.TrainConfig(
     env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
-    ppo=ppo.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, update_epochs=1, actor_hidden=(16,),
-                      critic_hidden=(16,)),
-    iterations=3, checkpoint_every=1, eval_every=0,
+    ppo=ppo.PPOConfig(
+        num_envs=4,
+        unroll_length=4,
+        num_minibatches=2,
+        update_epochs=1,
+        actor_hidden=(16,),
+        critic_hidden=(16,),
+    ),
+    iterations=3,
+    checkpoint_every=1,
+    eval_every=0,
 )
 
 
@@ -140,22 +171,32 @@ def test_portable_checkpoint_leaves_out_the_env_state(tmp_path):
     template = ppo.init(cfg.ppo, env_lib.make_params(cfg.env), jax.random.PRNGKey(123))
     restored = train.Run(cfg, tmp_path / "portable", resume=True).restore(template)
     assert int(restored.iteration) == 2
-    for a, b in zip(jax.tree.leaves((ts.actor, ts.critic, ts.actor_opt, ts.normalizer)),
-                    jax.tree.leaves((restored.actor, restored.critic, restored.actor_opt, restored.normalizer))):
+    for a, b in zip(
+        jax.tree.leaves((ts.actor, ts.critic, ts.actor_opt, ts.normalizer)),
+        jax.tree.leaves((restored.actor, restored.critic, restored.actor_opt, restored.normalizer)),
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(restored.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
+    np.testing.assert_array_equal(
+        np.asarray(restored.env_state.data.qpos), np.asarray(template.env_state.data.qpos)
+    )
     assert not np.array_equal(np.asarray(ts.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
     # Resuming training spreads the fresh episodes over the episode length, so they do not all reach
     # the time limit (and restart) together (a full checkpoint resumes its env state as saved: the
     # split-run test above).
     resumed = train.restore_for_training(train.Run(cfg, tmp_path / "portable", resume=True), template)
     counts = np.asarray(resumed.env_state.step_count)
-    assert np.all(template.env_state.step_count == 0) and counts.min() >= 0 and counts.max() < cfg.env.max_steps
+    assert (
+        np.all(template.env_state.step_count == 0) and counts.min() >= 0 and counts.max() < cfg.env.max_steps
+    )
     assert len(set(counts.tolist())) > 1
-    np.testing.assert_array_equal(np.asarray(resumed.env_state.data.qpos), np.asarray(template.env_state.data.qpos))
+    np.testing.assert_array_equal(
+        np.asarray(resumed.env_state.data.qpos), np.asarray(template.env_state.data.qpos)
+    )
+
     # Same jit signature as a fresh state (dtypes, weak types): a resumed run reuses the compiled step.
     def signature(tree):
         return [(a.shape, a.dtype, a.weak_type) for a in map(jax.typeof, jax.tree.leaves(tree))]
+
     assert signature(resumed) == signature(template)
 
 
@@ -187,8 +228,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
     after_a = _cache_size(TINY)
     assert after_a - before <= 1  # the second and third iterations compiled nothing new
 
-    env_b = dataclasses.replace(TINY.env, reward=(("tracking", 0.75), ("speed", 0.25)), min_reward=0.2,
-                                speeds=(0.0,))
+    env_b = dataclasses.replace(
+        TINY.env, reward=(("tracking", 0.75), ("speed", 0.25)), min_reward=0.2, speeds=(0.0,)
+    )
     ppo_b = dataclasses.replace(TINY.ppo, actor_lr=6e-4, critic_lr=3e-3, gamma=0.95, dass_weight=3.0)
     cfg_b = dataclasses.replace(TINY, env=env_b, ppo=ppo_b, iterations=2, dass_weight_final=1.0)
     obs = jax.random.normal(jax.random.PRNGKey(5), (24, env_lib.OBS_SIZE))
@@ -202,7 +244,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
 
     ts_b, hist_b = train.train(cfg_b, tmp_path / "b", dass=guide, progress=False, dass_hook=grow)
     mesh = train.make_mesh(None)
-    assert train.jitted_iteration(ppo_b, mesh) is train.jitted_iteration(TINY.ppo, mesh)  # one jitted function
+    assert train.jitted_iteration(ppo_b, mesh) is train.jitted_iteration(
+        TINY.ppo, mesh
+    )  # one jitted function
     assert _cache_size(TINY) == after_a  # and one compiled program in it
     assert hook_calls == [1] and [h["dass_weight"] for h in hist_b] == pytest.approx([3.0, 1.0])
 
@@ -221,12 +265,19 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
 def test_init_has_no_weakly_typed_leaves():
     """The iteration's outputs are strongly typed; a weak input leaf would compile a second program."""
     ts = ppo.init(TINY.ppo, env_lib.make_params(TINY.env), jax.random.PRNGKey(0))
-    weak = [jax.tree_util.keystr(p) for p, x in jax.tree_util.tree_flatten_with_path(ts)[0] if jax.typeof(x).weak_type]
+    weak = [
+        jax.tree_util.keystr(p)
+        for p, x in jax.tree_util.tree_flatten_with_path(ts)[0]
+        if jax.typeof(x).weak_type
+    ]
     assert weak == []
 
 
 def test_dass_buffer_pads_to_a_shared_capacity_and_samples_only_valid_rows():
-    small, large = ppo.DassData.padded(jp.ones((3, 4)), jp.ones((3, 2))), ppo.DassData.padded(jp.ones((900, 4)), jp.ones((900, 2)))
+    small, large = (
+        ppo.DassData.padded(jp.ones((3, 4)), jp.ones((3, 2))),
+        ppo.DassData.padded(jp.ones((900, 4)), jp.ones((900, 2))),
+    )
     assert small.obs.shape == large.obs.shape == (ppo.MIN_DASS_CAPACITY, 4) and int(small.count) == 3
     assert ppo.dass_capacity(ppo.MIN_DASS_CAPACITY + 1) == 2 * ppo.MIN_DASS_CAPACITY
     assert float(small.obs[3:].sum()) == 0.0 and float(small.obs[:3].sum()) == 12.0
@@ -235,8 +286,9 @@ def test_dass_buffer_pads_to_a_shared_capacity_and_samples_only_valid_rows():
 
 
 def test_guide_weight_schedule_is_linear_and_validated():
-    cfg = dataclasses.replace(TINY, iterations=5, ppo=dataclasses.replace(TINY.ppo, dass_weight=10.0),
-                              dass_weight_final=2.0)
+    cfg = dataclasses.replace(
+        TINY, iterations=5, ppo=dataclasses.replace(TINY.ppo, dass_weight=10.0), dass_weight_final=2.0
+    )
     assert [cfg.dass_weight_at(i) for i in range(5)] == pytest.approx([10.0, 8.0, 6.0, 4.0, 2.0])
     assert dataclasses.replace(cfg, dass_weight_final=None).dass_weight_at(3) == 10.0
     with pytest.raises(ppo.ConfigError, match="dass_weight_final"):

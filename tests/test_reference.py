@@ -172,9 +172,16 @@ def test_authors_round_trip(tmp_path):
 
 def _write_npz(path, **overrides):
     traj = gait("in_place")
-    arrays = dict(schema=np.array(ref.SCHEMA), schema_version=np.array(ref.SCHEMA_VERSION),
-                  name=np.array("x"), design_speed=np.array(0.0), dt=np.array(traj.dt),
-                  qpos=traj.qpos, qvel=traj.qvel, metadata=np.array("{}"))
+    arrays = dict(
+        schema=np.array(ref.SCHEMA),
+        schema_version=np.array(ref.SCHEMA_VERSION),
+        name=np.array("x"),
+        design_speed=np.array(0.0),
+        dt=np.array(traj.dt),
+        qpos=traj.qpos,
+        qvel=traj.qvel,
+        metadata=np.array("{}"),
+    )
     arrays.update(overrides)
     arrays = {k: v for k, v in arrays.items() if v is not None}
     with open(path, "wb") as f:

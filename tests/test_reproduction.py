@@ -25,18 +25,32 @@ def test_the_readable_page_is_generated_from_the_table():
     assert (rep.ROOT / "docs/reproduction.md").read_text() == rep.markdown(table) + "\n"
 
 
-@pytest.mark.parametrize("expression, holds", [
-    ("a >= 0.9 * b", False), ("a >= 0.6 * b", True), ("a < b", True), ("0 < a <= b", True), ("a > b or abs(c) <= 1", True),
-    ("not a > b and max(a, c) == a", True), ("min(a, b) - c > 3", False),
-])
+@pytest.mark.parametrize(
+    "expression, holds",
+    [
+        ("a >= 0.9 * b", False),
+        ("a >= 0.6 * b", True),
+        ("a < b", True),
+        ("0 < a <= b", True),
+        ("a > b or abs(c) <= 1", True),
+        ("not a > b and max(a, c) == a", True),
+        ("min(a, b) - c > 3", False),
+    ],
+)
 def test_thresholds_compare_named_figures(expression, holds):
     assert rep.evaluate_threshold(expression, {"a": 2.0, "b": 3.0, "c": -1.0}) is holds
 
 
-@pytest.mark.parametrize("expression, named", [
-    ("a >= d", "'d'"), ("__import__('os')", "not allowed"), ("a + b", "not true or false"),
-    ("a >=", "not an expression"), ("a.real > 1", "not allowed"),
-])
+@pytest.mark.parametrize(
+    "expression, named",
+    [
+        ("a >= d", "'d'"),
+        ("__import__('os')", "not allowed"),
+        ("a + b", "not true or false"),
+        ("a >=", "not an expression"),
+        ("a.real > 1", "not allowed"),
+    ],
+)
 def test_a_bad_threshold_is_named(expression, named):
     with pytest.raises(rep.ReproductionError, match=named):
         rep.evaluate_threshold(expression, {"a": 2.0, "b": 3.0})
@@ -75,9 +89,17 @@ def _knee_dataset(angle_noise: float, n: int = 560):
     knee = cm.MOTOR_NAMES.index("left-knee")
     obs[:, dass_figure.MOTOR_POS + knee] = np.sin(phase / 4) + angle_noise * rng.standard_normal(n)
     obs[:, dass_figure.MOTOR_VEL + knee] = np.cos(phase / 4)
-    return dass.make_dataset([{"env": {"mirror": True}}], obs=obs, action=np.zeros((n, 10)), speed=np.zeros(n),
-                             phase=phase, episode=np.zeros(n), step=np.arange(n), episode_fell=np.zeros(n, bool),
-                             source=np.zeros(n))
+    return dass.make_dataset(
+        [{"env": {"mirror": True}}],
+        obs=obs,
+        action=np.zeros((n, 10)),
+        speed=np.zeros(n),
+        phase=phase,
+        episode=np.zeros(n),
+        step=np.arange(n),
+        episode_fell=np.zeros(n, bool),
+        source=np.zeros(n),
+    )
 
 
 def test_figure4_spread_measures_distance_from_the_limit_cycle():

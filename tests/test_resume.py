@@ -60,7 +60,9 @@ def only_inside(run_dir: Path, monkeypatch):
     neighbour.mkdir(exist_ok=True)
     (neighbour / "metrics.jsonl").write_text('{"iteration": 1}\n')
     (neighbour / f".metrics.jsonl.{_dead_pid()}.tmp").write_text("{")
-    (root / f".config.json.{_dead_pid()}.tmp").write_text("not the run's")  # config.json's name, another folder
+    (root / f".config.json.{_dead_pid()}.tmp").write_text(
+        "not the run's"
+    )  # config.json's name, another folder
     monkeypatch.chdir(root)
     before = _snapshot(root, run_dir)
     yield
@@ -88,13 +90,16 @@ def _assert_as_uninterrupted(runs, run_dir: Path, ts=None):
     for key in ("loss", "reward", "surrogate", "value_loss"):
         assert [r[key] for r in logged] == [r[key] for r in runs["history"]], key
     if ts is not None:
-        for a, b in zip(jax.tree.leaves((runs["ts"].actor, runs["ts"].critic, runs["ts"].normalizer)),
-                        jax.tree.leaves((ts.actor, ts.critic, ts.normalizer))):
+        for a, b in zip(
+            jax.tree.leaves((runs["ts"].actor, runs["ts"].critic, runs["ts"].normalizer)),
+            jax.tree.leaves((ts.actor, ts.critic, ts.normalizer)),
+        ):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def _killed_before_a_checkpoint(run_dir: Path):
     """A run killed after logging iterations 1 and 2, before its first checkpoint."""
+
     def kill(ts, record):
         if record["iteration"] == 2:
             raise Killed
@@ -148,9 +153,14 @@ def test_a_metrics_line_cut_short_at_the_end_is_skipped(runs, tmp_path, monkeypa
     _assert_as_uninterrupted(runs, run_dir, ts)
 
 
-@pytest.mark.parametrize("bad, error", [("{not json", r"metrics\.jsonl, line 1: not JSON"),
-                                        ("[1, 2]", r"metrics\.jsonl, line 1: not a metrics record"),
-                                        ('{"iteration": "1"}', r"metrics\.jsonl, line 1: not a metrics record")])
+@pytest.mark.parametrize(
+    "bad, error",
+    [
+        ("{not json", r"metrics\.jsonl, line 1: not JSON"),
+        ("[1, 2]", r"metrics\.jsonl, line 1: not a metrics record"),
+        ('{"iteration": "1"}', r"metrics\.jsonl, line 1: not a metrics record"),
+    ],
+)
 def test_a_damaged_metrics_line_in_the_middle_names_file_and_line(runs, tmp_path, monkeypatch, bad, error):
     run_dir = _copy_part(runs, tmp_path)
     lines = (run_dir / "metrics.jsonl").read_text().splitlines()
@@ -179,8 +189,12 @@ def test_no_intact_checkpoint_is_an_error_naming_the_folder(runs, tmp_path, monk
     run_dir = _copy_part(runs, tmp_path)
     for step in ("1", "2"):
         _damage(run_dir / "checkpoints" / step)
-    with only_inside(run_dir, monkeypatch), pytest.raises(
-            train.RunDirectoryError, match=f"no intact checkpoint in {run_dir / 'checkpoints'}: every one"):
+    with (
+        only_inside(run_dir, monkeypatch),
+        pytest.raises(
+            train.RunDirectoryError, match=f"no intact checkpoint in {run_dir / 'checkpoints'}: every one"
+        ),
+    ):
         train.train(FULL, run_dir, resume=True, progress=False)
     assert _iterations(run_dir) == [1, 2]
 
@@ -197,12 +211,18 @@ def test_clocks_continue_across_a_resume(runs, tmp_path, monkeypatch):
     assert history[-1]["eval_s_total"] == last["eval_s_total"] == 0.0
 
 
-@pytest.mark.parametrize("text, error", [
-    ("{not json", r"config\.json: not JSON"),
-    ("[1, 2]", r"config\.json: a JSON list, not an object"),
-    ('{"name": "another tool"}', r"config\.json: missing fields \['env', 'ppo', 'seed'"),
-    ('{"env": 3, "ppo": {}, "seed": 0}', r"config\.json: field env is not a JSON object; missing fields \['ppo\.num_envs'"),
-])
+@pytest.mark.parametrize(
+    "text, error",
+    [
+        ("{not json", r"config\.json: not JSON"),
+        ("[1, 2]", r"config\.json: a JSON list, not an object"),
+        ('{"name": "another tool"}', r"config\.json: missing fields \['env', 'ppo', 'seed'"),
+        (
+            '{"env": 3, "ppo": {}, "seed": 0}',
+            r"config\.json: field env is not a JSON object; missing fields \['ppo\.num_envs'",
+        ),
+    ],
+)
 def test_a_corrupt_or_foreign_config_names_the_file(tmp_path, monkeypatch, text, error):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -211,7 +231,9 @@ def test_a_corrupt_or_foreign_config_names_the_file(tmp_path, monkeypatch, text,
         for resume in (False, True):
             with pytest.raises(train.RunDirectoryError, match=error):
                 train.train(FULL, run_dir, resume=resume, progress=False)
-    assert (run_dir / "config.json").read_text() == text and sorted(p.name for p in run_dir.iterdir()) == ["config.json"]
+    assert (run_dir / "config.json").read_text() == text and sorted(p.name for p in run_dir.iterdir()) == [
+        "config.json"
+    ]
 
 
 def test_atomic_writes_remove_the_temporary_files_of_killed_writes(tmp_path):
@@ -221,26 +243,41 @@ def test_atomic_writes_remove_the_temporary_files_of_killed_writes(tmp_path):
     from dass_mjx.env import OBS_SIZE
 
     actor = networks.actor_net((8,)).init(jax.random.PRNGKey(0), jp.zeros((1, OBS_SIZE)))
-    policy = networks.Policy(actor, networks.fitted_normalizer(np.ones((4, OBS_SIZE), np.float32)),
-                             jp.full((10,), -2.0), (8,))
+    policy = networks.Policy(
+        actor, networks.fitted_normalizer(np.ones((4, OBS_SIZE), np.float32)), jp.full((10,), -2.0), (8,)
+    )
     n = 4
-    dataset = dass.make_dataset([{"expert": "test"}], obs=np.zeros((n, OBS_SIZE)), action=np.zeros((n, 10)),
-                                speed=np.zeros(n), phase=np.arange(n), episode=np.zeros(n), step=np.arange(n),
-                                episode_fell=np.zeros(n, bool), source=np.zeros(n))
-    writers = {"notes.json": lambda p: provenance.write_text_atomic(p, "{}"),
-               "policy.onnx": lambda p: provenance.write_bytes_atomic(p, b"onnx"),
-               "policy.npz": lambda p: networks.save_policy(p, policy),
-               "guide.npz": lambda p: dass.save_dataset(p, dataset)}
+    dataset = dass.make_dataset(
+        [{"expert": "test"}],
+        obs=np.zeros((n, OBS_SIZE)),
+        action=np.zeros((n, 10)),
+        speed=np.zeros(n),
+        phase=np.arange(n),
+        episode=np.zeros(n),
+        step=np.arange(n),
+        episode_fell=np.zeros(n, bool),
+        source=np.zeros(n),
+    )
+    writers = {
+        "notes.json": lambda p: provenance.write_text_atomic(p, "{}"),
+        "policy.onnx": lambda p: provenance.write_bytes_atomic(p, b"onnx"),
+        "policy.npz": lambda p: networks.save_policy(p, policy),
+        "guide.npz": lambda p: dass.save_dataset(p, dataset),
+    }
     out = tmp_path / "out"
     out.mkdir()
     live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
         for name, write in writers.items():
             stale = [out / f".{name}.{_dead_pid()}.tmp", out / f".{name}.{os.getpid()}.tmp"]
-            kept = [out / f".{name}.{live.pid}.tmp",  # a write in progress
-                    out / f".{name}.x{_dead_pid()}.tmp", out / f".{name}.{_dead_pid()}.tmp.keep",
-                    out / f".{name}.1.{_dead_pid()}.tmp",  # of the path name.1
-                    out / f".other-{name}.{_dead_pid()}.tmp", out / f"{name}.{_dead_pid()}.tmp"]
+            kept = [
+                out / f".{name}.{live.pid}.tmp",  # a write in progress
+                out / f".{name}.x{_dead_pid()}.tmp",
+                out / f".{name}.{_dead_pid()}.tmp.keep",
+                out / f".{name}.1.{_dead_pid()}.tmp",  # of the path name.1
+                out / f".other-{name}.{_dead_pid()}.tmp",
+                out / f"{name}.{_dead_pid()}.tmp",
+            ]
             for p in stale + kept:
                 p.write_text("half")
             write(out / name)
@@ -278,8 +315,12 @@ def test_sigkill_of_a_training_process_then_resume_matches_an_uninterrupted_run(
     run_dir = tmp_path / "run"
     cache = os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache")
     with (tmp_path / "child.log").open("w") as log:
-        child = subprocess.Popen([sys.executable, "-c", CHILD, str(run_dir), cache, str(Path(__file__).parent)],
-                                 cwd=Path(__file__).parent.parent, stdout=log, stderr=subprocess.STDOUT)
+        child = subprocess.Popen(
+            [sys.executable, "-c", CHILD, str(run_dir), cache, str(Path(__file__).parent)],
+            cwd=Path(__file__).parent.parent,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
     try:
         deadline = time.monotonic() + 400
         while _complete_lines(run_dir / "metrics.jsonl") < 3:
@@ -292,6 +333,8 @@ def test_sigkill_of_a_training_process_then_resume_matches_an_uninterrupted_run(
     assert child.returncode == -signal.SIGKILL
     assert _iterations(run_dir) == [1, 2, 3] and train._checkpoint_steps(run_dir / "checkpoints") == [2]
     with only_inside(run_dir, monkeypatch):
-        ts, history = train.train(dataclasses.replace(FULL, checkpoint_every=2), run_dir, resume=True, progress=False)
+        ts, history = train.train(
+            dataclasses.replace(FULL, checkpoint_every=2), run_dir, resume=True, progress=False
+        )
     assert [h["iteration"] for h in history] == [3, 4]
     _assert_as_uninterrupted(runs, run_dir, ts)

@@ -40,7 +40,8 @@ def test_batched_cho_factor_on_cpu_is_a_loop_of_unbatched_lapack_calls():
     assert "callback" not in text  # a host callback would keep the program out of the persistent cache
     np.testing.assert_allclose(np.tril(np.asarray(_factor(m))), np.linalg.cholesky(m), rtol=1e-5, atol=1e-5)
     x = jax.jit(jax.vmap(lambda a, b: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b)))(
-        m, jp.ones((5, 6)))
+        m, jp.ones((5, 6))
+    )
     np.testing.assert_allclose(np.einsum("bij,bj->bi", m, np.asarray(x)), 1.0, rtol=1e-4)
 
 
@@ -88,8 +89,14 @@ IMPORT_CHANGES_NOTHING = textwrap.dedent("""
 
 def test_importing_dass_mjx_changes_nothing_and_configure_applies_both_settings():
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    done = subprocess.run([sys.executable, "-c", IMPORT_CHANGES_NOTHING], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, "-c", IMPORT_CHANGES_NOTHING],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0 and "OK" in done.stdout, done.stderr[-3000:]
 
 
