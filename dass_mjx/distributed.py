@@ -23,8 +23,9 @@ PROCESSES_ENV = "JAX_NUM_PROCESSES"
 PROCESS_ID_ENV = "JAX_PROCESS_ID"
 
 
-def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None) -> bool:
+def initialize(
+    coordinator_address: str | None = None, num_processes: int | None = None, process_id: int | None = None
+) -> bool:
     """Join a run of several processes if one is asked for (the arguments, else the environment
     variables above); returns whether it was. Call it before anything else uses JAX's devices.
     Asking for part of it (an address without the number of processes, say) is a ValueError
@@ -34,12 +35,19 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
     pid = process_id if process_id is not None else _int_env(PROCESS_ID_ENV)
     if address is None and count is None and pid is None:
         return False
-    missing = [name for name, v in ((ADDRESS_ENV, address), (PROCESSES_ENV, count), (PROCESS_ID_ENV, pid))
-               if v is None]
+    missing = [
+        name
+        for name, v in ((ADDRESS_ENV, address), (PROCESSES_ENV, count), (PROCESS_ID_ENV, pid))
+        if v is None
+    ]
     if missing:
-        raise ValueError(f"a run over several processes needs {', '.join(missing)} too (or the matching flags)")
+        raise ValueError(
+            f"a run over several processes needs {', '.join(missing)} too (or the matching flags)"
+        )
     import jax
 
+    if jax.distributed.is_initialized():
+        return True
     # Cross-process collectives on CPU (the tests; a GPU run uses NCCL): set before the backends start.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(address, num_processes=count, process_id=pid)
@@ -63,8 +71,8 @@ def _place_mjx_on_local_devices():
         original = getattr(mjx, name)
 
         @functools.wraps(original)
-        def local(*args, _original=original, device=None, **kwargs):
-            return _original(*args, device=device or jax.local_devices()[0], **kwargs)
+        def local(m, device=None, *args, _original=original, **kwargs):
+            return _original(m, device or jax.local_devices()[0], *args, **kwargs)
 
         setattr(mjx, name, local)
 

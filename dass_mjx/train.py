@@ -20,11 +20,12 @@ import jax
 import jax.numpy as jp
 import numpy as np
 import orbax.checkpoint as ocp
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
+from dass_mjx import distributed, networks, ppo, provenance
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import distributed, networks, ppo, provenance
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -54,14 +55,16 @@ class TrainConfig:
     # carried between machines; a resume from one restarts the episodes (RSI), so it is not exact.
     checkpoint_env_state: bool = True
 
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         self.env.validate()
         devices = self.num_devices or jax.device_count()
         if devices > jax.device_count():
             raise ppo.ConfigError(f"num_devices {devices} > the {jax.device_count()} devices present")
         if jax.process_count() > 1 and devices != jax.device_count():
-            raise ppo.ConfigError(f"a run of {jax.process_count()} processes trains on all their "
-                                  f"{jax.device_count()} devices; leave num_devices unset")
+            raise ppo.ConfigError(
+                f"a run of {jax.process_count()} processes trains on all their "
+                f"{jax.device_count()} devices; leave num_devices unset"
+            )
         self.ppo.validate(devices)
         for name in ("iterations", "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -130,9 +133,20 @@ def _global_array(x, sharding: NamedSharding) -> jax.Array:
 
 def _comparable(cfg_json: dict) -> dict:
     # What must match for a resume: everything but the length and scheduling of the run.
-    return {k: v for k, v in cfg_json.items() if k not in ("iterations", "checkpoint_every", "eval_every",
-                                                           "time_budget_s", "num_devices",
-                                                           "checkpoint_env_state", "eval_min_tracking")}
+    return {
+        k: v
+        for k, v in cfg_json.items()
+        if k
+        not in (
+            "iterations",
+            "checkpoint_every",
+            "eval_every",
+            "time_budget_s",
+            "num_devices",
+            "checkpoint_env_state",
+            "eval_min_tracking",
+        )
+    }
 
 
 def jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
@@ -148,8 +162,9 @@ def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
     ts_shardings = ppo.TrainState(**{f.name: replicated for f in dataclasses.fields(ppo.TrainState)})
     ts_shardings = ts_shardings.replace(env_state=batched)
-    return jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,),
-                   out_shardings=(ts_shardings, replicated))
+    return jax.jit(
+        ppo.make_train_iteration(cfg), donate_argnums=(2,), out_shardings=(ts_shardings, replicated)
+    )
 
 
 class AheadEvaluator:
@@ -180,16 +195,20 @@ class Run:
         if cfg_path.exists():
             saved = _read_config(cfg_path, cfg.to_json())
             if _comparable(_jsonable(saved)) != _comparable(_jsonable(cfg.to_json())):
-                raise CheckpointMismatch(f"{self.dir} holds a run with another config; use another --out or the "
-                                         f"same config. Differences: {_diff(saved, cfg.to_json())}")
+                raise CheckpointMismatch(
+                    f"{self.dir} holds a run with another config; use another --out or the "
+                    f"same config. Differences: {_diff(saved, cfg.to_json())}"
+                )
         if not resume and _checkpoint_steps(self.dir / CHECKPOINTS):
             raise CheckpointMismatch(f"{self.dir} already holds checkpoints; pass --resume to continue")
         self.main = distributed.is_main()
         if self.main:
-            provenance.write_text_atomic(cfg_path, json.dumps(cfg.to_json(), indent=1))  # a kill leaves the old one
-        self.manager = ocp.CheckpointManager(self.dir / CHECKPOINTS,
-                                             options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True,
-                                                                                  cleanup_tmp_directories=True))
+            # atomic: a kill leaves the old one
+            provenance.write_text_atomic(cfg_path, json.dumps(cfg.to_json(), indent=1))
+        self.manager = ocp.CheckpointManager(
+            self.dir / CHECKPOINTS,
+            options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, cleanup_tmp_directories=True),
+        )
         self.metrics_file = self.dir / METRICS_FILE
         if self.main:
             from tensorboardX import SummaryWriter
@@ -220,20 +239,31 @@ class Run:
         folder, damaged = self.dir / CHECKPOINTS, []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
-                saved = self.manager.restore(step, args=ocp.args.StandardRestore())  # flat dict keyed by leaf path
+                # a flat dict keyed by leaf path
+                saved = self.manager.restore(step, args=ocp.args.StandardRestore())
             except Exception as e:  # noqa: BLE001 - orbax and tensorstore raise many kinds for a damaged file
                 why = (str(e).strip().splitlines() or [""])[0][:200]
-                print(f"warning: checkpoint {folder / str(step)} is damaged, it cannot be read "
-                      f"({type(e).__name__}: {why})", file=sys.stderr, flush=True)
+                print(
+                    f"warning: checkpoint {folder / str(step)} is damaged, it cannot be read "
+                    f"({type(e).__name__}: {why})",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 damaged.append(step)
                 continue
             if damaged:
-                print(f"warning: resuming from the newest intact checkpoint, {folder / str(step)} (iteration "
-                      f"{step}); {self._set_aside(damaged)}", file=sys.stderr, flush=True)
+                print(
+                    f"warning: resuming from the newest intact checkpoint, {folder / str(step)} (iteration "
+                    f"{step}); {self._set_aside(damaged)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             return self._fit(saved, step, template)
         if damaged:
-            raise RunDirectoryError(f"no intact checkpoint in {folder}: every one ({', '.join(map(str, damaged))}) is "
-                                    f"damaged; move the folder away to train from the start")
+            raise RunDirectoryError(
+                f"no intact checkpoint in {folder}: every one ({', '.join(map(str, damaged))}) is "
+                f"damaged; move the folder away to train from the start"
+            )
         return None
 
     def _set_aside(self, steps: list[int]) -> str:
@@ -257,8 +287,10 @@ class Run:
         expected = _leaf_dict(template)
         unknown = sorted(set(saved) - set(expected))
         if unknown:
-            raise CheckpointMismatch(f"checkpoint {self.dir / 'checkpoints' / str(step)} does not fit this train state; "
-                                     f"unexpected entries: {unknown[:5]}")
+            raise CheckpointMismatch(
+                f"checkpoint {self.dir / 'checkpoints' / str(step)} does not fit this train state; "
+                f"unexpected entries: {unknown[:5]}"
+            )
         paths, treedef = jax.tree_util.tree_flatten_with_path(template)
         # Leaves absent from the checkpoint (the env state of a portable checkpoint) keep the template's.
         return jax.tree.unflatten(treedef, [_as_like(saved.get(_leaf_name(k)), leaf) for k, leaf in paths])
@@ -278,14 +310,24 @@ class Run:
         new_text = "".join(json.dumps(r) + "\n" for r in kept)
         if new_text != text and self.main:
             if lost:
-                start = (f"iteration {iteration}, the checkpoint this run resumes from" if iteration > 0 else
-                         "the start: no checkpoint was left, training starts from scratch")
-                print(f"note: {self.metrics_file}: dropped {len(lost)} record(s) of lost iterations, after {start}",
-                      file=sys.stderr, flush=True)
+                start = (
+                    f"iteration {iteration}, the checkpoint this run resumes from"
+                    if iteration > 0
+                    else "the start: no checkpoint was left, training starts from scratch"
+                )
+                print(
+                    f"note: {self.metrics_file}: dropped {len(lost)} record(s) of lost iterations, after {start}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             provenance.write_text_atomic(self.metrics_file, new_text)  # a kill leaves the old log
         if iteration > 0 and (not kept or kept[-1]["iteration"] != iteration) and self.main:
-            print(f"warning: {self.metrics_file} holds no record of iteration {iteration}, the checkpoint's; "
-                  f"the log has a gap", file=sys.stderr, flush=True)
+            print(
+                f"warning: {self.metrics_file} holds no record of iteration {iteration}, the checkpoint's; "
+                f"the log has a gap",
+                file=sys.stderr,
+                flush=True,
+            )
         return kept
 
 
@@ -304,14 +346,21 @@ def read_metrics(path: str | Path, text: str | None = None) -> list[dict]:
             record = json.loads(line)
         except json.JSONDecodeError as e:
             if number == len(lines):
-                print(f"warning: {path}, line {number}: skipping a record cut short ({line[:60]!r}...)",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"warning: {path}, line {number}: skipping a record cut short ({line[:60]!r}...)",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 break
-            raise RunDirectoryError(f"{path}, line {number}: not JSON ({e.msg}, column {e.colno}); the log is "
-                                    f"damaged: mend or remove that line to resume") from None
+            raise RunDirectoryError(
+                f"{path}, line {number}: not JSON ({e.msg}, column {e.colno}); the log is "
+                f"damaged: mend or remove that line to resume"
+            ) from None
         if not isinstance(record, dict) or type(record.get("iteration")) is not int:
-            raise RunDirectoryError(f"{path}, line {number}: not a metrics record (a JSON object with an integer "
-                                    f"'iteration'); mend or remove that line to resume")
+            raise RunDirectoryError(
+                f"{path}, line {number}: not a metrics record (a JSON object with an integer "
+                f"'iteration'); mend or remove that line to resume"
+            )
         records.append(record)
     return records
 
@@ -344,7 +393,9 @@ def _read_config(path: Path, expected: dict) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise RunDirectoryError(f"{path}: not JSON ({e}); {how}") from None
     if not isinstance(saved, dict):
-        raise RunDirectoryError(f"{path}: a JSON {type(saved).__name__}, not an object of config fields; {how}")
+        raise RunDirectoryError(
+            f"{path}: a JSON {type(saved).__name__}, not an object of config fields; {how}"
+        )
     missing, not_objects = [], []
     _missing_fields(saved, _comparable(expected), "", missing, not_objects)
     wrong = [f"field {k} is not a JSON object" for k in not_objects]
@@ -366,7 +417,9 @@ def _missing_fields(saved: dict, expected: dict, prefix: str, missing: list, not
 
 
 def _leaf_dict(tree) -> dict:
-    return {_leaf_name(k): leaf for k, leaf in jax.tree_util.tree_flatten_with_path(tree)[0] if np.size(leaf) > 0}
+    return {
+        _leaf_name(k): leaf for k, leaf in jax.tree_util.tree_flatten_with_path(tree)[0] if np.size(leaf) > 0
+    }
 
 
 def _leaf_name(path) -> str:
@@ -378,7 +431,9 @@ def _as_like(saved, template):
     if saved is None:
         return template
     if np.shape(saved) != np.shape(template):
-        raise CheckpointMismatch(f"checkpoint leaf of shape {np.shape(saved)} where the run expects {np.shape(template)}")
+        raise CheckpointMismatch(
+            f"checkpoint leaf of shape {np.shape(saved)} where the run expects {np.shape(template)}"
+        )
     return jp.asarray(saved, dtype=jp.asarray(template).dtype)
 
 
@@ -397,9 +452,18 @@ def _diff(a: dict, b: dict, prefix="") -> list[str]:
     return out
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo.DassData | None = None,
-          progress: bool = True, on_eval=None, on_checkpoint=None, stop_when=None,
-          init_policy: networks.Policy | None = None, dass_hook=None) -> tuple[ppo.TrainState, list[dict]]:
+def train(
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    resume: bool = False,
+    dass: ppo.DassData | None = None,
+    progress: bool = True,
+    on_eval=None,
+    on_checkpoint=None,
+    stop_when=None,
+    init_policy: networks.Policy | None = None,
+    dass_hook=None,
+) -> tuple[ppo.TrainState, list[dict]]:
     """Train; returns the final train state and the metrics history (also in out_dir/metrics.jsonl).
 
     init_policy: start the actor, log-std and normalizer from this policy (fine-tuning); a resume's
@@ -438,8 +502,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
     last_good = int(ts.iteration)
-    totals = {"compile_s": None, "train_s": float(before.get("train_s") or 0.0),
-              "eval_s_total": float(before.get("eval_s_total") or 0.0)}
+    totals = {
+        "compile_s": None,
+        "train_s": float(before.get("train_s") or 0.0),
+        "eval_s_total": float(before.get("eval_s_total") or 0.0),
+    }
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
         ts, metrics = iteration(env_params, hparams(int(ts.iteration)), ts, dass)
@@ -454,15 +521,24 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, dass: ppo
         if evaluator is None and cfg.eval_every:
             # Compiled while the next iterations run: started after the first one, whose tracing it
             # would slow down (both hold Python's lock), it costs training no time.
-            evaluator = AheadEvaluator(env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs,
-                                       env_params.cfg.max_steps)
+            evaluator = AheadEvaluator(
+                env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs, env_params.cfg.max_steps
+            )
         it = int(ts.iteration)
         if not math.isfinite(metrics["loss"]):
-            raise TrainingDiverged(f"loss became {metrics['loss']} at iteration {it}; stopped. The last good "
-                                   f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept.")
-        record = {"iteration": it, "env_steps": it * cfg.ppo.batch_size, "steps_per_s": cfg.ppo.batch_size / dt,
-                  "iteration_s": dt, "dass_weight": cfg.dass_weight_at(it - 1),
-                  "wall_s": wall_before + time.perf_counter() - t_start, **metrics}
+            raise TrainingDiverged(
+                f"loss became {metrics['loss']} at iteration {it}; stopped. The last good "
+                f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept."
+            )
+        record = {
+            "iteration": it,
+            "env_steps": it * cfg.ppo.batch_size,
+            "steps_per_s": cfg.ppo.batch_size / dt,
+            "iteration_s": dt,
+            "dass_weight": cfg.dass_weight_at(it - 1),
+            "wall_s": wall_before + time.perf_counter() - t_start,
+            **metrics,
+        }
         scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
         if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
             t_eval = time.perf_counter()
@@ -505,8 +581,10 @@ def _as_buffer(dass: ppo.DassData, sharding, capacity: int | None = None) -> ppo
     count = int(dass.count)
     if capacity is not None and dass.obs.shape[0] != capacity:
         if count > capacity:
-            raise ppo.ConfigError(f"the guide grew to {count} tuples, past its buffer of {capacity}; make the "
-                                  f"first guide with ppo.DassData.padded(..., capacity=...)")
+            raise ppo.ConfigError(
+                f"the guide grew to {count} tuples, past its buffer of {capacity}; make the "
+                f"first guide with ppo.DassData.padded(..., capacity=...)"
+            )
         dass = ppo.DassData.padded(dass.obs[:count], dass.action[:count], capacity)
     return put(dass, sharding)
 
@@ -535,17 +613,26 @@ def start_from_policy(ts: ppo.TrainState, policy: networks.Policy, count: int = 
     fine-tuned actor keeps seeing the inputs it was trained on."""
     shapes = lambda t: jax.tree.map(jp.shape, t)  # noqa: E731
     if shapes(policy.actor) != shapes(ts.actor):
-        raise ppo.ConfigError(f"init policy of hidden sizes {policy.hidden} does not fit the actor of this config")
+        raise ppo.ConfigError(
+            f"init policy of hidden sizes {policy.hidden} does not fit the actor of this config"
+        )
     n = policy.normalizer
-    normalizer = ts.normalizer.replace(mean=jp.asarray(n.mean), std=jp.asarray(n.std),
-                                       summed_variance=jp.asarray(n.std) ** 2 * float(count),
-                                       count=_count_like(ts.normalizer.count, count))
-    return ts.replace(actor=policy.actor, log_std=jp.asarray(policy.log_std, jp.float32), normalizer=normalizer)
+    normalizer = ts.normalizer.replace(
+        mean=jp.asarray(n.mean),
+        std=jp.asarray(n.std),
+        summed_variance=jp.asarray(n.std) ** 2 * float(count),
+        count=_count_like(ts.normalizer.count, count),
+    )
+    return ts.replace(
+        actor=policy.actor, log_std=jp.asarray(policy.log_std, jp.float32), normalizer=normalizer
+    )
 
 
 def _count_like(template, count: int):
     # brax counts samples as a UInt64 of two uint32 halves.
-    return template.replace(hi=jp.zeros_like(jp.asarray(template.hi)), lo=jp.full_like(jp.asarray(template.lo), count))
+    return template.replace(
+        hi=jp.zeros_like(jp.asarray(template.hi)), lo=jp.full_like(jp.asarray(template.lo), count)
+    )
 
 
 def _progress(enabled: bool, total: int, start: int):
@@ -553,8 +640,13 @@ def _progress(enabled: bool, total: int, start: int):
         return lambda it, rec: None
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    prog = Progress(TextColumn("[bold]train"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TextColumn("{task.fields[info]}"), TimeRemainingColumn())
+    prog = Progress(
+        TextColumn("[bold]train"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"),
+        TimeRemainingColumn(),
+    )
     task = prog.add_task("train", total=total, completed=start, info="compiling...")
     prog.start()
 
