@@ -40,7 +40,8 @@ class Args:
 
 
 def main(args: Args) -> dict:
-    distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)  # before JAX's devices
+    # A run over several processes starts here, before anything uses JAX's devices.
+    distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)
     overrides = {
         k: v
         for k, v in (

@@ -14,9 +14,9 @@ import dataclasses
 import json
 import os
 
-import dass_mjx  # noqa: F401  (its default XLA flags, before JAX starts)
-from dass_mjx import distributed
+from dass_mjx import distributed, xla_cpu
 
+xla_cpu.configure()  # the CPU settings of every entry point (and of conftest), before JAX starts
 distributed.initialize()  # before anything touches the devices
 
 import jax  # noqa: E402
@@ -25,7 +25,9 @@ from test_ppo import TINY  # noqa: E402
 
 from dass_mjx import train  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache"))
+jax.config.update(
+    "jax_compilation_cache_dir", os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache")
+)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
@@ -43,17 +45,23 @@ def main():
     for sitting, iterations in enumerate(args.iterations):
         snapshot = {}
 
-        def hook(ts, record):
+        def hook(ts, record, snapshot=snapshot):
             if record["iteration"] == args.snapshot_at:
                 snapshot["params"] = params(ts)
 
         cfg = dataclasses.replace(TINY, iterations=iterations)
         ts, history = train.train(cfg, args.out, resume=sitting > 0, progress=False, dass_hook=hook)
-        out = {"process": jax.process_index(), "processes": jax.process_count(), "devices": jax.device_count(),
-               "local_devices": jax.local_device_count(),
-               "env_devices": len(ts.env_state.data.qpos.sharding.device_set),
-               "iteration": int(ts.iteration), "params": params(ts), "snapshot": snapshot.get("params"),
-               "history": history}
+        out = {
+            "process": jax.process_index(),
+            "processes": jax.process_count(),
+            "devices": jax.device_count(),
+            "local_devices": jax.local_device_count(),
+            "env_devices": len(ts.env_state.data.qpos.sharding.device_set),
+            "iteration": int(ts.iteration),
+            "params": params(ts),
+            "snapshot": snapshot.get("params"),
+            "history": history,
+        }
         print("RESULT " + json.dumps(out), flush=True)
 
 
