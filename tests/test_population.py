@@ -6,26 +6,14 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from test_ppo import TINY
 
 from dass_mjx import env as env_lib
 from dass_mjx import population, ppo, train
 
 # test_ppo's tiny run: the single-learner program it compiles is the one the members are checked
 # against (the persistent cache keeps it between the files)
-CFG = train.TrainConfig(
-    env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
-    ppo=ppo.PPOConfig(
-        num_envs=4,
-        unroll_length=4,
-        num_minibatches=2,
-        update_epochs=1,
-        actor_hidden=(16,),
-        critic_hidden=(16,),
-    ),
-    iterations=2,
-    checkpoint_every=1,
-    eval_every=0,
-)
+CFG = dataclasses.replace(TINY, iterations=2)
 MEMBERS = (
     population.Member(seed=0, hparams=(("actor_lr", 3e-4),)),
     population.Member(
