@@ -66,8 +66,9 @@ def parse_args(argv=None):
     parser.add_argument(
         "--max-wall-s",
         type=float,
-        default=900.0,
-        help="give up on a seed after this long (its sittings together)",
+        default=None,
+        help="give up on a seed after this long (its sittings together); default 900 "
+        "(--quick: no limit, so a slow machine's compile cannot end the smoke run early)",
     )
     parser.add_argument(
         "--resume",
@@ -87,6 +88,8 @@ def parse_args(argv=None):
     if args.quick:
         args.seeds, args.preset, args.eval_every = [0], "cpu-smoke", 2
     args.max_iterations = args.max_iterations or (2 if args.quick else 400)
+    if args.max_wall_s is None:
+        args.max_wall_s = float("inf") if args.quick else 900.0
     if args.eval_every < 1 or args.max_iterations < 1:
         parser.error("--eval-every and --max-iterations must be >= 1")
     if not 0.0 <= args.eval_min_tracking <= 1.0:
@@ -123,7 +126,7 @@ def run_seed(args) -> dict:
         eval_every=args.eval_every,
         eval_min_tracking=args.eval_min_tracking,
         checkpoint_every=10**9,
-        time_budget_s=args.max_wall_s - offset,
+        time_budget_s=None if args.max_wall_s == float("inf") else args.max_wall_s - offset,
         checkpoint_env_state=False,
     )
     if args.quick:

@@ -101,6 +101,48 @@ def write_bytes_atomic(path, data: bytes) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------
+# One result file per seed of a multi-seed table (out/seeds/seed<k>.json): a run cut short resumes
+# at the first missing seed, and a table's seeds can run as separate processes (on one card or on
+# several machines) into one folder. A file counts only for the run that wrote it: same key.
+
+SEED_RESULT_SCHEMA = 1
+
+
+def seed_result_path(out, seed: int) -> Path:
+    return Path(out) / "seeds" / f"seed{seed}.json"
+
+
+def save_seed_result(out, seed: int, key: dict, result) -> Path:
+    record = {"schema": SEED_RESULT_SCHEMA, "seed": seed, "key": key, "result": result}
+    return write_text_atomic(seed_result_path(out, seed), json.dumps(record, indent=1, default=str) + "\n")
+
+
+def load_seed_result(out, seed: int, key: dict):
+    """The seed's result, None when it has not run; a file of another schema, seed or run (key)
+    raises, naming what differs, rather than mixing two runs in one table."""
+    path = seed_result_path(out, seed)
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        schema, saved_seed, saved_key = record["schema"], record["seed"], record["key"]
+        result = record["result"]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{path}: not a seed result ({type(err).__name__}: {err}); move it away") from err
+    if schema != SEED_RESULT_SCHEMA or saved_seed != seed:
+        raise ValueError(
+            f"{path}: schema {schema}, seed {saved_seed}; expected schema {SEED_RESULT_SCHEMA}, seed {seed}"
+        )
+    key = json.loads(json.dumps(key, default=str))
+    if saved_key != key:
+        differ = sorted(k for k in set(key) | set(saved_key) if key.get(k) != saved_key.get(k))
+        raise ValueError(
+            f"{path}: written by another run (differs in {differ}); use another --out or move the folder away"
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
 # A checksum manifest of shipped files (docs/MANIFEST.sha256): one line per file, in the format of
 # `sha256sum` ("<hex digest>  <path relative to the folder>"), so `cd docs && sha256sum -c
 # MANIFEST.sha256` checks it too.

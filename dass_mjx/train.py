@@ -554,8 +554,9 @@ def train(
         history.append(record)
         bar(it, record)
         out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
+        asked = stop_when is not None and bool(stop_when(record))  # sees every record, out of time or not
         # Every process stops at the same iteration: process 0's clock decides.
-        stop = distributed.agree(out_of_time or (stop_when is not None and bool(stop_when(record))))
+        stop = distributed.agree(out_of_time or asked)
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
             run.save(ts)
             last_good = it

@@ -34,6 +34,7 @@ import numpy as np
 from dass_mjx import dass, networks, provenance, supervised
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
+from dass_mjx.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +125,9 @@ class Args:
     relabel_rounds: int | None = None  # override the preset's (0: no relabelling rows)
     relabel_tuples: int | None = None  # override the preset's tuples per round
     figure4: bool = False
+    # run only these seeds (the others from the folder's seeds/, or later): a table's seeds as
+    # separate processes into one --out; the table is written once every seed has its file
+    only_seeds: tuple[int, ...] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,6 +164,31 @@ def run_record(module: str, args, preset, extra: dict) -> dict:
         "device": provenance.device_description(),
         **extra,
     }
+
+
+def run_key(record: dict, **extra) -> dict:
+    """What makes two runs' seeds one table: the record less its command, arguments and device."""
+    return {k: v for k, v in record.items() if k not in ("command", "args", "device")} | extra
+
+
+def run_seeds(out: Path, seeds: int, only, key: dict, run_one) -> list | None:
+    """Run the seeds of `only` (every seed when None) that have no result in out/seeds/ yet, each
+    saved as it finishes (provenance.save_seed_result), so a run cut short resumes at its first
+    missing seed. Returns every seed's result once all `seeds` have one, else None."""
+    chosen = range(seeds) if only is None else only
+    if bad := [s for s in chosen if not 0 <= s < seeds]:
+        raise ConfigError(f"--only-seeds {bad}: this run has seeds 0..{seeds - 1}")
+    done = {s for s in range(seeds) if provenance.load_seed_result(out, s, key) is not None}
+    for seed in chosen:
+        if seed in done:
+            print(f"seed {seed}: its result is in {out}/seeds, kept", flush=True)
+        else:
+            provenance.save_seed_result(out, seed, key, run_one(seed))
+    results = [provenance.load_seed_result(out, s, key) for s in range(seeds)]
+    if missing := [s for s, r in enumerate(results) if r is None]:
+        print(f"seeds {missing} have not run into {out} yet: the table waits for them", flush=True)
+        return None
+    return results
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -442,10 +471,15 @@ def main(args: Args) -> dict:
     )
     write_json(out / "config.json", record)
     start = time.perf_counter()
-    per_seed = []
-    for seed in range(seeds):  # each seed's rows are written as they come: a run cut short keeps them
-        per_seed.append(run_seed(env_params, expert, source, preset, args, seed, max_iterations, out))
-        write_json(out / "results-partial.json", {"per_seed": per_seed, **record})
+    per_seed = run_seeds(
+        out,
+        seeds,
+        args.only_seeds,
+        run_key(record, speed=args.speed),
+        lambda seed: run_seed(env_params, expert, source, preset, args, seed, max_iterations, out),
+    )
+    if per_seed is None:
+        return {"per_seed": None, "table": None}
     table = table_markdown(per_seed, preset)
     header_line = (
         f"Table I on {args.expert} ({args.preset}, {seeds} seeds, {preset.eval_episodes} episodes per "

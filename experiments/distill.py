@@ -32,7 +32,16 @@ from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
 from dass_mjx.design import speed_grid
-from experiments.compress import expert_gaits, load_expert, mean_std, preset_of, run_record, write_json
+from experiments.compress import (
+    expert_gaits,
+    load_expert,
+    mean_std,
+    preset_of,
+    run_key,
+    run_record,
+    run_seeds,
+    write_json,
+)
 
 UNION_GAITS = ("in_place", "backward", "forward")
 EXPERT_DIR = Path("dass_mjx/data/experts")
@@ -106,6 +115,7 @@ class Args:
     out: Path = Path("results/distill")
     seeds: int | None = None
     max_iterations: int | None = None
+    only_seeds: tuple[int, ...] | None = None  # as experiments.compress --only-seeds
 
 
 def check_gaits(env_params, grids: dict) -> None:
@@ -202,7 +212,7 @@ def table_markdown(per_seed: list[dict], grids: dict) -> str:
         for s in speeds:
 
             def cell(who, key, s=s):
-                return mean_std([r[who][float(s)][key] for r in per_seed])
+                return mean_std([r[who][str(float(s))][key] for r in per_seed])
 
             values = [
                 cell(w, k) for k in ("tracking", "speed", "fall_rate") for w in ("experts", "distilled")
@@ -232,7 +242,7 @@ def plot_tracking(per_seed: list[dict], grids: dict, path: Path) -> Path:
         ("mean step tracking reward", "mean speed (m/s)", "fall rate"),
     ):
         for who, name in (("experts", "expert"), ("distilled", "distilled (64, 64)")):
-            stats = [mean_std([r[who][float(s)][key] for r in per_seed]) for s in speeds]
+            stats = [mean_std([r[who][str(float(s))][key] for r in per_seed]) for s in speeds]
             ax.errorbar(
                 speeds, [m for m, _ in stats], yerr=[d for _, d in stats], marker="o", capsize=3, label=name
             )
@@ -286,10 +296,15 @@ def main(args: Args) -> dict:
     )
     write_json(out / "config.json", record)
     start = time.perf_counter()
-    per_seed = []
-    for seed in range(seeds):  # written as they come: a run cut short keeps the finished seeds
-        per_seed.append(run_seed(env_params, experts, preset, seed, max_iterations, out))
-        write_json(out / "results-partial.json", {"per_seed": json.loads(json.dumps(per_seed)), **record})
+    per_seed = run_seeds(
+        out,
+        seeds,
+        args.only_seeds,
+        run_key(record),
+        lambda seed: json.loads(json.dumps(run_seed(env_params, experts, preset, seed, max_iterations, out))),
+    )
+    if per_seed is None:
+        return {"per_seed": None, "table": None}
     table = table_markdown(per_seed, preset.grids)
     title = (
         f"Distillation into {preset.hidden} ({args.preset}, {seeds} seeds, "

@@ -213,6 +213,12 @@ def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
     assert seen == [1, 2] and int(ts.iteration) == 2 and [h["iteration"] for h in history] == [1, 2]
     template = ppo.init(cfg.ppo, env_lib.make_params(cfg.env), jax.random.PRNGKey(0))
     assert int(train.Run(cfg, tmp_path / "stop", resume=True).restore(template).iteration) == 2
+    # Out of time after the first iteration: stop_when still sees that iteration's record (a slow
+    # compile must not hide the record a caller times from).
+    seen.clear()
+    late = dataclasses.replace(cfg, time_budget_s=0.0)
+    _, history = train.train(late, tmp_path / "late", progress=False, stop_when=stop_when)
+    assert seen == [1] and [h["iteration"] for h in history] == [1]
 
 
 def _cache_size(cfg: train.TrainConfig) -> int:
