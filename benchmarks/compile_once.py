@@ -6,7 +6,7 @@ and a fresh process on a warm persistent compilation cache (its time to the firs
     python -m benchmarks.compile_once            # GPU: the gpu preset of the forward expert
     python -m benchmarks.compile_once --quick    # smoke run: a tiny learner on the CPU
 
-Every phase is a training run of an expert preset (dass_mjx.presets, as experiments.train_expert
+Every phase is a training run of an expert preset (dass_mjx.presets.experts, as experiments.train_expert
 runs them); the cache folder starts empty (--cache), so the first phase is a cold start.
 """
 
@@ -49,9 +49,9 @@ def parse_args(argv=None):
 
 
 def config(args, **env_changes):
-    from dass_mjx import presets
+    from dass_mjx.presets.experts import preset_config
 
-    cfg = presets.preset_config(
+    cfg = preset_config(
         "forward",
         "cpu-smoke" if args.quick else "gpu",
         iterations=args.iterations,

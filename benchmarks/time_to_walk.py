@@ -7,7 +7,7 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
 construction and every compile are inside the time. Training is experiments.train_expert's (the
-preset gpu of dass_mjx.presets), evaluated deterministically every --eval-every iterations on its
+preset gpu of dass_mjx.presets.experts), evaluated deterministically every --eval-every iterations on its
 eval envs (256 episodes); the clock stops after the first evaluation that meets the goal. Seeds
 merge into benchmarks/results/time-to-walk-<device>.json (a seed run again replaces its row).
 
@@ -107,7 +107,8 @@ def run_seed(args) -> dict:
     from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
-    from dass_mjx import presets, train
+    from dass_mjx import train
+    from dass_mjx.presets.experts import preset_config
 
     imports_s = time.perf_counter() - T_PROCESS
 
@@ -118,7 +119,7 @@ def run_seed(args) -> dict:
         else {"sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
     )
     offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
-    cfg = presets.preset_config(
+    cfg = preset_config(
         "forward",
         args.preset,
         seed=args.seed_case,

@@ -7,6 +7,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from dass_mjx.errors import ConfigError
+from dass_mjx.presets import preset_of
+
+
+def require_preset(flag: str, name: str, presets: dict):
+    """presets[name] (dass_mjx.presets.preset_of); another name ends the command with a message
+    naming the flag and the valid presets."""
+    try:
+        return preset_of(name, presets, flag)
+    except ConfigError as err:
+        raise SystemExit(str(err)) from None
+
 
 def require_positive(flag: str, value) -> None:
     """value > 0 (a count of episodes, steps, seeds; a spacing)."""

@@ -15,6 +15,8 @@ expert's action noise, the expert labels the states it visited, a new student fi
 far), once with the student walking unperturbed and once under the four robustness conditions.
 Their training loss is on the aggregated set; --relabel-rounds 0 leaves these rows out.
 
+The presets and the table's rows: dass_mjx.presets.compress.
+
 Writes to --out: table.md (also printed), results.json (every seed's numbers), table.png,
 config.json (preset, command, device, expert checksum), the seed-0 datasets and all students.
 --figure4 also writes figure4.png (left knee over the BC and DASS datasets, the paper's Fig. 4).
@@ -34,83 +36,19 @@ import numpy as np
 from dass_mjx import dass, networks, provenance, supervised
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
+from dass_mjx.cli_checks import require_preset
 from dass_mjx.errors import ConfigError
-
-
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    seeds: int
-    small_samples: int  # the "300 samples" row
-    samples: int  # the "600 samples" rows
-    validation: int
-    envs_per_speed: int
-    rollout_steps: int  # collection horizon and env episode limit (the authors: 300)
-    eval_episodes: int  # per condition and seed
-    eval_steps: int  # the paper: 400 control steps
-    max_iterations: int
-    window: int = 1000
-    relabel_rounds: int = 2  # rounds of the relabelling rows (0: no such rows)
-    relabel_tuples: int = 600  # relabelled tuples per round
-
-
-PRESETS = {
-    # A few minutes on a 2-core CPU: tiny sets, short rollouts, few iterations.
-    "cpu-smoke": Preset(
-        seeds=3,
-        small_samples=30,
-        samples=60,
-        validation=30,
-        envs_per_speed=8,
-        rollout_steps=30,
-        eval_episodes=2,
-        eval_steps=40,
-        max_iterations=2000,
-        window=500,
-        relabel_rounds=1,
-        relabel_tuples=30,
-    ),
-    # The paper's sample counts and 400-step robustness episodes on a 2-core CPU in about half an hour,
-    # with fewer episodes per condition than the paper.
-    "cpu": Preset(
-        seeds=3,
-        small_samples=300,
-        samples=600,
-        validation=300,
-        envs_per_speed=16,
-        rollout_steps=300,
-        eval_episodes=6,
-        eval_steps=400,
-        max_iterations=50_000,
-        relabel_tuples=300,
-    ),
-    "full": Preset(
-        seeds=5,
-        small_samples=300,
-        samples=600,
-        validation=300,
-        envs_per_speed=16,
-        rollout_steps=300,
-        eval_episodes=32,
-        eval_steps=400,
-        max_iterations=200_000,
-    ),
-}
-
-# (row name, hidden sizes, training tuples: "small" or "samples", dataset: "dass" or "bc")
-ROWS = (
-    ("300 samples", (16, 16), "small", "dass"),
-    ("600 samples", (16, 16), "samples", "dass"),
-    ("(512, 512)", (512, 512), "samples", "dass"),
-    ("(8, 8)", (8, 8), "samples", "dass"),
-    ("no noise", (16, 16), "samples", "bc"),
+from dass_mjx.presets.compress import (
+    PRESETS,
+    RELABEL_HIDDEN,
+    RELABEL_ROWS,
+    ROWS,
+    Preset,
+    check_relabelling,
+    relabel_visit,
+    relabelling_of,
 )
-# Relabelling rows (row name, whether the student walks under the four robustness conditions): the
-# "600 samples" row's set and network, plus the preset's relabelling rounds.
-RELABEL_ROWS = (
-    ("600 DASS + rounds", False),
-    ("600 DASS + perturbed rounds", True),
-)
-RELABEL_HIDDEN = (16, 16)
+
 DEFAULT_EXPERT = Path("dass_mjx/data/experts/in_place.npz")
 
 
@@ -143,12 +81,6 @@ def load_expert(path: Path) -> tuple[networks.Policy, dict, dict]:
 def expert_gaits(header: dict) -> tuple[str, ...]:
     saved = header.get("metadata", {}).get("config", {}).get("env", {})
     return tuple(saved.get("gaits") or ("in_place",))
-
-
-def preset_of(name: str, presets: dict):
-    if name not in presets:
-        raise SystemExit(f"--preset {name!r}: expected one of {sorted(presets)}")
-    return presets[name]
 
 
 def write_json(path: Path, payload) -> Path:
@@ -247,31 +179,6 @@ def robustness_rows(env_params, policies: dict, seed, preset, speed) -> dict:
         | {f"{name}/fall_rate": r["fall_rate"] for name, r in result.items()}
         for row, result in zip(policies, results)
     }
-
-
-def relabelling_of(preset: Preset, perturbed: bool) -> dass.Relabelling:
-    return dass.Relabelling(
-        rounds=preset.relabel_rounds, tuples_per_speed=preset.relabel_tuples, perturbed=perturbed
-    )
-
-
-def relabel_visit(preset: Preset, speed: float, seed: int) -> dass.CollectConfig:
-    """Where a relabelling row's student walks: the expert's collection shape at the table's speed."""
-    return dass.CollectConfig(
-        speeds=(speed,),
-        tuples_per_speed=preset.relabel_tuples,
-        envs_per_speed=preset.envs_per_speed,
-        steps=preset.rollout_steps,
-        seed=seed,
-    )
-
-
-def check_relabelling(env_params, preset: Preset, speed: float) -> None:
-    """The relabelling rows' settings, checked before anything compiles (errors name the field)."""
-    for _, perturbed in RELABEL_ROWS:
-        relabelling = relabelling_of(preset, perturbed).validate()
-        for k in range(1, relabelling.rounds + 1):
-            relabelling.round_config(relabel_visit(preset, speed, 0), k).validate(env_params)
 
 
 def row_slug(name: str) -> str:
@@ -441,7 +348,7 @@ def main(args: Args) -> dict:
     from dass_mjx import xla_cpu
 
     xla_cpu.configure()  # before the first computation: avoids XLA's CPU thread-pool wedge on big vmaps
-    preset = preset_of(args.preset, PRESETS)
+    preset = require_preset("--preset", args.preset, PRESETS)
     overrides = {
         k: getattr(args, k) for k in ("relabel_rounds", "relabel_tuples") if getattr(args, k) is not None
     }

@@ -11,7 +11,7 @@ its observations are the ones it was trained on; distillation is the union of th
 Per seed: collect, union, hold out a validation split, train the student, then evaluate the
 student and each expert at every speed of the grid (mean step tracking reward, mean speed, fall
 rate). Writes to --out: table.md (also printed), results.json, tracking.png, config.json, the
-seed-0 union dataset and the students.
+seed-0 union dataset and the students. The presets: dass_mjx.presets.distill.
 """
 
 from __future__ import annotations
@@ -30,13 +30,12 @@ import numpy as np
 from dass_mjx import dass, networks, supervised
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive
-from dass_mjx.design import speed_grid
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_positive, require_preset
+from dass_mjx.presets.distill import PRESETS, Preset
 from experiments.compress import (
     expert_gaits,
     load_expert,
     mean_std,
-    preset_of,
     run_key,
     run_record,
     run_seeds,
@@ -45,65 +44,6 @@ from experiments.compress import (
 
 UNION_GAITS = ("in_place", "backward", "forward")
 EXPERT_DIR = Path("dass_mjx/data/experts")
-
-
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    seeds: int
-    grids: dict  # expert gait -> its speeds
-    tuples_per_speed: int
-    validation: int  # held out of the union
-    envs_per_speed: int
-    rollout_steps: int
-    eval_episodes: int  # per speed and seed
-    eval_steps: int
-    max_iterations: int
-    window: int = 1000
-    hidden: tuple[int, ...] = (64, 64)
-
-
-PRESETS = {
-    "cpu-smoke": Preset(
-        seeds=3,
-        grids={"backward": (-0.2,), "in_place": (0.0,), "forward": (0.4,)},
-        tuples_per_speed=40,
-        validation=30,
-        envs_per_speed=4,
-        rollout_steps=40,
-        eval_episodes=2,
-        eval_steps=40,
-        max_iterations=2000,
-        window=500,
-    ),
-    # The paper's 600 tuples per speed on a 2-core CPU in about 20 minutes: a coarser speed grid
-    # (the ends of the range among its speeds), 6 episodes of 400 steps per speed.
-    "cpu": Preset(
-        seeds=2,
-        grids={"backward": (-0.4, -0.2), "in_place": (0.0,), "forward": (0.2, 0.5, 0.8)},
-        tuples_per_speed=600,
-        validation=300,
-        envs_per_speed=8,
-        rollout_steps=300,
-        eval_episodes=6,
-        eval_steps=400,
-        max_iterations=50_000,
-    ),
-    "full": Preset(
-        seeds=3,
-        grids={
-            "backward": speed_grid(-0.4, -0.1, 0.1),
-            "in_place": (0.0,),
-            "forward": speed_grid(0.1, 0.8, 0.1),
-        },
-        tuples_per_speed=600,
-        validation=300,
-        envs_per_speed=16,
-        rollout_steps=300,
-        eval_episodes=16,
-        eval_steps=400,
-        max_iterations=200_000,
-    ),
-}
 
 
 @dataclasses.dataclass
@@ -259,7 +199,7 @@ def main(args: Args) -> dict:
     from dass_mjx import xla_cpu
 
     xla_cpu.configure()  # before the first computation (XLA's CPU thread-pool wedge on big vmaps)
-    preset = preset_of(args.preset, PRESETS)
+    preset = require_preset("--preset", args.preset, PRESETS)
     seeds = preset.seeds if args.seeds is None else args.seeds
     max_iterations = preset.max_iterations if args.max_iterations is None else args.max_iterations
     require_positive("--seeds", seeds)

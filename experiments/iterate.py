@@ -31,7 +31,8 @@ from pathlib import Path
 
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
-from experiments.pipeline import PRESETS, setup_jax
+from dass_mjx.presets.pipeline import PRESETS
+from experiments.pipeline import setup_jax
 
 
 @dataclasses.dataclass
@@ -46,7 +47,7 @@ class Args:
     dataset: Path | None = None  # DASS tuples from a file; default: collect from --previous
     grid_step: float = 0.08  # collection speeds: the speed range at this spacing
     tuples_per_speed: int | None = None  # default: the preset's (gpu 3000, the paper's; cpu-smoke 90)
-    preset: str = "cpu-smoke"  # scale of PPO and collection (experiments.pipeline.PRESETS)
+    preset: str = "cpu-smoke"  # scale of PPO and collection (dass_mjx.presets.pipeline)
     iterations: int | None = None
     num_envs: int | None = None  # default: the preset's; more envs mean bigger on-policy minibatches
     seed: int = 0
@@ -99,8 +100,7 @@ def check_args(args: Args) -> None:
             cli_checks.require_positive(flag, value)
     if args.min_reward is not None:
         cli_checks.require_finite("--min-reward", args.min_reward)
-    if args.preset not in PRESETS:
-        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
+    cli_checks.require_preset("--preset", args.preset, PRESETS)
 
 
 def main(args: Args) -> dict:

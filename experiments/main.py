@@ -48,12 +48,14 @@ from dass_mjx import evaluate as eval_lib
 from dass_mjx import compile_cache, export, networks, provenance, sim2sim, supervised
 from dass_mjx.cli_checks import require_positive
 from dass_mjx.runtime import DeployedPolicy
+from dass_mjx.presets.compress import PRESETS as TABLE_I_PRESETS
+from dass_mjx.presets.compress import Preset
 from experiments import compress
 
-# The run's scale: Table I's "600 samples" row (experiments.compress, preset cpu) with one seed, 8
+# The run's scale: Table I's "600 samples" row (dass_mjx.presets.compress, preset cpu) with one seed, 8
 # collecting robots (2400 states visited for 900 tuples) and three episodes per robustness condition.
 MAIN = dataclasses.replace(
-    compress.PRESETS["cpu"], seeds=1, small_samples=600, envs_per_speed=8, eval_episodes=3, relabel_rounds=0
+    TABLE_I_PRESETS["cpu"], seeds=1, small_samples=600, envs_per_speed=8, eval_episodes=3, relabel_rounds=0
 )
 HIDDEN = (16, 16)
 STUDENT = "student (16, 16)"
@@ -140,7 +142,7 @@ def simulate() -> dict:
 # 2-5. Expert -> DASS tuples -> student -> robustness -> numpy runtime -> MuJoCo C -> picture
 
 
-def preset_of(args: Args) -> compress.Preset:
+def preset_of(args: Args) -> Preset:
     """Args as Table I's preset record (compress.robustness_rows reads it)."""
     return dataclasses.replace(
         MAIN,
@@ -155,14 +157,14 @@ def preset_of(args: Args) -> compress.Preset:
     )
 
 
-def env_config(header: dict, preset: compress.Preset) -> env_lib.EnvConfig:
+def env_config(header: dict, preset: Preset) -> env_lib.EnvConfig:
     """The expert's gaits, as experiments.compress sets them up."""
     return env_lib.EnvConfig(
         gaits=compress.expert_gaits(header), max_steps=max(preset.rollout_steps, preset.eval_steps)
     )
 
 
-def compress_expert(env_params, expert, source, preset: compress.Preset, out: Path, seed: int) -> dict:
+def compress_expert(env_params, expert, source, preset: Preset, out: Path, seed: int) -> dict:
     """DASS tuples of the expert at 0 m/s (its own action noise), a validation split held out, and
     the (16, 16) student fitted to the rest; the student saved as a policy file that records its env."""
     cfg = dass.CollectConfig(
@@ -207,7 +209,7 @@ def compress_expert(env_params, expert, source, preset: compress.Preset, out: Pa
     }
 
 
-def robustness_table(env_params, expert, student, preset: compress.Preset, seed: int) -> dict:
+def robustness_table(env_params, expert, student, preset: Preset, seed: int) -> dict:
     """Policy -> condition -> {cumulative_reward, falls, episodes}: Table I's robustness protocol at
     0 m/s, both policies in one batched run (compress.robustness_rows)."""
     rows = compress.robustness_rows(env_params, {"expert": expert, STUDENT: student}, seed, preset, 0.0)
@@ -225,7 +227,7 @@ def robustness_table(env_params, expert, student, preset: compress.Preset, seed:
     }
 
 
-def robustness_program(env_params, policies, preset: compress.Preset) -> tuple:
+def robustness_program(env_params, policies, preset: Preset) -> tuple:
     """The arguments of the one program robustness_table runs (eval_lib.robustness_many: the
     policies stacked, every condition's robots of every policy; their shapes are what counts)."""
     speeds = jp.zeros(preset.eval_episodes, jp.float32)
@@ -247,7 +249,7 @@ def signature(args: tuple):
     return jax.tree.map(lambda x: jax.typeof(x) if isinstance(x, jax.Array) else x, args)
 
 
-def compile_robustness_ahead(pool, env_params, expert, preset: compress.Preset):
+def compile_robustness_ahead(pool, env_params, expert, preset: Preset):
     """Compile robustness_table's program in the background while the DASS tuples are collected and
     the student fitted, into the persistent compilation cache, where robustness_table's own call
     finds it (as train.AheadEvaluator does for training). The student's place is taken by the

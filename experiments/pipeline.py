@@ -41,13 +41,14 @@ reads them and a rerun of their stage rebuilds them): the stage folders' stage.j
 mark the finished stages, and the pending stage's run/ (portable checkpoints in the gpu preset)
 continues it.
 
-Scale (see PRESETS): gpu is the paper's (3000 guide tuples per speed, 600 per compression speed,
-0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke keeps every stage but
-shrinks them: a 0.4 m/s grid, 60 tuples, 40-step rollouts, 10 PPO iterations of 16 robots, and one
-DASS set size for every guided run, so that one compiled program serves them (MJX programs take
-minutes to compile on a CPU; the persistent compilation cache makes a rerun fast). cpu is for a
-machine without a GPU: the paper's tuple counts and evaluation length with 32 robots, 300 PPO
-iterations and a 0.2 m/s grid (hours on 2 cores, in sittings: the same --time-budget-s applies).
+Scale (the presets: dass_mjx.presets.pipeline): gpu is the paper's (3000 guide tuples per speed,
+600 per compression speed, 0.08 m/s grid, 300-step collections, 400-step evaluations). cpu-smoke
+keeps every stage but shrinks them: a 0.4 m/s grid, 60 tuples, 40-step rollouts, 10 PPO iterations
+of 16 robots, and one DASS set size for every guided run, so that one compiled program serves them
+(MJX programs take minutes to compile on a CPU; the persistent compilation cache makes a rerun
+fast). cpu is for a machine without a GPU: the paper's tuple counts and evaluation length with 32
+robots, 300 PPO iterations and a 0.2 m/s grid (hours on 2 cores, in sittings: the same
+--time-budget-s applies).
 """
 
 from __future__ import annotations
@@ -64,16 +65,17 @@ from typing import Literal
 import numpy as np
 
 import cassie_model as cm
-from dass_mjx import dass, design, networks, ppo, provenance, reference, supervised, train
+from dass_mjx import dass, design, networks, provenance, reference, supervised, train
 from dass_mjx import evaluate as eval_lib
-from dass_mjx.design import Collection, Iteration
+from dass_mjx.cli_checks import require_preset
+from dass_mjx.design import Iteration
+from dass_mjx.presets.pipeline import PRESETS, SPEED_RANGE, VARIANTS, check_preset
 
 EXPERT_DIR = Path("dass_mjx/data/experts")
 EXPERTS = {
     name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")
 }  # shipped
 STABLE = (("stable_pelvis", 1.0),)
-SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 FAST_ABOVE = reference.GAITS["fast"].speed_range[
     0
 ]  # m/s: the fast gait (and so C_fast) serves the speeds above it
@@ -143,133 +145,6 @@ class StoppedAfter(SittingOver):
     """The sitting reached its --stop-after stage."""
 
     hint = "rerun with a later --stop-after, or without it, to go on"
-
-
-@dataclasses.dataclass(frozen=True)
-class Preset:
-    ppo: ppo.PPOConfig
-    iterations: int  # PPO iterations per design iteration
-    guide_per_speed: int  # DASS tuples per speed guiding a design iteration (the paper: 3000)
-    guide_total: int | None  # every guide set subsampled to this many (None: keep all)
-    compress_per_speed: int  # tuples per speed of a compression (the paper: 600)
-    validation: int  # held out of each compression's set
-    collection: Collection
-    sup_max_iterations: int
-    sup_window: int
-    eval_episodes: int  # per robustness condition
-    eval_steps: int
-    grid_step: float = 0.08
-    sparse_step: float = 0.4
-    pad_hidden: tuple[int, ...] = (256, 256)  # every policy is evaluated at this size (zero-padded)
-    # Leave the env state out of PPO checkpoints: at 8192 robots it is hundreds of MB, too much to
-    # carry a sitting to the next machine. A resumed stage then restarts its episodes.
-    portable_checkpoints: bool = False
-
-
-PRESETS = {
-    "cpu-smoke": Preset(
-        ppo=ppo.PPOConfig(
-            num_envs=16,
-            unroll_length=8,
-            num_minibatches=2,
-            update_epochs=2,
-            actor_hidden=(64, 64),
-            critic_hidden=(64, 64),
-        ),
-        iterations=10,
-        guide_per_speed=90,
-        guide_total=90,
-        compress_per_speed=60,
-        validation=30,
-        collection=Collection(per_call=100, envs_per_speed=4, steps=40, survived_only=False),
-        sup_max_iterations=1000,
-        sup_window=500,
-        eval_episodes=2,
-        eval_steps=40,
-        grid_step=0.4,
-        sparse_step=0.8,
-    ),
-    # Between the two, for a machine without a GPU: the paper's tuple counts and 400-step
-    # evaluations, PPO small enough for a CPU (32 robots, 300 iterations = 154 k env steps per
-    # design iteration; the DASS term does most of the work: guided from scratch, B_rl walked its
-    # 400 steps after ~120 iterations, while C_mid still fell at 0 and 0.2 m/s after 150), a
-    # 0.2 m/s grid and 4 episodes per condition. About three hours on 2 cores, in sittings.
-    "cpu": Preset(
-        ppo=ppo.PPOConfig(num_envs=32, unroll_length=16, num_minibatches=4, update_epochs=4),
-        iterations=300,
-        guide_per_speed=3000,
-        guide_total=None,
-        compress_per_speed=600,
-        validation=300,
-        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
-        sup_max_iterations=20_000,
-        sup_window=1000,
-        eval_episodes=4,
-        eval_steps=400,
-        grid_step=0.2,
-    ),
-    "gpu": Preset(
-        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
-        # 100 iterations = 16 M env steps per design iteration. Unguided, the forward expert met its
-        # goal from scratch in 23 to 26 M (benchmarks/results/time-to-walk-*); a guided run starts
-        # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
-        # RL term gets the rest to move the new reward.
-        iterations=100,
-        guide_per_speed=3000,
-        guide_total=None,
-        compress_per_speed=600,
-        validation=300,
-        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
-        sup_max_iterations=200_000,
-        sup_window=1000,
-        eval_episodes=32,
-        eval_steps=400,
-        portable_checkpoints=True,
-    ),
-}
-
-
-# Variants of a preset that change some design iterations beyond the paper's method. Their other
-# stages keep the configs of the preset's own run, so pointed at a copy of it (--out), a variant
-# reruns only the stages it changes and what depends on them.
-VARIANTS = {
-    # One DAgger-style round halfway through each iteration guided by a tracking expert (B_rl
-    # stood on states 2.5x farther from its guide than the expert's own; one round outside the
-    # pipeline made it step again: docs/pipeline-gpu/gpu-checks/B_rl-r1), and F's guide weight
-    # falling from the paper's 10 to 1 (at w = 1 F lifted its feet to 12 cm, at 10 to 4.7 cm).
-    "gpu-relabel": (
-        "gpu",
-        {
-            **{
-                name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
-                for name in ("B_rl", "C_mid", "C_back", "C_fast")
-            },
-            "F": {"dass_weight_final": 1.0},
-        },
-    ),
-}
-PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
-
-
-def check_preset(p: Preset) -> None:
-    """What would otherwise fail minutes into a run, named before anything compiles."""
-    p.ppo.validate()
-    if p.iterations < 1 or p.eval_episodes < 1 or p.eval_steps < 1 or p.sup_max_iterations < 1:
-        raise ValueError("iterations, eval_episodes, eval_steps and sup_max_iterations must be >= 1")
-    compress_keep = p.compress_per_speed + p.validation + 1  # A and B compress one speed
-    for name, keep in (
-        ("guide_per_speed", p.guide_per_speed),
-        ("compress_per_speed + validation + 1", compress_keep),
-    ):
-        if keep > p.collection.per_call:
-            raise ValueError(
-                f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives"
-            )
-    lo, hi = SPEED_RANGE
-    for name, step in (("grid_step", p.grid_step), ("sparse_step", p.sparse_step)):
-        n = (hi - lo) / step
-        if step <= 0 or abs(n - round(n)) > 1e-6:
-            raise ValueError(f"{name} {step} must divide the {lo}..{hi} m/s range into whole steps")
 
 
 def measure_kinds(ref: str) -> tuple[str, ...]:
@@ -892,9 +767,7 @@ def setup_jax() -> None:
 
 def main(args: Args) -> dict:
     setup_jax()
-    if args.preset not in PRESETS:
-        raise SystemExit(f"--preset {args.preset!r}: expected one of {sorted(PRESETS)}")
-    check_preset(PRESETS[args.preset])
+    check_preset(require_preset("--preset", args.preset, PRESETS))
     if args.preset in TOO_SMALL_TO_WALK:
         print(TOO_SMALL_TO_WALK[args.preset], flush=True)
     experts = {

@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from dass_mjx import design, networks, provenance
-from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_positive
+from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_positive, require_preset
+from dass_mjx.presets.pipeline import PRESETS
 from experiments import pipeline as pl
 
 
@@ -96,8 +97,7 @@ def policy_of(run: pl.Pipeline, name: str, path: Path | None) -> networks.Policy
 def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
     """The run's Pipeline and the parsed refs, once every ref names a finished stage, a shipped
     expert or an existing file (checked before JAX starts)."""
-    if preset not in pl.PRESETS:
-        raise SystemExit(f"--preset {preset!r}: expected one of {sorted(pl.PRESETS)}")
+    require_preset("--preset", preset, PRESETS)
     refs = {ref: _parse(ref) for ref in stages}
     missing = [ref for ref, (name, path) in refs.items() if not _finished(out, name, path, pl.EXPERTS)]
     if missing:

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import jax
 
-from dass_mjx import cli_checks, networks, population, presets, provenance
+from dass_mjx import cli_checks, networks, population, provenance
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
+from dass_mjx.presets.experts import preset_config
 
 
 @dataclasses.dataclass
@@ -77,7 +78,7 @@ def check_args(args: Args) -> None:
 
 def main(args: Args) -> dict:
     check_args(args)
-    cfg = presets.preset_config(args.expert, args.preset, eval_every=0)
+    cfg = preset_config(args.expert, args.preset, eval_every=0)
     if args.iterations is not None:
         cfg = dataclasses.replace(cfg, iterations=args.iterations)
     if args.num_envs is not None:

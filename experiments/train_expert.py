@@ -1,7 +1,7 @@
 """Train a tracking expert with PPO: python -m experiments.train_expert --expert forward --preset gpu
 
 Presets name the scale: `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run.
-Each expert is the paper's: a reference gait and the speed range it tracks (dass_mjx.presets).
+Each expert is the paper's: a reference gait and the speed range it tracks (dass_mjx.presets.experts).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from dass_mjx import distributed, ppo, train
-from dass_mjx.presets import EXPERTS, PRESETS, preset_config  # noqa: F401  (the experts and their scales)
+from dass_mjx.presets.experts import EXPERTS, PRESETS, preset_config  # noqa: F401  (the experts and their scales)
 
 
 @dataclasses.dataclass

@@ -13,8 +13,8 @@ import pytest
 from dass_mjx import dass, design, networks, ppo, provenance, supervised, train
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
+from dass_mjx.presets.pipeline import PRESETS, VARIANTS, check_preset
 from experiments import pipeline
-from experiments.pipeline import PRESETS
 
 # ---------------------------------------------------------------------------------------------
 # Stages (cheap fake stage functions)
@@ -431,7 +431,7 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
 def test_every_preset_passes_its_check(name):
-    pipeline.check_preset(PRESETS[name])
+    check_preset(PRESETS[name])
 
 
 @pytest.mark.parametrize(
@@ -445,7 +445,7 @@ def test_every_preset_passes_its_check(name):
 )
 def test_a_bad_preset_is_named_before_compiling(change, named):
     with pytest.raises(ValueError, match=named):
-        pipeline.check_preset(dataclasses.replace(PRESETS["cpu-smoke"], **change))
+        check_preset(dataclasses.replace(PRESETS["cpu-smoke"], **change))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -926,11 +926,11 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     )
     assert gpu_variant.variant_of("F", it).dass_weight_final == 1.0
     assert "relabelling" in gpu_variant.variant_of("C_mid", it).spec()
-    assert pipeline.PRESETS["gpu-relabel"] == pipeline.PRESETS["gpu"]
-    base, changes = pipeline.VARIANTS["gpu-relabel"]
+    assert PRESETS["gpu-relabel"] == PRESETS["gpu"]
+    base, changes = VARIANTS["gpu-relabel"]
     assert base == "gpu" and set(changes) == {"B_rl", "C_mid", "C_back", "C_fast", "F"}
-    monkeypatch.setitem(pipeline.VARIANTS, "smoke-relabel", ("cpu-smoke", changes))
-    monkeypatch.setitem(pipeline.PRESETS, "smoke-relabel", pipeline.PRESETS["cpu-smoke"])
+    monkeypatch.setitem(VARIANTS, "smoke-relabel", ("cpu-smoke", changes))
+    monkeypatch.setitem(PRESETS, "smoke-relabel", PRESETS["cpu-smoke"])
     out = _shipped_copy(tiny_run, tmp_path / "variant")
     # Which stages' own configs differ from the run's records (each stage found done, so that the
     # files, and with them every input checksum, stay the run's): the variant's, in what it changes.

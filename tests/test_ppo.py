@@ -120,14 +120,14 @@ def test_bad_hyperparameters_fail_before_compile(change, match):
 
 
 def test_unknown_preset_and_expert():
-    from dass_mjx import presets
+    from dass_mjx.presets import experts
     from experiments import train_expert
 
     with pytest.raises(ppo.ConfigError, match="unknown preset"):
-        presets.preset_config("forward", "tpu-giant")
+        experts.preset_config("forward", "tpu-giant")
     with pytest.raises(ppo.ConfigError, match="unknown expert"):
-        presets.preset_config("sideways", "cpu-smoke")
-    assert train_expert.preset_config is presets.preset_config  # the CLI trains the library's presets
+        experts.preset_config("sideways", "cpu-smoke")
+    assert train_expert.preset_config is experts.preset_config  # the CLI trains the library's presets
 
 
 TINY = train.TrainConfig(

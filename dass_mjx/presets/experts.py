@@ -1,7 +1,8 @@
 """The tracking experts and the scales they are trained at, shared by the expert-training CLI
 (experiments.train_expert) and the benchmarks that time it (benchmarks.compile_once, time_to_walk).
 
-    cfg = preset_config("forward", "gpu", seed=1)   # a train.TrainConfig
+    from dass_mjx.presets import experts
+    cfg = experts.preset_config("forward", "gpu", seed=1)   # a train.TrainConfig
 
 EXPERTS: each expert is the paper's, a reference gait and the speed range it tracks (its env
 config). PRESETS: the scale; `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the
@@ -14,6 +15,7 @@ import dataclasses
 
 from dass_mjx import env as env_lib
 from dass_mjx import ppo, train
+from dass_mjx.presets import preset_of
 
 EXPERTS = {
     "in_place": env_lib.EnvConfig(gaits=("in_place",)),
@@ -59,8 +61,8 @@ PRESETS = {
 
 
 def preset_config(expert: str, preset: str, **overrides) -> train.TrainConfig:
-    if expert not in EXPERTS:
-        raise ppo.ConfigError(f"unknown expert {expert!r}; expected one of {sorted(EXPERTS)}")
-    if preset not in PRESETS:
-        raise ppo.ConfigError(f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
-    return dataclasses.replace(train.TrainConfig(env=EXPERTS[expert], **PRESETS[preset]), **overrides)
+    """The training config of EXPERT at scale PRESET, with overrides of TrainConfig's fields; an
+    unknown name raises ConfigError naming the valid ones."""
+    env = preset_of(expert, EXPERTS, "unknown expert")
+    scale = preset_of(preset, PRESETS, "unknown preset")
+    return dataclasses.replace(train.TrainConfig(env=env, **scale), **overrides)

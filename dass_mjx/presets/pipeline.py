@@ -1,0 +1,149 @@
+"""The scales of the design process A to F (experiments.pipeline; experiments.iterate,
+stage_report and guide_gap open a run at its preset) and its variants.
+
+PRESETS: `cpu-smoke` keeps every stage but shrinks it (its policies are too small to walk), `cpu`
+has the paper's tuple counts and evaluation length with a PPO small enough for a CPU, `gpu` is
+the paper's scale. VARIANTS: a preset whose named design iterations change beyond the paper's
+method; PRESETS holds each variant under its name too, as its base preset. check_preset names
+what would fail minutes into a run, before anything compiles.
+
+A stage records the preset it ran at (dataclasses.asdict) and is done while that record matches:
+changing a preset's fields or values reruns the runs made with it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from dass_mjx import dass, ppo
+from dass_mjx.design import Collection
+from dass_mjx.errors import ConfigError
+
+SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    ppo: ppo.PPOConfig  # the PPO learner of every design iteration (B_rl, B_finetune, C_*, E_rl, F)
+    iterations: int  # PPO iterations per design iteration
+    guide_per_speed: int  # DASS tuples per speed guiding a design iteration (the paper: 3000)
+    guide_total: int | None  # every guide set subsampled to this many (None: keep all)
+    compress_per_speed: int  # tuples per speed of a compression (the paper: 600)
+    validation: int  # held out of each compression's set
+    collection: Collection  # the shape of every DASS collection (one compiled rollout for all)
+    sup_max_iterations: int  # of a compression's supervised fit (it stops earlier on its tolerance)
+    sup_window: int  # the fit stops once its loss improves too little over this many iterations
+    eval_episodes: int  # report: episodes per robustness condition
+    eval_steps: int  # report: control steps of an evaluation episode
+    grid_step: float = 0.08  # m/s between the speeds of the grid over SPEED_RANGE
+    sparse_step: float = 0.4  # m/s between the speeds D_sparse is compressed from
+    pad_hidden: tuple[int, ...] = (256, 256)  # every policy is evaluated at this size (zero-padded)
+    # Leave the env state out of PPO checkpoints: at 8192 robots it is hundreds of MB, too much to
+    # carry a sitting to the next machine. A resumed stage then restarts its episodes.
+    portable_checkpoints: bool = False
+
+
+PRESETS = {
+    "cpu-smoke": Preset(
+        ppo=ppo.PPOConfig(
+            num_envs=16,
+            unroll_length=8,
+            num_minibatches=2,
+            update_epochs=2,
+            actor_hidden=(64, 64),
+            critic_hidden=(64, 64),
+        ),
+        iterations=10,
+        guide_per_speed=90,
+        guide_total=90,
+        compress_per_speed=60,
+        validation=30,
+        collection=Collection(per_call=100, envs_per_speed=4, steps=40, survived_only=False),
+        sup_max_iterations=1000,
+        sup_window=500,
+        eval_episodes=2,
+        eval_steps=40,
+        grid_step=0.4,
+        sparse_step=0.8,
+    ),
+    # Between the two, for a machine without a GPU: the paper's tuple counts and 400-step
+    # evaluations, PPO small enough for a CPU (32 robots, 300 iterations = 154 k env steps per
+    # design iteration; the DASS term does most of the work: guided from scratch, B_rl walked its
+    # 400 steps after ~120 iterations, while C_mid still fell at 0 and 0.2 m/s after 150), a
+    # 0.2 m/s grid and 4 episodes per condition. About three hours on 2 cores, in sittings.
+    "cpu": Preset(
+        ppo=ppo.PPOConfig(num_envs=32, unroll_length=16, num_minibatches=4, update_epochs=4),
+        iterations=300,
+        guide_per_speed=3000,
+        guide_total=None,
+        compress_per_speed=600,
+        validation=300,
+        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
+        sup_max_iterations=20_000,
+        sup_window=1000,
+        eval_episodes=4,
+        eval_steps=400,
+        grid_step=0.2,
+    ),
+    "gpu": Preset(
+        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+        # 100 iterations = 16 M env steps per design iteration. Unguided, the forward expert met its
+        # goal from scratch in 23 to 26 M (benchmarks/results/time-to-walk-*); a guided run starts
+        # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
+        # RL term gets the rest to move the new reward.
+        iterations=100,
+        guide_per_speed=3000,
+        guide_total=None,
+        compress_per_speed=600,
+        validation=300,
+        collection=Collection(per_call=3000, envs_per_speed=16, steps=300, survived_only=True),
+        sup_max_iterations=200_000,
+        sup_window=1000,
+        eval_episodes=32,
+        eval_steps=400,
+        portable_checkpoints=True,
+    ),
+}
+
+
+# Variants of a preset that change some design iterations beyond the paper's method. Their other
+# stages keep the configs of the preset's own run, so pointed at a copy of it (--out), a variant
+# reruns only the stages it changes and what depends on them.
+VARIANTS = {
+    # One DAgger-style round halfway through each iteration guided by a tracking expert (B_rl
+    # stood on states 2.5x farther from its guide than the expert's own; one round outside the
+    # pipeline made it step again: docs/pipeline-gpu/gpu-checks/B_rl-r1), and F's guide weight
+    # falling from the paper's 10 to 1 (at w = 1 F lifted its feet to 12 cm, at 10 to 4.7 cm).
+    "gpu-relabel": (
+        "gpu",
+        {
+            **{
+                name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
+                for name in ("B_rl", "C_mid", "C_back", "C_fast")
+            },
+            "F": {"dass_weight_final": 1.0},
+        },
+    ),
+}
+PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
+
+
+def check_preset(p: Preset) -> None:
+    """What would otherwise fail minutes into a run, named before anything compiles."""
+    p.ppo.validate()
+    if p.iterations < 1 or p.eval_episodes < 1 or p.eval_steps < 1 or p.sup_max_iterations < 1:
+        raise ConfigError("iterations, eval_episodes, eval_steps and sup_max_iterations must be >= 1")
+    compress_keep = p.compress_per_speed + p.validation + 1  # A and B compress one speed
+    for name, keep in (
+        ("guide_per_speed", p.guide_per_speed),
+        ("compress_per_speed + validation + 1", compress_keep),
+    ):
+        if keep > p.collection.per_call:
+            raise ConfigError(
+                f"{name} = {keep} exceeds the {p.collection.per_call} tuples one collection call gives"
+            )
+    lo, hi = SPEED_RANGE
+    for name, step in (("grid_step", p.grid_step), ("sparse_step", p.sparse_step)):
+        n = (hi - lo) / step
+        if step <= 0 or abs(n - round(n)) > 1e-6:
+            raise ConfigError(f"{name} {step} must divide the {lo}..{hi} m/s range into whole steps")
