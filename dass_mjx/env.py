@@ -71,27 +71,36 @@ MAX_SPEEDS = 64  # capacity of the discrete speed set (padded, so its size does 
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    gaits: tuple[str, ...] = ("forward",)  # reference gaits; the commanded speed picks one
-    speed_range: tuple[float, float] | None = None  # None: the union of the gaits' ranges
-    speeds: tuple[float, ...] | None = None  # a discrete set to sample from instead (DASS grids)
-    control_dt: float = ref_lib.CONTROL_DT
-    model_variant: str = "feet"
-    sim_dt: float | None = None  # None: the model's timestep
+    """The simulated task: reference gaits, commanded speeds, reward, episode end, perturbations."""
+
+    # Reference gaits (names in dass_mjx.reference.GAITS); a commanded speed picks the gait whose
+    # speed range holds it.
+    gaits: tuple[str, ...] = ("forward",)
+    # m/s, (low, high): commanded speeds are drawn uniformly from it; None: from the gaits' lowest
+    # to their highest speed.
+    speed_range: tuple[float, float] | None = None
+    speeds: tuple[float, ...] | None = None  # m/s, a discrete set to draw speeds from instead (DASS grids)
+    control_dt: float = ref_lib.CONTROL_DT  # s, one policy step; a multiple of the sim timestep
+    model_variant: str = "feet"  # contacts: "feet" (training) or "full" (leg and pelvis capsules too)
+    sim_dt: float | None = None  # s, the physics timestep; None: the model's
+    # (term, weight) pairs: the step reward is their weighted sum (terms: dass_mjx.rewards.TERMS).
     reward: tuple[tuple[str, float], ...] = (("tracking", 1.0),)
     min_reward: float | None = 0.3  # end the episode when the step reward falls below (None: never)
-    min_height: float = 0.4
-    max_steps: int = 400
+    min_height: float = 0.4  # m, a pelvis below this height is a fall: the episode ends
+    max_steps: int = 400  # control steps an episode lasts at most (then it is truncated)
+    # The second half of each gait cycle is the first half mirrored left to right: there the policy
+    # sees a mirrored observation and its action is mirrored.
     mirror: bool = True
-    random_yaw: bool = True
-    obs_delay_ms: float = 0.0  # robot observation taken this long before the end of the control step
-    obs_noise: float = 0.0  # std of Gaussian noise on the robot observation
+    random_yaw: bool = True  # each episode starts at a random heading (False: heading 0)
+    obs_delay_ms: float = 0.0  # ms, the robot observation is taken this long before the control step ends
+    obs_noise: float = 0.0  # std of Gaussian noise added to the robot observation
     # Perturbation defaults, copied into each robot's task at reset.
-    action_noise: float = 0.0
-    pelvis_mass_scale: float = 1.0
-    push_force: float = 0.0  # N, forward in the heading frame
-    push_duration: float = 0.2  # s
-    push_period: float = 3.0  # s
-    clearance_height: float = 0.20  # m, swing apex the foot-clearance reward asks for
+    action_noise: float = 0.0  # rad, std of Gaussian noise added to each action (a PD target offset)
+    pelvis_mass_scale: float = 1.0  # multiplies the pelvis mass
+    push_force: float = 0.0  # N, pushes on the pelvis, forward in the heading frame (0: none)
+    push_duration: float = 0.2  # s, how long each push lasts
+    push_period: float = 3.0  # s, a push starts every push_period (the first after one period)
+    clearance_height: float = 0.20  # m, the swing apex the foot_clearance and foot_lift rewards ask for
 
     def validate(self) -> EnvConfig:
         for g in self.gaits:
@@ -109,6 +118,8 @@ class EnvConfig:
                 raise ConfigError(
                     f"{name} {value} lies outside the gaits' speed range [{lo}, {hi}] of {self.gaits}"
                 )
+        if not self.reward:
+            raise ConfigError("reward: at least one (term, weight) pair is needed (('zero', 1.0): no reward)")
         for term, _ in self.reward:
             if term not in rewards_lib.TERMS:
                 raise ConfigError(

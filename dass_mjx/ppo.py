@@ -31,26 +31,30 @@ from dass_mjx.errors import ConfigError
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    num_envs: int = 4096
-    unroll_length: int = 32
-    num_minibatches: int = 8
-    update_epochs: int = 4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0  # the paper uses no entropy bonus
-    actor_lr: float = 2e-4
-    critic_lr: float = 1e-3
-    max_grad_norm: float = 1.0
-    actor_hidden: tuple[int, ...] = (256, 256)
-    critic_hidden: tuple[int, ...] = (256, 256)
-    log_std: float = -2.0  # fixed exp(-2) ~ 0.135 rad, as the paper
-    learn_std: bool = False
-    rl_weight: float = 1.0
-    dass_weight: float = 0.0  # the paper's w (10 when guided by DASS tuples)
+    """PPO and the DASS loss: batch shape, optimizer, networks, loss weights."""
+
+    num_envs: int = 4096  # simulated robots, split over the devices
+    unroll_length: int = 32  # control steps each env runs per iteration; batch = num_envs * unroll_length
+    num_minibatches: int = 8  # minibatches per epoch; must divide the batch
+    update_epochs: int = 4  # passes over the batch per iteration
+    gamma: float = 0.99  # discount per control step
+    gae_lambda: float = 0.95  # lambda of the generalized advantage estimate
+    clip_eps: float = 0.2  # PPO's clip range of the probability ratio: 1 +- clip_eps
+    vf_coef: float = 0.5  # weight of the value loss
+    ent_coef: float = 0.0  # weight of the entropy bonus (the paper uses none)
+    actor_lr: float = 2e-4  # Adam learning rate of the actor and its log std
+    critic_lr: float = 1e-3  # Adam learning rate of the critic
+    max_grad_norm: float = 1.0  # gradients are clipped to this global norm (actor and critic each)
+    actor_hidden: tuple[int, ...] = (256, 256)  # widths of the actor MLP's hidden layers (ReLU)
+    critic_hidden: tuple[int, ...] = (256, 256)  # widths of the critic MLP's hidden layers (ReLU)
+    # Log std of the rollouts' Gaussian action noise (exp(-2) ~ 0.135 rad, as the paper); trained
+    # only with learn_std.
+    log_std: float = -2.0
+    learn_std: bool = False  # train the log std along with the actor
+    rl_weight: float = 1.0  # weight of the PPO loss (0: pure imitation of the DASS tuples)
+    dass_weight: float = 0.0  # the paper's w: weight of the DASS regression loss (10 when guided)
     dass_batch: int = 512  # DASS tuples per minibatch
-    reward_scale: float = 1.0
+    reward_scale: float = 1.0  # multiplies the rewards before the advantage estimate
 
     @property
     def batch_size(self) -> int:

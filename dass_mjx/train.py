@@ -35,13 +35,15 @@ DAMAGED_CHECKPOINTS = "checkpoints-damaged"  # where a resume sets aside checkpo
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
+    """A training run: the env, PPO, its length, evaluations and checkpoints."""
+
     env: env_lib.EnvConfig = env_lib.EnvConfig()
     ppo: ppo.PPOConfig = ppo.PPOConfig()
-    iterations: int = 100
-    seed: int = 0
-    checkpoint_every: int = 20  # iterations
-    eval_every: int = 20  # iterations; 0: never
-    eval_envs: int = 128
+    iterations: int = 100  # training iterations: each a rollout of the batch, then its updates
+    seed: int = 0  # seeds all of the run's randomness (networks, envs, minibatches, evaluations)
+    checkpoint_every: int = 20  # iterations between checkpoints (and one at the end)
+    eval_every: int = 20  # iterations between evaluations of the deterministic policy; 0: never
+    eval_envs: int = 128  # episodes per evaluation (max_steps long, one per env)
     # Skip a scheduled evaluation while the training rollouts' mean step tracking is below this
     # (0: evaluate at every eval_every): a policy whose noisy rollouts track badly cannot meet a
     # goal, and a 400-step evaluation costs as much as several iterations.
@@ -49,10 +51,11 @@ class TrainConfig:
     # The guide weight w goes linearly from ppo.dass_weight at the first iteration to this at the
     # last (None: constant, the paper's w). Traced: a schedule compiles nothing new.
     dass_weight_final: float | None = None
-    num_devices: int | None = None  # None: all devices (every process's, in a run of several: distributed.py)
-    time_budget_s: float | None = None  # stop (with a checkpoint) once this much wall-clock has passed
-    # False: checkpoints leave out the env state (MBs instead of ~30 KB per env), so they can be
-    # carried between machines; a resume from one restarts the episodes (RSI), so it is not exact.
+    num_devices: int | None = None  # devices to train on; None: all (every process's, in a run of several)
+    time_budget_s: float | None = None  # s of wall clock per sitting, then stop (with a checkpoint)
+    # Checkpoints hold the env state, so a resume continues exactly. False: they leave it out (a
+    # checkpoint of MBs instead of ~30 KB per env) and can be carried between machines; a resume
+    # from one restarts the episodes (RSI), so it is not exact.
     checkpoint_env_state: bool = True
 
     def validate(self) -> TrainConfig:

@@ -2,62 +2,73 @@
 
 Presets name the scale: `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run.
 Each expert is the paper's: a reference gait and the speed range it tracks (dass_mjx.presets.experts).
+Every field of the training config is a flag, its default the expert's at that preset (`--expert X
+--preset Y --help` lists them):
+
+    python -m experiments.train_expert --expert forward --preset gpu --ppo.actor-lr 6e-4 \
+        --env.reward tracking 0.75 speed 0.25 --iterations 500
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Annotated
 
-from dass_mjx import distributed, ppo, train
-from dass_mjx.presets.experts import EXPERTS, PRESETS, preset_config  # noqa: F401  (the experts and their scales)
+import tyro
+
+from dass_mjx import cli_checks, distributed, ppo, train
+from dass_mjx.presets.experts import EXPERTS, PRESETS, preset_config
+
+# The names --expert and --preset accept (tyro lists them in --help).
+Expert = tyro.extras.literal_type_from_choices(EXPERTS)
+Preset = tyro.extras.literal_type_from_choices(PRESETS)
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(kw_only=True)
 class Args:
-    expert: str = "forward"
-    preset: str = "cpu-smoke"
+    """Train a tracking expert with PPO."""
+
+    expert: Expert = "forward"  # the expert: its gaits, speeds and reward (dass_mjx.presets.experts)
+    preset: Preset = "cpu-smoke"  # the scale: envs, networks, iterations, evaluations
     out: Path | None = None  # run directory; default runs/<expert>-<preset>
-    resume: bool = False
-    iterations: int | None = None
-    seed: int = 0
-    time_budget_s: float | None = None
-    eval_every: int | None = None
-    portable_checkpoints: bool = (
-        False  # leave the env state out of checkpoints (small, carriable; inexact resume)
-    )
-    policy_out: Path | None = (
-        None  # also write the policy here (.npz, with its provenance) at each checkpoint
-    )
+    resume: bool = False  # continue the run in --out from its last checkpoint
+    portable_checkpoints: bool = False  # same as --no-checkpoint-env-state (small, carriable; inexact resume)
+    # Also write the policy here (.npz, with its provenance) at each checkpoint.
+    policy_out: Path | None = None
     init_policy: Path | None = None  # start the actor and normalizer from this policy file (fresh critic)
     # A run over several processes (hosts; README "Several hosts"): the same command in each, with these
     # or the environment variables JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID.
     coordinator_address: str | None = None  # host:port of process 0
-    num_processes: int | None = None
-    process_id: int | None = None
+    num_processes: int | None = None  # processes in the run
+    process_id: int | None = None  # this process's, 0 to num_processes - 1
+    # The training config, its fields flags without a prefix (--iterations, --ppo.actor-lr, --env.reward).
+    config: Annotated[train.TrainConfig, tyro.conf.arg(name="")]
+
+
+def preset_args(argv: Sequence[str]) -> Args:
+    """The defaults of the command line argv: the config of its --expert at its --preset (forward,
+    cpu-smoke where it names none), which its other flags change (tyro.cli(Args, default=...))."""
+    names = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    names.add_argument("--expert", default=Args.expert)
+    names.add_argument("--preset", default=Args.preset)
+    named, _ = names.parse_known_args(argv)
+    cli_checks.require_preset("--expert", named.expert, EXPERTS)
+    cli_checks.require_preset("--preset", named.preset, PRESETS)
+    return Args(expert=named.expert, preset=named.preset, config=preset_config(named.expert, named.preset))
 
 
 def main(args: Args) -> dict:
     # A run over several processes starts here, before anything uses JAX's devices.
     distributed.initialize(args.coordinator_address, args.num_processes, args.process_id)
-    overrides = {
-        k: v
-        for k, v in (
-            ("iterations", args.iterations),
-            ("time_budget_s", args.time_budget_s),
-            ("eval_every", args.eval_every),
-        )
-        if v is not None
-    }
-    cfg = preset_config(
-        args.expert,
-        args.preset,
-        seed=args.seed,
-        checkpoint_env_state=not args.portable_checkpoints,
-        **overrides,
-    )
+    cfg = args.config
+    if args.portable_checkpoints:
+        cfg = dataclasses.replace(cfg, checkpoint_env_state=False)
+    cfg.validate()  # a bad value is named here, before any file is read or anything compiles
     out = args.out or Path("runs") / f"{args.expert}-{args.preset}"
     command = " ".join(["python -m experiments.train_expert", *sys.argv[1:]])
 
@@ -90,8 +101,8 @@ def main(args: Args) -> dict:
         }
         if tuple(header["hidden"]) != tuple(cfg.ppo.actor_hidden):
             raise ppo.ConfigError(
-                f"--init-policy {args.init_policy} has hidden sizes {header['hidden']}, the preset's "
-                f"actor {cfg.ppo.actor_hidden}"
+                f"--init-policy {args.init_policy} has hidden sizes {header['hidden']}, the config's "
+                f"actor (--ppo.actor-hidden) {cfg.ppo.actor_hidden}"
             )
     ts, history = train.train(
         cfg,
@@ -114,4 +125,4 @@ def main(args: Args) -> dict:
 if __name__ == "__main__":
     from experiments import parse_cli
 
-    main(parse_cli(Args))
+    main(parse_cli(Args, default=preset_args(sys.argv[1:])))

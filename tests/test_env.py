@@ -166,6 +166,7 @@ def test_push_and_mass_perturbations(params, run):
     [
         (dict(gaits=("forward",), speed_range=(0.0, 1.0)), "outside the gaits' speed range"),
         (dict(reward=(("tracking", 1.0), ("nope", 1.0))), "unknown term 'nope'"),
+        (dict(reward=()), "reward: at least one"),
         (dict(push_duration=-0.1), "push_duration must be >= 0"),
         (dict(gaits=("sideways",)), "unknown gait"),
         (dict(obs_delay_ms=20.0), "obs_delay_ms"),
