@@ -5,14 +5,20 @@ from dass_mjx import quiet
 quiet.install()  # no "Failed to import warp" from mujoco.mjx, no MUJOCO_LOG.TXT from MuJoCo C
 
 
-def parse_cli(args_type):
-    """The command line parsed into args_type (tyro: the dataclass's fields are the flags), with
-    JAX's CPU settings applied (dass_mjx.xla_cpu.configure: before the first computation) and the
-    persistent compilation cache turned on first (dass_mjx.compile_cache)."""
-    import tyro
-
+def setup_jax() -> None:
+    """Before the first computation: JAX's CPU settings (dass_mjx.xla_cpu.configure) and the
+    persistent compilation cache (dass_mjx.compile_cache), so a rerun does not compile the MJX
+    programs again. parse_cli calls it; so does an entry point's main, which tests call directly."""
     from dass_mjx import compile_cache, xla_cpu
 
     xla_cpu.configure()
     compile_cache.enable()
+
+
+def parse_cli(args_type):
+    """The command line parsed into args_type (tyro: the dataclass's fields are the flags), after
+    setup_jax."""
+    import tyro
+
+    setup_jax()
     return tyro.cli(args_type)

@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from dass_mjx import dass, design, networks, provenance, supervised
+from dass_mjx import pipeline as pl
 from dass_mjx.cli_checks import refuse_overwriting_inputs
-from experiments import pipeline as pl
+from dass_mjx.stages import STAGE
 from experiments.stage_report import measure_each, open_run, policy_files, policy_of
 
 EXPERT = "expert:in_place"
@@ -85,7 +86,7 @@ def main(args: Args) -> dict:
     if args.json_out is not None and args.relabel_out is not None:
         refuse_overwriting_inputs({"--json-out": args.json_out}, {"--relabel-out": args.relabel_out})
     run, refs = open_run(args.out, args.stages, args.preset)
-    guide = run.b_rl_guide() if args.guide is None else dass.load_dataset(args.guide)
+    guide = run.guide_set(STAGE["B_rl"]) if args.guide is None else dass.load_dataset(args.guide)
     expert = run.padded(EXPERT)
     result = {
         "command": " ".join(["python -m experiments.guide_gap", *sys.argv[1:]]),

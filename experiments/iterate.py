@@ -32,7 +32,7 @@ from pathlib import Path
 from dass_mjx import dass, design, networks, train
 from dass_mjx.design import Iteration
 from dass_mjx.presets.pipeline import PRESETS
-from experiments.pipeline import setup_jax
+from experiments import setup_jax
 
 
 @dataclasses.dataclass

@@ -29,9 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from dass_mjx import design, networks, provenance
+from dass_mjx import pipeline as pl
 from dass_mjx.cli_checks import refuse_overwriting_inputs, require_finite, require_positive, require_preset
 from dass_mjx.presets.pipeline import PRESETS
-from experiments import pipeline as pl
+from dass_mjx.stages import POLICY_STAGES, is_policy_ref
+from experiments import setup_jax
 
 
 @dataclasses.dataclass
@@ -105,7 +107,7 @@ def open_run(out: Path, stages, preset: str) -> tuple[pl.Pipeline, dict]:
             f"not finished stages (no stage.json under {out}), unknown experts or missing "
             f"policy files: {missing}"
         )
-    pl.setup_jax()
+    setup_jax()
     return pl.Pipeline(preset, out, pl.EXPERTS), refs
 
 
@@ -131,10 +133,10 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--measures {' '.join(args.measures)}: expected some of {' '.join(MEASURES)}")
     require_finite("--accel-speeds", *args.accel_speeds)
     refuse_overwriting_inputs({"--json-out": args.json_out}, policy_files(args.stages))
-    unknown = [ref for ref in args.stages if not pl.is_policy_ref(_parse(ref)[0])]
+    unknown = [ref for ref in args.stages if not is_policy_ref(_parse(ref)[0])]
     if unknown:  # NAME sets the speeds a policy is measured at, so it must be a stage or an expert
         raise SystemExit(
-            f"not a stage ({', '.join(pl.POLICY_STAGES)}) or expert:NAME: {unknown}; "
+            f"not a stage ({', '.join(POLICY_STAGES)}) or expert:NAME: {unknown}; "
             f"measure a policy file as a stage with STAGE=PATH, e.g. F=runs/F-w1/policy.npz"
         )
     run, refs = open_run(args.out, args.stages, args.preset)

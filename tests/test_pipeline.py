@@ -10,11 +10,10 @@ import jax.numpy as jp
 import numpy as np
 import pytest
 
-from dass_mjx import dass, design, networks, ppo, provenance, supervised, train
+from dass_mjx import dass, design, networks, pipeline, ppo, provenance, report, stages, supervised, train
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.presets.pipeline import PRESETS, VARIANTS, check_preset
-from experiments import pipeline
 
 # ---------------------------------------------------------------------------------------------
 # Stages (cheap fake stage functions)
@@ -254,15 +253,15 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
         raise AssertionError("the resumed stage collected its guide set again")
 
     with pytest.raises(pipeline.SittingOver, match=f"iteration 1 of {SMOKE.iterations}"):
-        pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
+        pipe.run_stage("B_rl", {"test": 1}, spend_budget_then_iterate)
     assert (tmp_path / "B_rl" / design.PENDING_FILE).is_file() and not (
         tmp_path / "B_rl" / design.STAGE_FILE
     ).exists()
     with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):  # a spent budget starts nothing
-        pipe.stage("B_rl", [], {"test": 1}, spend_budget_then_iterate)
+        pipe.run_stage("B_rl", {"test": 1}, spend_budget_then_iterate)
     pipe.deadline = None  # the next sitting: no budget
-    record = pipe.stage(
-        "B_rl", [], {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, collected_again, None, seed=2)
+    record = pipe.run_stage(
+        "B_rl", {"test": 1}, lambda d: pipe.iterate(d, TINY_IT, collected_again, None, seed=2)
     )
     assert record["summary"]["iterations"] == SMOKE.iterations and not record["skipped"]
     assert record["summary"]["dass_tuples"] == len(guide)
@@ -290,22 +289,22 @@ def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_on
 
     pipe.deadline = time.perf_counter() - 1.0  # spent
     with pytest.raises(pipeline.SittingOver, match="after the measure robustness-A-"):
-        pipe.measured("robustness", "A", measure)
+        pipe.measures.measured("robustness", "A", measure)
     pipe.deadline = None  # the next sitting
-    got = pipe.measured("robustness", "A", measure)
+    got = pipe.measures.measured("robustness", "A", measure)
     assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and len(calls) == 1  # kept, not measured again
     stored = json.loads(next((tmp_path / "measures").glob("robustness-A-*.json")).read_text())
     assert (
         stored["value"] == got
         and stored["device"].startswith("CPU")
-        and pipe.measured_on == {stored["device"]}
+        and pipe.measures.devices == {stored["device"]}
     )
-    assert pipe.measured("stepping", "A", measure) == {
+    assert pipe.measures.measured("stepping", "A", measure) == {
         "mean": 0.5,
         "per_speed": {"0.4": [0, 1]},
     }  # another kind
     (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again
-    assert pipe.measured("robustness", "A", measure)["mean"] == 0.75 and len(calls) == 3
+    assert pipe.measures.measured("robustness", "A", measure)["mean"] == 0.75 and len(calls) == 3
     assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list(
         (tmp_path / "measures").glob("*.tmp*")
     )
@@ -315,7 +314,7 @@ def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simu
     """The report's measures of the in-place expert at the cpu-smoke size: robustness row, stepping
     and deterministic states are measured once, kept, and a second pass reads the same values."""
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, SHIPPED_EXPERTS, log=lambda *_: None)
-    first = pipe.measure(["expert:in_place"])
+    first = pipe.measures.of(["expert:in_place"])
     row, stepping, states = (first[k]["expert:in_place"] for k in ("robustness", "stepping", "states"))
     assert set(row) == {"no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N"}
     steps = pipe.p.eval_steps
@@ -330,7 +329,7 @@ def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simu
     )  # the expert steps in place
     assert len(states) == pipe.p.collection.per_call and np.all(np.isfinite(states.obs))
     assert not first["tracking"] and not first["apex"]  # only C, D, D_sparse and E, F have those
-    kept = sorted(f.name.split("-")[0] for f in (tmp_path / pipeline.MEASURES).iterdir())
+    kept = sorted(f.name.split("-")[0] for f in (tmp_path / report.MEASURES).iterdir())
     assert kept == ["robustness", "states", "stepping"]
 
     def no_simulation(*_, **__):
@@ -339,7 +338,7 @@ def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simu
     monkeypatch.setattr(design, "robustness_row", no_simulation)
     monkeypatch.setattr(design, "episodes_at", no_simulation)
     monkeypatch.setattr(design, "collect_grid", no_simulation)
-    again = pipe.measure(["expert:in_place"])
+    again = pipe.measures.of(["expert:in_place"])
     assert again["robustness"] == first["robustness"] and again["stepping"] == first["stepping"]
     assert np.array_equal(again["states"]["expert:in_place"].obs, states.obs)
 
@@ -363,23 +362,23 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
             "states": {},
         }
 
-    monkeypatch.setattr(pipeline.Pipeline, "measure", measure)
+    monkeypatch.setattr(report.Measures, "of", measure)
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
     assert pipe.measure_finished() == ["expert:in_place", "A", "B_rl", "F"] and asked == [
         ["expert:in_place", "A", "B_rl", "F"]
     ]
     # and reports them: the measured policies' rows and figures, the unfinished ones named as missing
-    report = tmp_path / pipeline.INTERIM
-    summary = (report / "summary.md").read_text()
-    assert sorted(f.name for f in report.glob("*.png")) == ["foot_apex.png"]
+    interim = tmp_path / report.INTERIM
+    summary = (interim / "summary.md").read_text()
+    assert sorted(f.name for f in interim.glob("*.png")) == ["foot_apex.png"]
     assert (
         "| B_rl | 300.0 +- 1.0" in summary
         and "- F: 0.210 m" in summary
         and "## Speed tracking" not in summary
     )
-    missing = [r for r in pipeline.REPORT_POLICIES if r not in ("expert:in_place", "A", "B_rl", "F")]
+    missing = [r for r in stages.REPORT_POLICIES if r not in ("expert:in_place", "A", "B_rl", "F")]
     assert f"Not finished yet, so not in this report: {', '.join(missing)}." in summary
-    assert json.loads((report / "results.json").read_text())["not_finished"] == missing
+    assert json.loads((interim / "results.json").read_text())["not_finished"] == missing
     no_experts = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
     assert no_experts.measure_finished() == [
         "A",
@@ -393,22 +392,17 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
     row = {c: {"mean": 350.0, "std": 2.0, "fall_rate": 0.25} for c in eval_lib.ROBUSTNESS_CONDITIONS}
     gait = {"foot_lift_per_cycle_m": 0.05, "pelvis_angvel": 0.3, "fall_rate": 0.0}
-    per_speed = {round(float(v), 3): {"speed": 0.9 * v, "tracking": 0.8, "fall_rate": 0.0} for v in pipe.full}
+    per_speed = {round(float(v), 3): {"speed": 0.9 * v, "tracking": 0.8, "fall_rate": 0.0} for v in pipe.grid}
     n = 4 * design.CYCLE
     states = _state_set(
         np.random.default_rng(0).normal(size=(n, 85)), np.zeros(n), np.arange(n), np.arange(n) % design.CYCLE
     )
+    measure = {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}
     m = {
-        "robustness": {r: row for r in pipeline.REPORT_POLICIES},
-        **{
-            kind: {
-                r: {"stepping": gait, "tracking": per_speed, "apex": 0.2, "states": states}[kind]
-                for r in refs
-            }
-            for kind, refs in pipeline.MEASURED_REFS.items()
-        },
+        "robustness": {r: row for r in stages.REPORT_POLICIES},
+        **{kind: {r: v for r in stages.measured_refs(kind)} for kind, v in measure.items()},
     }
-    out = pipe.write_report(tmp_path / "report", m)
+    out = report.write(pipe, tmp_path / "report", m)
     drawn = {
         "stepping.png",
         "pelvis_angvel.png",
@@ -422,7 +416,7 @@ def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     assert "Not finished" not in summary and "| expert in_place | 350.0 +- 2.0 (falls 0.25) |" in summary
     assert "| B_finetune | 0.050 | 0.300 | 0.00 |" in summary and "- F: 0.200 m" in summary
     assert (
-        f"| {pipe.full[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.full[-1]:+.2f} (falls 0.00)"] * 3) in summary
+        f"| {pipe.grid[-1]:+.2f} | " + " | ".join([f"{0.9 * pipe.grid[-1]:+.2f} (falls 0.00)"] * 3) in summary
     )
     assert "pelvis_angvel.png (Fig. 5)" in summary and "phase_portraits.png (Fig. 6)" in summary
     accel = design.motor_accel_rms(states, pipe.probe.cfg.control_dt)  # one state set for both: equal
@@ -478,7 +472,7 @@ EXPECTED_INPUTS = {  # each stage reads the policies of these (Fig. 3 of the pap
     "E_rl": ["D"],
     "E": ["E_rl"],
     "F": ["E"],
-    "report": list(pipeline.REPORT_POLICIES),
+    "report": list(stages.REPORT_POLICIES),
 }
 
 
@@ -595,7 +589,7 @@ def tiny_run(tmp_path_factory) -> Path:
         ):
             mp.setattr(design, name, stub)
         summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None).run()
-    assert list(summary["stages"]) == list(pipeline.STAGES) and not any(
+    assert list(summary["stages"]) == list(stages.STAGE_NAMES) and not any(
         s["skipped"] for s in summary["stages"].values()
     )
     return out
@@ -609,7 +603,7 @@ def _shipped_copy(run: Path, to: Path) -> Path:
         for name in design.read_record(record)["datasets"]:
             (record.parent / name).unlink(missing_ok=True)
         shutil.rmtree(record.parent / "run", ignore_errors=True)
-    for states in (to / pipeline.MEASURES).glob("states-*.npz"):
+    for states in (to / report.MEASURES).glob("states-*.npz"):
         states.unlink()
     (to / "pipeline.json").unlink()
     return to
@@ -618,11 +612,12 @@ def _shipped_copy(run: Path, to: Path) -> Path:
 def test_tiny_run_is_one_consistent_chain(tiny_run):
     """Each stage's recorded inputs are the very files the upstream stages wrote (the checksums in
     its stage.json), and each downstream stage learned from the policy it names."""
-    stages = {p.parent.name: design.read_record(p) for p in tiny_run.glob(f"*/{design.STAGE_FILE}")}
-    assert set(stages) == set(pipeline.STAGES)
+    records = {p.parent.name: design.read_record(p) for p in tiny_run.glob(f"*/{design.STAGE_FILE}")}
+    assert set(records) == set(stages.STAGE_NAMES)
     smoke, hidden = design._jsonable(dataclasses.asdict(PRESETS["cpu-smoke"])), {}
-    for name, record in stages.items():
-        assert record["config"]["preset"] == smoke, f"{name}: not the cpu-smoke preset"
+    for name, record in records.items():
+        reads = stages.READS[stages.STAGE[name].kind]
+        assert record["config"]["preset"] == {k: smoke[k] for k in reads}, f"{name}: not the cpu-smoke preset"
         assert sorted(record["config"]["inputs"]) == sorted(EXPECTED_INPUTS[name]), name
         for ref, checksum in record["config"]["inputs"].items():
             path = pipeline.policy_file(tiny_run, ref, SHIPPED_EXPERTS)
@@ -660,28 +655,29 @@ def test_tiny_run_is_one_consistent_chain(tiny_run):
             atol=1e-5,
             err_msg=f"{stage} did not learn from {source}",
         )
-    # the B_rl stage's config is the one the preset builds from its iteration
-    it_b = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
+    # the B_rl stage's config: the preset fields a guided iteration reads, its input, its iteration
+    it_b = design.Iteration(reward=stages.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
+    reads = ("collection", "pad_hidden", "guide_per_speed", "guide_total", "ppo", "iterations")
     expected = {
-        "preset": dataclasses.asdict(PRESETS["cpu-smoke"]),
+        "preset": {k: smoke[k] for k in (*reads, "portable_checkpoints")},
         "inputs": run.checksums(["expert:in_place"]),
-        "stage": {"iteration": it_b.spec()},
+        "stage": {"iteration": it_b.spec(), "guide_speeds": [0.0], "seed": 2},
     }
-    assert design._jsonable(expected) == stages["B_rl"]["config"]
+    assert design._jsonable(expected) == records["B_rl"]["config"]
     # each policy is measured at the speeds it was trained on, an expert at those it guides
-    full = tuple(run.full)
+    full = tuple(run.grid)
     assert run.speeds_of("expert:in_place") == run.speeds_of("B") == (0.0,)
     assert run.speeds_of("expert:backward") == run.speeds_of("C_back") == tuple(s for s in full if s < 0)
-    assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= pipeline.FAST_ABOVE)
+    assert run.speeds_of("expert:forward") == tuple(s for s in full if 0 < s <= stages.FAST_ABOVE)
     assert run.speeds_of("expert:fast") == run.speeds_of("C_fast") and tuple(run.speeds_of("D")) == full
     # the report read every policy's measures, kept under measures/ by policy file and settings
     expected = {
-        run.measure_path(kind, r).name
-        for r in pipeline.REPORT_POLICIES
-        for kind in pipeline.measure_kinds(r)
+        run.measures.path(kind, r).name
+        for r in stages.REPORT_POLICIES
+        for kind in stages.measures_of(r)
         if kind != "states"
     }
-    assert {f.name for f in (tiny_run / pipeline.MEASURES).glob("*.json")} == expected
+    assert {f.name for f in (tiny_run / report.MEASURES).glob("*.json")} == expected
     assert (tiny_run / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu-smoke)")
 
 
@@ -695,13 +691,13 @@ def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, mo
     summary = pipeline.Pipeline(
         "cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
     ).run()
-    assert list(summary["stages"]) == list(pipeline.STAGES)
+    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
     assert all(s["skipped"] for s in summary["stages"].values())
     # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
     run = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
     with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
         run.run()
-    assert list(run.records) == list(pipeline.STAGES[: pipeline.STAGES.index("D_sparse") + 1])
+    assert list(run.records) == list(stages.STAGE_NAMES[: stages.STAGE_NAMES.index("D_sparse") + 1])
     with pytest.raises(ValueError, match="'Dsparse'"):
         pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, stop_after="Dsparse")
     # A changed policy file reruns what reads it, not what it came from: E replaced by D's policy.
@@ -709,8 +705,140 @@ def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, mo
     changed = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
     with pytest.raises(pipeline.SittingOver, match="before stage F"):
         changed.run()
-    assert list(changed.records) == list(pipeline.STAGES[: pipeline.STAGES.index("F")])
+    assert list(changed.records) == list(stages.STAGE_NAMES[: stages.STAGE_NAMES.index("F")])
     assert all(r["skipped"] for r in changed.records.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage table (dass_mjx.stages) and the configs it gives each stage
+
+GPU_GRID = (-0.4, -0.32, -0.24, -0.16, -0.08, 0.0, 0.08, 0.16, 0.24, 0.32, 0.4, 0.48, 0.56, 0.64, 0.72, 0.8,
+            0.88, 0.96, 1.04, 1.12, 1.2)  # fmt: skip
+PPO_STAGES = {"B_rl", "B_finetune", "C_mid", "C_back", "C_fast", "E_rl", "F"}
+
+
+def test_the_table_gives_the_run_order_the_report_its_measures_and_each_policys_speeds():
+    names = tuple("A B_rl B B_finetune C_mid C_back C_fast C D D_sparse E_rl E F".split())
+    assert stages.STAGE_NAMES == (*names, "report") and stages.POLICY_STAGES == names
+    assert {s.name: s.seed for s in stages.STAGES} == {**dict(zip(names, range(1, 14))), "report": None}
+    assert {s.name: sorted(s.inputs) for s in stages.STAGES} == {
+        k: sorted(v) for k, v in EXPECTED_INPUTS.items()
+    }
+    assert stages.REPORT_POLICIES == ("expert:in_place", *names)
+    assert {kind: stages.measured_refs(kind) for kind in ("stepping", "tracking", "apex", "states")} == {
+        "stepping": ("expert:in_place", "B_rl", "B", "B_finetune"),
+        "tracking": ("C", "D", "D_sparse"),
+        "apex": ("E", "F"),
+        "states": ("expert:in_place", "B", "D", "E"),
+    }
+    assert stages.measured_refs("robustness") == stages.REPORT_POLICIES
+    # each policy is measured at the speeds it serves, an expert at those of the grid it guides (gpu grid)
+    gpu = PRESETS["gpu"]
+    back, mid, fast = GPU_GRID[:5], GPU_GRID[5:16], GPU_GRID[16:]
+    expected = {
+        "expert:in_place": (0.0,),
+        "expert:backward": back,
+        "expert:forward": mid[1:],
+        "expert:fast": fast,
+        **dict.fromkeys(("A", "B_rl", "B", "B_finetune"), (0.0,)),
+        "C_mid": mid,
+        "C_back": back,
+        "C_fast": fast,
+        **dict.fromkeys(("C", "D", "D_sparse", "E_rl", "E", "F"), GPU_GRID),
+    }
+    assert {ref: stages.speeds_of(ref, gpu) for ref in expected} == expected
+    collected = {name: expected[name] for name in names} | {"D_sparse": (-0.4, 0.0, 0.4, 0.8, 1.2)}
+    assert {s.name: stages.collect_speeds(s, gpu) for s in stages.STAGES if s.kind != "report"} == collected
+    # where a stage reads several policies, each labels the speeds it serves
+    c_mid = [stages.source_at(stages.STAGE["C_mid"], s, gpu) for s in mid]
+    assert c_mid == ["expert:in_place", *10 * ["expert:forward"]]
+    c = [stages.source_at(stages.STAGE["C"], s, gpu) for s in GPU_GRID]
+    assert c == [*5 * ["C_back"], *11 * ["C_mid"], *5 * ["C_fast"]]
+
+
+def _changed_stages(monkeypatch, **change) -> set[str]:
+    """The stages whose own config (their inputs' checksums aside) differs under the cpu-smoke
+    preset with CHANGE."""
+    monkeypatch.setitem(PRESETS, "changed", dataclasses.replace(SMOKE, **change))
+    config = lambda s, preset: design._jsonable(stages.config(s, preset, {}))  # noqa: E731
+    return {s.name for s in stages.STAGES if config(s, "changed") != config(s, "cpu-smoke")}
+
+
+def test_a_stage_config_holds_the_preset_fields_its_stage_reads_and_no_others(monkeypatch):
+    compressions = {"A", "B", "D", "D_sparse", "E"}
+    assert _changed_stages(monkeypatch, eval_episodes=3) == {"report"}
+    assert _changed_stages(monkeypatch, eval_steps=30) == {"report"}
+    assert _changed_stages(monkeypatch, ppo=dataclasses.replace(SMOKE.ppo, actor_lr=1e-3)) == PPO_STAGES
+    assert _changed_stages(monkeypatch, compress_per_speed=50) == compressions
+    assert _changed_stages(monkeypatch, guide_total=80) == PPO_STAGES - {"B_finetune"}
+    assert _changed_stages(monkeypatch, sparse_step=0.4) == {"D_sparse"}
+    on_the_grid = set("C_mid C_back C_fast C D E_rl E F report".split())
+    assert _changed_stages(monkeypatch, grid_step=0.2) == on_the_grid
+    assert _changed_stages(monkeypatch, pad_hidden=(128, 128)) == set(stages.STAGE_NAMES) - {"B_finetune"}
+    # every preset field is read by some stage, so none can change without rerunning what it changes
+    every = {f.name for f in dataclasses.fields(SMOKE)}
+    assert set().union(*stages.READS.values()) | {"sparse_step"} == every
+
+
+def test_a_preset_field_reruns_the_stages_that_read_it_and_no_others(tiny_run, tmp_path, monkeypatch):
+    """The tiny run at its preset with more evaluation episodes: every training stage is current and
+    the report would run again; with another PPO learning rate the first PPO stage would (and so,
+    through its new policy file, the stages that read it), while A is current."""
+    out = _shipped_copy(tiny_run, tmp_path / "copy")
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    for change, first in (
+        (dict(eval_episodes=3), "report"),
+        (dict(ppo=dataclasses.replace(SMOKE.ppo, actor_lr=1e-3)), "B_rl"),
+    ):
+        monkeypatch.setitem(PRESETS, "changed", dataclasses.replace(SMOKE, **change))
+        run = pipeline.Pipeline("changed", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9)
+        with pytest.raises(pipeline.SittingOver, match=f"before stage {first}$"):
+            run.run()
+        assert list(run.records) == list(stages.STAGE_NAMES[: stages.STAGE_NAMES.index(first)])
+        assert all(r["skipped"] for r in run.records.values())
+
+
+def _old_form(config: dict, name: str) -> dict:
+    """A config as the pipeline recorded it before per-stage configs: the whole cpu-smoke preset,
+    no seed, and B_rl without its guide speeds."""
+    spec = {k: v for k, v in config["stage"].items() if k != "seed" and (name, k) != ("B_rl", "guide_speeds")}
+    return {**config, "preset": design._jsonable(dataclasses.asdict(SMOKE)), "stage": spec}
+
+
+def test_a_run_recorded_with_the_whole_preset_is_upgraded_and_stays_done(tiny_run, tmp_path, monkeypatch):
+    out = _shipped_copy(tiny_run, tmp_path / "old")
+    for path in out.glob(f"*/{design.STAGE_FILE}"):
+        record = design.read_record(path)
+        path.write_text(json.dumps({**record, "config": _old_form(record["config"], path.parent.name)}))
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    summary = pipeline.Pipeline(
+        "cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
+    ).run()
+    assert all(s["skipped"] for s in summary["stages"].values())
+    for name in stages.STAGE_NAMES:  # rewritten as the run wrote them, every other field kept
+        assert design.read_record(out / name / design.STAGE_FILE) == design.read_record(
+            tiny_run / name / design.STAGE_FILE
+        )
+    # a pending stage's config too (its sitting resumes), and a config of today's form is left alone
+    pending = tmp_path / "pending" / "F"
+    pending.mkdir(parents=True)
+    today = design.read_record(tiny_run / "F" / design.STAGE_FILE)["config"]
+    (pending / design.PENDING_FILE).write_text(json.dumps(_old_form(today, "F")))
+    stages.upgrade_records(pending, stages.STAGE["F"], "cpu-smoke", log=lambda m: None)
+    assert design.read_record(pending / design.PENDING_FILE) == today
+    assert stages.upgraded(today, stages.STAGE["F"], "cpu-smoke") is None
+
+
+def test_the_shipped_gpu_run_is_finished_at_the_gpu_preset(tmp_path, monkeypatch):
+    """docs/pipeline-gpu, run again at its preset, skips every stage (nothing simulated or fitted)."""
+    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "gpu")
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    summary = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
+    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
+    assert all(s["skipped"] for s in summary["stages"].values())
 
 
 def _run_in_progress(tiny_run, tmp_path) -> Path:
@@ -914,18 +1042,14 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     falling guide weight in F. The same changes on the tiny run's preset, pointed at a copy of that
     run: the stages whose own config changes are exactly the variant's, a stage it leaves alone (A)
     is current, and the first one it changes (B_rl) would run again."""
-    it = design.Iteration(reward=pipeline.STABLE, speed_range=(0.0, 0.0))
-    paper = pipeline.Pipeline("gpu", tmp_path / "paper", SHIPPED_EXPERTS, log=lambda m: None)
-    assert all(paper.variant_of(name, it) == it for name in pipeline.STAGES)
+    iterations = [s for s in stages.STAGES if s.iteration is not None]
+    assert all(stages.iteration_of(s, "gpu") == s.iteration for s in iterations)
+    it = stages.STAGE["B_rl"].iteration
     assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - {"relabelling", "dass_weight_final"}
-    gpu_variant = pipeline.Pipeline(
-        "gpu-relabel", tmp_path / "gpu-variant", SHIPPED_EXPERTS, log=lambda m: None
-    )
-    assert (
-        gpu_variant.variant_of("B_rl", it).relabelling.rounds == 1 and gpu_variant.variant_of("A", it) == it
-    )
-    assert gpu_variant.variant_of("F", it).dass_weight_final == 1.0
-    assert "relabelling" in gpu_variant.variant_of("C_mid", it).spec()
+    variant = {s.name: stages.iteration_of(s, "gpu-relabel") for s in iterations}
+    assert variant["B_rl"].relabelling.rounds == 1 and variant["E_rl"] == stages.STAGE["E_rl"].iteration
+    assert variant["F"].dass_weight_final == 1.0
+    assert "relabelling" in variant["C_mid"].spec()
     assert PRESETS["gpu-relabel"] == PRESETS["gpu"]
     base, changes = VARIANTS["gpu-relabel"]
     assert base == "gpu" and set(changes) == {"B_rl", "C_mid", "C_back", "C_fast", "F"}

@@ -10,8 +10,9 @@
     from dass_mjx.presets import compress
     preset = preset_of("full", compress.PRESETS)
 
-A run records its preset as dataclasses.asdict (the pipeline compares it to decide what is done),
-so a preset's fields and values are part of every saved run made with it.
+A run records its preset as dataclasses.asdict (a pipeline stage: the fields it reads, which it
+compares to decide what is done), so a preset's fields and values are part of every saved run
+made with it.
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ the paper's scale. VARIANTS: a preset whose named design iterations change beyon
 method; PRESETS holds each variant under its name too, as its base preset. check_preset names
 what would fail minutes into a run, before anything compiles.
 
-A stage records the preset it ran at (dataclasses.asdict) and is done while that record matches:
-changing a preset's fields or values reruns the runs made with it.
+A stage records the fields of the preset that it reads (dass_mjx.stages.READS) and is done while
+that record matches: changing a preset's field reruns the stages that read it, and what depends
+on them. TOO_SMALL_TO_WALK: said of a preset at the start of its run and in its report.
 """
 
 from __future__ import annotations
@@ -126,6 +127,14 @@ VARIANTS = {
     ),
 }
 PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
+
+
+# Said at the start of a run and in its report: a smoke run's falls are its scale, not the method.
+TOO_SMALL_TO_WALK = {
+    "cpu-smoke": "cpu-smoke checks that every stage runs; its policies are too small to walk (10 PPO "
+    "iterations of 16 robots, 60-tuple compressions) and fall in most episodes. Walking policies: "
+    "python -m experiments.main (the shipped experts), docs/pipeline-cpu/, docs/pipeline-gpu/."
+}
 
 
 def check_preset(p: Preset) -> None:
