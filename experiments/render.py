@@ -21,6 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import dataclasses  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -74,6 +75,14 @@ def frame_indices(n_states: int, frames: int) -> np.ndarray:
 def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    context = getattr(mujoco, "GLContext", None)  # chosen when mujoco was first imported
+    backend = context.__module__.rsplit(".", 1)[-1] if context else "none"
+    if backend == "glfw" and sys.platform == "linux" and not os.environ.get("DISPLAY"):
+        # GLFW needs an X display: without one it can take the process down instead of raising.
+        raise SystemExit(
+            "no OpenGL context: mujoco was imported with its GLFW backend (MUJOCO_GL unset before the "
+            "first `import mujoco`) and there is no DISPLAY. Set MUJOCO_GL=egl or MUJOCO_GL=osmesa."
+        )
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as err:  # EGL/OSMesa raise their own types; all mean "no GL context here"

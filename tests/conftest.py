@@ -13,6 +13,10 @@ configure() itself (the XLA flags it inherits, the lowering it does not)."""
 
 import os
 
+# MuJoCo picks its OpenGL backend at its first import, whichever test file imports it first: EGL
+# for all (as experiments.render sets it), never GLFW, which needs an X display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from dass_mjx import xla_cpu  # imports no JAX: the flags below are set before JAX starts its backends
 
 xla_cpu.set_default_xla_flag("xla_backend_optimization_level", "0")
@@ -29,3 +33,14 @@ jax.config.update(
 )
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fresh_jit_caches_per_file():
+    """Each test file starts without the compiled programs of the files before it in this worker
+    (they stay in the persistent cache): a worker's memory stays that of one file's programs."""
+    yield
+    jax.clear_caches()

@@ -21,6 +21,7 @@ def _load(results_dir, name):
     return json.loads(paths[0].read_text())
 
 
+@pytest.mark.slow
 def test_quick_suite_writes_real_numbers(tmp_path, monkeypatch):
     # dass and policy-latency write under the names of committed results: those files must stay as
     # they are (others, e.g. a benchmark run beside this test, may legitimately change).
@@ -127,6 +128,7 @@ def test_training_append_replaces_only_rerun_cases(tmp_path, monkeypatch):
     assert common.merged_rows("no-such-file", [new], training._key) == [new]  # nothing to merge with
 
 
+@pytest.mark.slow
 def test_env_overhead_append_keeps_other_batch_sizes(tmp_path, monkeypatch):
     from benchmarks import env_overhead
 
@@ -215,6 +217,7 @@ def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
         dass_bench.main(dass_bench.Args(**bad))
 
 
+@pytest.mark.slow
 def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     # Two sittings of the quick run (tiny learner): the second resumes the first's checkpoint
     # and cache, and the seed's row sums their wall times and keeps both sittings' evaluations.

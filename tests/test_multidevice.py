@@ -13,6 +13,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 SCRIPT = textwrap.dedent("""
     from dass_mjx import xla_cpu
     xla_cpu.configure()  # as every entry point: the CPU Cholesky lowering (the flags come from the env below)
@@ -42,6 +44,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_four_devices_give_the_same_update_as_one():
     flags = [
         os.environ.get("XLA_FLAGS", ""),

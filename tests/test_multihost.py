@@ -26,6 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKER = Path(__file__).with_name("multihost_worker.py")
@@ -90,6 +91,7 @@ def _checkpoint(step_dir: Path) -> dict:
         return {k: np.asarray(v) for k, v in ckptr.restore(step_dir / "default", target).items()}
 
 
+@pytest.mark.slow
 def test_two_processes_train_and_resume_as_one_process_with_two_devices(tmp_path):
     two, one, logs = tmp_path / "two", tmp_path / "one", tmp_path / "logs"
     logs.mkdir()

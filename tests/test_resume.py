@@ -311,6 +311,7 @@ CHILD = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sigkill_of_a_training_process_then_resume_matches_an_uninterrupted_run(runs, tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
     cache = os.environ.get("DASS_MJX_JAX_CACHE", "/tmp/dass-mjx-jax-cache")
