@@ -172,14 +172,17 @@ def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
 
 class AheadEvaluator:
     """The evaluation program, compiled in a background thread while training runs (its compile
-    would otherwise stop training for about a minute on a GPU at the first evaluation)."""
+    would otherwise stop training for about a minute on a GPU at the first evaluation). It is
+    traced here, in the caller's thread: JAX names a program's functions by what its tracing
+    caches hold, so a trace beside another thread's trace gives other text each run, and the
+    persistent cache then never finds it (dass_mjx.compile_cache)."""
 
     def __init__(self, env_params, policy: networks.Policy, key, num_envs: int, steps: int):
         # Shapes, dtypes and shardings only: the train state's buffers are donated meanwhile.
         args = jax.tree.map(_abstract, (env_params, policy, key))
-        lowered = lambda: eval_lib._run.lower(*args, num_envs, steps, None, 0.0).compile()  # noqa: E731
+        lowered = eval_lib._run.lower(*args, num_envs, steps, None, 0.0)
         self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
-        self._compiled = self._pool.submit(lowered)
+        self._compiled = self._pool.submit(lowered.compile)
         self._pool.shutdown(wait=False)
 
     def __call__(self, env_params, policy: networks.Policy, key) -> dict:

@@ -95,7 +95,21 @@ def closure_error(model, data) -> float:
     return float(np.abs(data.efc_pos[rows][:12]).max()) if rows.any() else 0.0
 
 
-def simulate() -> dict:
+def mjx_step_program():
+    """mjx.step of Cassie at its keyframe, traced in the caller's thread (a trace beside another
+    thread's trace misses the persistent cache: dass_mjx.compile_cache); simulate compiles it."""
+    model = cm.load_mj_model()
+    d = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, d, 0)
+    mujoco.mj_forward(model, d)
+    mx, dx = mjx.put_model(model), mjx.put_data(model, d)
+    return jax.jit(mjx.step).lower(mx, dx), mx, dx
+
+
+def simulate(program=None) -> dict:
+    """PD hold and drop in MuJoCo C, and 100 steps of MJX against C from the keyframe (program:
+    mjx_step_program's, traced ahead; else traced here)."""
+    lowered, mx, dx = program or mjx_step_program()
     lay = cm.layout()
     target = lay.home_qpos[lay.motor_qpos]
     held = cm.load_mj_model(hold_pelvis=True)
@@ -120,9 +134,8 @@ def simulate() -> dict:
 
     mujoco.mj_resetDataKeyframe(model, d, 0)
     mujoco.mj_forward(model, d)
-    mx, dx = mjx.put_model(model), mjx.put_data(model, d)
-    step = jax.jit(mjx.step)
     t0 = time.perf_counter()
+    step = lowered.compile()
     for _ in range(100):
         mujoco.mj_step(model, d)
         dx = step(mx, dx)
@@ -258,9 +271,10 @@ def compile_robustness_ahead(pool, env_params, expert, preset: Preset):
     if not jax.config.jax_compilation_cache_dir:
         return None
     args = robustness_program(env_params, [expert, expert], preset)
+    lowered = eval_lib._run.lower(*args)  # here: only compiles run beside other work (compile_cache)
 
     def ahead():
-        eval_lib._run.lower(*args).compile()
+        lowered.compile()
         return signature(args)
 
     return pool.submit(ahead)
@@ -372,7 +386,7 @@ def run(args: Args) -> dict:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="main-bg") as pool:
-        physics = pool.submit(timed, walls, "physics", simulate)
+        physics = pool.submit(timed, walls, "physics", simulate, mjx_step_program())
         expert, header, source = compress.load_expert(args.expert)
         env_params = env_lib.make_params(env_config(header, preset))
         ahead = compile_robustness_ahead(pool, env_params, expert, preset)

@@ -52,7 +52,8 @@ def ran(tmp_path_factory):
 
     for name in ("compress_expert", "robustness_table", "in_mujoco_c", "picture"):
         spy(name)
-    patch.setattr(job, "simulate", lambda: {"stand_in": True})
+    patch.setattr(job, "simulate", lambda program: {"stand_in": True})
+    patch.setattr(job, "mjx_step_program", lambda: None)
     out = tmp_path_factory.mktemp("main")
     try:
         summary = job.run(job.Args(out=out, **TINY))

@@ -299,3 +299,30 @@ def test_guide_weight_schedule_is_linear_and_validated():
     assert dataclasses.replace(cfg, dass_weight_final=None).dass_weight_at(3) == 10.0
     with pytest.raises(ppo.ConfigError, match="dass_weight_final"):
         dataclasses.replace(cfg, dass_weight_final=-1.0).validate()
+
+
+def test_the_evaluation_compiled_ahead_is_traced_in_the_callers_thread(monkeypatch):
+    """Only its compile runs in the background: JAX names a program's functions by what its tracing
+    caches hold, so a trace beside another thread's trace gets other text in every run and the
+    persistent compilation cache never finds it."""
+    import threading
+
+    from dass_mjx import evaluate as eval_lib
+
+    threads = {}
+
+    class Lowered:
+        def compile(self):
+            threads["compile"] = threading.current_thread()
+            return lambda *args: {"fall_rate": jp.float32(0.25)}
+
+    class Run:
+        def lower(self, *args):
+            threads["lower"] = threading.current_thread()
+            return Lowered()
+
+    monkeypatch.setattr(eval_lib, "_run", Run())
+    evaluator = train.AheadEvaluator(jp.zeros(3), jp.ones(2), jax.random.PRNGKey(0), num_envs=4, steps=5)
+    assert threads["lower"] is threading.current_thread()
+    assert evaluator(jp.zeros(3), jp.ones(2), jax.random.PRNGKey(1)) == {"fall_rate": 0.25}
+    assert threads["compile"] is not threading.current_thread()
