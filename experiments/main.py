@@ -280,12 +280,10 @@ def compile_robustness_ahead(pool, env_params, expert, preset: Preset):
     return pool.submit(ahead)
 
 
-def in_mujoco_c(
-    policy_file: Path, deploy_file: Path, episodes: int, steps: int, seed: int
-) -> tuple[dict, dict]:
-    """The policy file exported to the numpy runtime, read back, and run in MuJoCo C from random
-    phases and headings; (summary, one recorded episode for the picture)."""
-    export.export_policy(policy_file, deploy_file)
+def in_mujoco_c(deploy_file: Path, episodes: int, steps: int, seed: int) -> tuple[dict, dict]:
+    """The deployment file read back by the numpy runtime and run in MuJoCo C from random phases
+    and headings; (summary, one recorded episode for the picture). No JAX: it runs in a background
+    thread while the main thread traces (dass_mjx.compile_cache)."""
     deployed = DeployedPolicy.load(deploy_file)
     cfg = sim2sim.Sim2SimConfig(steps=steps)
     episodes_ = sim2sim.run_episodes(deployed, sim2sim.sample_starts(deployed, episodes, seed), cfg)
@@ -396,16 +394,10 @@ def run(args: Args) -> dict:
         student = comp.pop("student")
         simulation = physics.result()
         print(json.dumps({"simulation": simulation}, indent=1), flush=True)
+        deploy_file = out / "student.deploy.npz"
+        timed(walls, "export", export.export_policy, Path(comp["file"]), deploy_file)  # JAX: this thread
         c_part = pool.submit(
-            timed,
-            walls,
-            "export_and_mujoco_c",
-            in_mujoco_c,
-            Path(comp["file"]),
-            out / "student.deploy.npz",
-            args.sim2sim_episodes,
-            args.steps,
-            args.seed,
+            timed, walls, "mujoco_c", in_mujoco_c, deploy_file, args.sim2sim_episodes, args.steps, args.seed
         )
         ahead_sig = timed(walls, "robustness_compile_wait", ahead.result) if ahead is not None else None
         table = timed(walls, "robustness", robustness_table, env_params, expert, student, preset, args.seed)

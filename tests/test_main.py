@@ -122,7 +122,8 @@ def test_summary_json_holds_what_the_pieces_returned(ran):
         "physics",
         "dass_and_student",
         "robustness",
-        "export_and_mujoco_c",
+        "export",
+        "mujoco_c",
         "picture",
         "total",
     }
