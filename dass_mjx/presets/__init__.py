@@ -17,7 +17,19 @@ made with it.
 
 from __future__ import annotations
 
+from dass_mjx import ppo
 from dass_mjx.errors import ConfigError
+
+# The PPO learner at each scale, one for the experts' and the pipeline's presets alike.
+SMOKE_PPO = ppo.PPOConfig(
+    num_envs=16,
+    unroll_length=8,
+    num_minibatches=2,
+    update_epochs=2,
+    actor_hidden=(64, 64),
+    critic_hidden=(64, 64),
+)
+GPU_PPO = ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4)
 
 
 def preset_of(name: str, presets: dict, what: str = "--preset"):

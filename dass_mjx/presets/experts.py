@@ -15,7 +15,7 @@ import dataclasses
 
 from dass_mjx import env as env_lib
 from dass_mjx import ppo, train
-from dass_mjx.presets import preset_of
+from dass_mjx.presets import GPU_PPO, SMOKE_PPO, preset_of
 
 EXPERTS = {
     "in_place": env_lib.EnvConfig(gaits=("in_place",)),
@@ -29,21 +29,14 @@ EXPERTS = {
 
 PRESETS = {
     "cpu-smoke": dict(
-        ppo=ppo.PPOConfig(
-            num_envs=16,
-            unroll_length=8,
-            num_minibatches=2,
-            update_epochs=2,
-            actor_hidden=(64, 64),
-            critic_hidden=(64, 64),
-        ),
+        ppo=SMOKE_PPO,
         iterations=6,
         checkpoint_every=3,
         eval_every=3,
         eval_envs=8,
     ),
     "gpu": dict(
-        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+        ppo=GPU_PPO,
         iterations=1000,
         checkpoint_every=20,
         eval_every=100,

@@ -19,6 +19,7 @@ import dataclasses
 from dass_mjx import dass, ppo
 from dass_mjx.design import Collection
 from dass_mjx.errors import ConfigError
+from dass_mjx.presets import GPU_PPO, SMOKE_PPO
 
 SPEED_RANGE = (-0.4, 1.2)  # m/s: the range the distilled policy C and everything after it cover
 
@@ -46,14 +47,7 @@ class Preset:
 
 PRESETS = {
     "cpu-smoke": Preset(
-        ppo=ppo.PPOConfig(
-            num_envs=16,
-            unroll_length=8,
-            num_minibatches=2,
-            update_epochs=2,
-            actor_hidden=(64, 64),
-            critic_hidden=(64, 64),
-        ),
+        ppo=SMOKE_PPO,
         iterations=10,
         guide_per_speed=90,
         guide_total=90,
@@ -87,7 +81,7 @@ PRESETS = {
         grid_step=0.2,
     ),
     "gpu": Preset(
-        ppo=ppo.PPOConfig(num_envs=8192, unroll_length=20, num_minibatches=16, update_epochs=4),
+        ppo=GPU_PPO,
         # 100 iterations = 16 M env steps per design iteration. Unguided, the forward expert met its
         # goal from scratch in 23 to 26 M (benchmarks/results/time-to-walk-*); a guided run starts
         # from the guide's behaviour (at the cpu preset B_rl walked after 61 k env steps), so the
