@@ -106,10 +106,10 @@ def mjx_step_program():
     return jax.jit(mjx.step).lower(mx, dx), mx, dx
 
 
-def simulate(program=None) -> dict:
+def simulate(program) -> dict:
     """PD hold and drop in MuJoCo C, and 100 steps of MJX against C from the keyframe (program:
-    mjx_step_program's, traced ahead; else traced here)."""
-    lowered, mx, dx = program or mjx_step_program()
+    mjx_step_program's, traced ahead in the caller's thread)."""
+    lowered, mx, dx = program
     lay = cm.layout()
     target = lay.home_qpos[lay.motor_qpos]
     held = cm.load_mj_model(hold_pelvis=True)
