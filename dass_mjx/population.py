@@ -146,7 +146,8 @@ def train(
 ) -> tuple[ppo.TrainState, list[list[dict]]]:
     """cfg.iterations iterations of every member; returns the stacked train state and each
     member's records (iteration, env_steps, iteration_s and the iteration's metrics). A member
-    whose loss turns non-finite is marked "diverged" and keeps running (members do not mix)."""
+    whose loss turns non-finite is marked "diverged" and keeps running (members do not mix).
+    log(iteration, records, ts), when given, sees every iteration's records and train state."""
     cfg.validate()
     members = check_members(members)
     if dass is None and (
@@ -176,5 +177,5 @@ def train(
                 }
             )
         if log is not None:
-            log(it + 1, [h[-1] for h in histories])
+            log(it + 1, [h[-1] for h in histories], ts)
     return ts, histories

@@ -6,8 +6,10 @@ policy is evaluated (all members in one stacked rollout) against the time-to-wal
         --actor-lr 2e-4 6e-4 --speed-weight 0 0.25 --iterations 60 --out results/sweep
 
 --speed-weight w trains on (1 - w) x the expert's reward + w x the speed term (the backward
-expert's is 0.25). Writes --out/results.json (members, final training metrics, evaluation,
-goal met) and each member's policy (member-K.npz, with its provenance). Members share the
+expert's is 0.25). --eval-at 20 40 60 also evaluates every member at those iterations, so the
+sweep measures env steps and wall time to the goal (the first evaluation that meets it). Writes
+--out/results.json (members, final training metrics, evaluations, goal met and when) and each
+member's policy (member-K.npz, with its provenance). Members share the
 preset's program shapes (envs, networks, epochs): a sweep of 8 members at 1024 envs costs about
 what one run at 8192 does, and one compile.
 """
@@ -40,6 +42,7 @@ class Args:
     iterations: int | None = None  # None: the preset's
     num_envs: int | None = None  # per member; None: the preset's
     eval_envs: int | None = None  # episodes per member; None: the preset's
+    eval_at: tuple[int, ...] = ()  # iterations to evaluate every member at besides the last
 
 
 def members_of(args: Args, base_reward) -> list[population.Member]:
@@ -68,6 +71,10 @@ def check_args(args: Args) -> None:
         if value is not None:
             cli_checks.require_positive(flag, value)
     cli_checks.require_not_empty("--seeds", args.seeds)
+    for it in args.eval_at:
+        cli_checks.require_positive("--eval-at", it)
+    if args.iterations is not None and (late := [it for it in args.eval_at if it > args.iterations]):
+        raise SystemExit(f"--eval-at {late}: after the last iteration ({args.iterations})")
     for lr in args.actor_lr:
         cli_checks.require_positive("--actor-lr", lr)
     for w in args.speed_weight:
@@ -89,32 +96,58 @@ def main(args: Args) -> dict:
     command = " ".join(["python -m experiments.sweep", *sys.argv[1:]])
     print(f"{len(members)} members x {cfg.ppo.num_envs} envs, {cfg.iterations} iterations", flush=True)
 
-    def log(it, records):
+    env_params = env_lib.make_params(cfg.env)
+    goal = eval_lib.GoalCheck()
+    eval_iterations = set(args.eval_at) | {cfg.iterations}
+    evaluations: list[list[dict]] = [[] for _ in members]
+    clock = {"eval_s": 0.0}
+
+    def evaluate(it, ts):
+        """Every member's deterministic policy judged on the expert's goal, in one stacked rollout
+        (the same robots for each)."""
+        t = time.perf_counter()
+        policies = [population.member(ts, i).policy(cfg.ppo.actor_hidden) for i in range(len(members))]
+        ep = eval_lib.run_episodes(
+            env_params, networks.stack_policies(policies), jax.random.PRNGKey(1), eval_envs * len(members)
+        )
+        summaries = [eval_lib.summarize(g) for g in eval_lib.split_groups(ep, len(members))]
+        clock["eval_s"] += time.perf_counter() - t
+        for i, summary in enumerate(summaries):
+            evaluations[i].append(
+                {
+                    "iteration": it,
+                    "env_steps": it * cfg.ppo.batch_size,
+                    "wall_s": time.perf_counter() - t0,
+                    **summary,
+                    "goal_met": goal.passed(summary),
+                }
+            )
+        return policies
+
+    def log(it, records, ts):
         best = max(r["tracking"] for r in records)
         print(
             f"iteration {it}: {records[0]['iteration_s']:.2f} s, best rollout tracking {best:.3f}", flush=True
         )
+        if it in eval_iterations:
+            final["policies"] = evaluate(it, ts)
+            for i, e in enumerate(evaluations):
+                e = e[-1]
+                print(
+                    f"  member {i}: falls {e['fall_rate']:.2f}, tracking {e['mean_step_tracking_reward']:.3f}, "
+                    f"speed error {e['mean_speed_error']:.3f}{'  goal met' if e['goal_met'] else ''}",
+                    flush=True,
+                )
 
+    final = {}
     t0 = time.perf_counter()
     ts, histories = population.train(cfg, members, log=log)
-    train_s = time.perf_counter() - t0
-    policies = [population.member(ts, i).policy(cfg.ppo.actor_hidden) for i in range(len(members))]
-
-    # every member judged on the expert's goal, in one stacked rollout (the same robots for each)
-    t1 = time.perf_counter()
-    ep = eval_lib.run_episodes(
-        env_lib.make_params(cfg.env),
-        networks.stack_policies(policies),
-        jax.random.PRNGKey(1),
-        eval_envs * len(members),
-    )
-    summaries = [eval_lib.summarize(g) for g in eval_lib.split_groups(ep, len(members))]
-    eval_s = time.perf_counter() - t1
-    goal = eval_lib.GoalCheck()
+    wall_s = time.perf_counter() - t0
+    policies = final["policies"]
 
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for i, (m, history, summary) in enumerate(zip(members, histories, summaries)):
+    for i, (m, history, evals) in enumerate(zip(members, histories, evaluations)):
         member_cfg = dataclasses.replace(
             cfg,
             seed=m.seed,
@@ -124,6 +157,10 @@ def main(args: Args) -> dict:
         path = provenance.save_trained_policy(
             args.out / f"member-{i}.npz", policies[i], member_cfg, history, command, extra={"sweep_member": i}
         )
+        summary = {
+            k: v for k, v in evals[-1].items() if k not in ("iteration", "env_steps", "wall_s", "goal_met")
+        }
+        met = next((e for e in evals if e["goal_met"]), None)
         rows.append(
             {
                 "member": i,
@@ -135,13 +172,18 @@ def main(args: Args) -> dict:
                 "diverged": history[-1]["diverged"],
                 "final": {k: history[-1][k] for k in ("reward", "tracking", "episode_length", "loss")},
                 "evaluation": summary,
-                "goal_met": goal.passed(summary),
+                "goal_met": evals[-1]["goal_met"],
+                # the first evaluation that met the goal: env steps and the sweep's wall time to it
+                "goal_met_at": None
+                if met is None
+                else {k: met[k] for k in ("iteration", "env_steps", "wall_s")},
+                "evaluations": evals,
             }
         )
         print(
             f"member {i} ({m.label()}): falls {summary['fall_rate']:.2f}, tracking "
             f"{summary['mean_step_tracking_reward']:.3f}, speed error {summary['mean_speed_error']:.3f}"
-            f"{'  goal met' if rows[-1]['goal_met'] else ''}",
+            + (f"  goal met at iteration {met['iteration']}" if met else ""),
             flush=True,
         )
     result = {
@@ -152,14 +194,15 @@ def main(args: Args) -> dict:
         "iterations": cfg.iterations,
         "num_envs_per_member": cfg.ppo.num_envs,
         "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size,
-        "train_s": train_s,
-        "eval_s": eval_s,
+        "wall_s": wall_s,  # training and the evaluations, from the first iteration's start
+        "train_s": wall_s - clock["eval_s"],
+        "eval_s": clock["eval_s"],
         "first_iteration_s": histories[0][0]["iteration_s"],
         "members": rows,
     }
     provenance.write_text_atomic(args.out / "results.json", json.dumps(result, indent=1) + "\n")
     print(
-        f"wrote {args.out}/results.json and {len(rows)} policies ({train_s:.0f} s training, {eval_s:.0f} s evaluation)"
+        f"wrote {args.out}/results.json and {len(rows)} policies ({wall_s - clock['eval_s']:.0f} s training, {clock['eval_s']:.0f} s evaluation)"
     )
     return result
 

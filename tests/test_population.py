@@ -83,6 +83,8 @@ def test_a_bad_population_is_named_before_compiling(members, named):
         ({"speed_weight": (1.5,)}, "--speed-weight must be within"),
         ({"iterations": 0}, "--iterations must be > 0"),
         ({"speed_weight": (float("nan"),)}, "--speed-weight must be finite"),
+        ({"eval_at": (0,)}, "--eval-at must be > 0"),
+        ({"eval_at": (5,), "iterations": 3}, "after the last iteration"),
     ],
 )
 def test_the_sweep_refuses_bad_flags_before_compiling(changes, named):
@@ -104,3 +106,23 @@ def test_a_sweep_member_mixes_the_speed_term_into_its_reward():
         (8, 2e-4),
         (8, 6e-4),
     ]
+
+
+def test_a_sweep_evaluates_its_members_when_asked_and_says_when_the_goal_was_met(tmp_path):
+    from experiments import sweep
+
+    args = sweep.Args(
+        preset="cpu-smoke", seeds=(0, 1), iterations=2, num_envs=4, eval_envs=2, eval_at=(1,), out=tmp_path
+    )
+    result = sweep.main(args)
+    batch = 4 * 8  # num_envs x the preset's unroll
+    assert len(result["members"]) == 2 and result["eval_s"] > 0
+    assert result["wall_s"] == pytest.approx(result["train_s"] + result["eval_s"])
+    for row in result["members"]:
+        evals = row["evaluations"]
+        assert [(e["iteration"], e["env_steps"]) for e in evals] == [(1, batch), (2, 2 * batch)]
+        assert evals[0]["wall_s"] < evals[1]["wall_s"] <= result["wall_s"]
+        assert row["evaluation"]["episodes"] == 2 and row["goal_met"] == evals[-1]["goal_met"]
+        first = next((e for e in evals if e["goal_met"]), None)
+        assert row["goal_met_at"] == (first and {k: first[k] for k in ("iteration", "env_steps", "wall_s")})
+        assert (tmp_path / row["policy"]).exists()
