@@ -108,14 +108,13 @@ def test_a_sweep_member_mixes_the_speed_term_into_its_reward():
     ]
 
 
-def test_a_sweep_evaluates_its_members_when_asked_and_says_when_the_goal_was_met(tmp_path):
+def test_a_sweep_evaluates_its_members_when_asked_and_says_when_the_goal_was_met(tmp_path, monkeypatch):
     from experiments import sweep
 
-    args = sweep.Args(
-        preset="cpu-smoke", seeds=(0, 1), iterations=2, num_envs=4, eval_envs=2, eval_at=(1,), out=tmp_path
-    )
-    result = sweep.main(args)
-    batch = 4 * 8  # num_envs x the preset's unroll
+    # the tiny run above as the sweep's preset: its population program is already compiled
+    monkeypatch.setattr(sweep, "preset_config", lambda expert, preset, **kw: dataclasses.replace(CFG, **kw))
+    result = sweep.main(sweep.Args(seeds=(0, 1), eval_envs=2, eval_at=(1,), out=tmp_path))
+    batch = CFG.ppo.batch_size
     assert len(result["members"]) == 2 and result["eval_s"] > 0
     assert result["wall_s"] == pytest.approx(result["train_s"] + result["eval_s"])
     for row in result["members"]:
