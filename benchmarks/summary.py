@@ -237,6 +237,22 @@ def timestep(rec: dict) -> list[str]:
     ]
 
 
+def compile_once(rec: dict) -> list[str]:
+    """Per phase of the compile-once benchmark: the first iterations and evaluations, and the first
+    iteration's time since the process started."""
+    rows = [
+        [
+            phase,
+            " / ".join(_num(x, 1) for x in r["iteration_s"][:3]),
+            " / ".join(_num(x, 1) for x in r["eval_s"]),
+            _num(r["first_iteration_since_process_start_s"], 1),
+        ]
+        for phase, r in rec["results"].items()
+        if phase != "summary"
+    ]
+    return _table(["phase", "iterations 1 / 2 / 3 s", "evaluations s", "first iteration since start s"], rows)
+
+
 FORMATTERS = {
     "physics": physics,
     "env-overhead": env_overhead,
@@ -245,6 +261,7 @@ FORMATTERS = {
     "dass": dass,
     "policy-latency": policy_latency,
     "timestep": timestep,
+    "compile-once": compile_once,
 }
 TITLES = {
     "physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
@@ -254,6 +271,7 @@ TITLES = {
     "dass": "DASS collection and supervised compression",
     "policy-latency": "Numpy policy latency (one core)",
     "timestep": "Timestep study",
+    "compile-once": "Compile once: cold process, the same process with another reward, a warm process",
 }
 
 

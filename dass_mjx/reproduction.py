@@ -327,6 +327,29 @@ CLAIMS: tuple[Claim, ...] = (
         note="the issue's target: >= 90 % of the expert's cumulative reward and at most 10 % falls in every condition",
     ),
     Claim(
+        "table1-600-relabelled",
+        "600 DASS tuples plus one round of on-policy relabelling (600 more) into (16, 16) keep the "
+        "expert's robustness",
+        "not in the paper; its 600-sample (16, 16) row: 394.24 no noise, 388.66 / 375.03 / 363.56 "
+        "under noise / mass / push",
+        _every_condition("relab", "reward") + " and " + _every_condition("relab", "falls"),
+        (TABLE1,),
+        _expert_and("600 DASS + rounds", "relab"),
+        mechanism="one round of on-policy relabelling (the student walks with the expert's noise, "
+        "the expert labels its states)",
+        note="the 600-tuple target, with the tuples of one relabelling round added (1200 in all); "
+        "a 1200-tuple DASS row, the control for the data's size, is not run",
+    ),
+    Claim(
+        "table1-600-relabelled-perturbed",
+        "The same with the relabelled states visited under the four robustness conditions",
+        "not in the paper (see table1-600-relabelled)",
+        _every_condition("prelab", "reward") + " and " + _every_condition("prelab", "falls"),
+        (TABLE1,),
+        _expert_and("600 DASS + perturbed rounds", "prelab"),
+        mechanism="one round of on-policy relabelling, the student walking under the four conditions",
+    ),
+    Claim(
         "table1-300-vs-600",
         "300 tuples compress less robustly than 600",
         "300 samples: 366.53 / 350.36 / 346.27 under noise / mass / push, each below 600's",
