@@ -350,6 +350,21 @@ CLAIMS: tuple[Claim, ...] = (
         mechanism="one round of on-policy relabelling, the student walking under the four conditions",
     ),
     Claim(
+        "table1-relabelling-beats-more-tuples",
+        "Relabelling, not the extra tuples alone, is what makes the relabelled student fall less",
+        "not in the paper: the control of table1-600-relabelled",
+        "relab_falls <= same_size_falls - 0.05",
+        (TABLE1,),
+        lambda src: {
+            "relab_falls": sum(src.table1("600 DASS + rounds", f"{c}/fall_rate") for c in CONDITIONS) / 4,
+            "same_size_falls": sum(src.table1("DASS, relabelled size", f"{c}/fall_rate") for c in CONDITIONS)
+            / 4,
+        },
+        mechanism="one round of on-policy relabelling, against as many plain DASS tuples",
+        note="falls: the mean fall rate over the four conditions; the control row has as many DASS "
+        "tuples (no relabelling) as the relabelled row fits",
+    ),
+    Claim(
         "table1-300-vs-600",
         "300 tuples compress less robustly than 600",
         "300 samples: 366.53 / 350.36 / 346.27 under noise / mass / push, each below 600's",

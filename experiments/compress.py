@@ -12,8 +12,10 @@ row shows how its students do off the limit cycle. Mean +- std across seeds.
 Beside the paper's rows (not in the paper): the 600 DASS tuples into (16, 16) plus the preset's
 rounds of on-policy relabelling (supervised.train_with_relabelling: the student walks with the
 expert's action noise, the expert labels the states it visited, a new student fits all tuples so
-far), once with the student walking unperturbed and once under the four robustness conditions.
-Their training loss is on the aggregated set; --relabel-rounds 0 leaves these rows out.
+far), once with the student walking unperturbed and once under the four robustness conditions;
+and their control, as many plain DASS tuples into (16, 16) as they fit (600 + rounds x tuples per
+round), so the table tells what relabelling adds from what more tuples add. Their training loss is
+on the aggregated set; --relabel-rounds 0 leaves these three rows out.
 
 The presets and the table's rows: dass_mjx.presets.compress.
 
@@ -43,9 +45,11 @@ from dass_mjx.presets.compress import (
     RELABEL_HIDDEN,
     RELABEL_ROWS,
     ROWS,
+    SAME_SIZE_ROW,
     Preset,
     check_relabelling,
     relabel_visit,
+    relabelled_size,
     relabelling_of,
 )
 
@@ -137,7 +141,8 @@ def fmt(values, digits: int = 2, sci: bool = False) -> str:
 
 
 def collect_pair(env_params, expert, source, preset: Preset, speed: float, seed: int):
-    """(DASS, behaviour-cloning) datasets of samples + validation tuples at one speed."""
+    """(DASS, behaviour-cloning) datasets at one speed: validation tuples plus the training tuples
+    of the largest row of each (the relabelling rows' control where the preset has rounds)."""
     cfg = dass.CollectConfig(
         speeds=(speed,),
         tuples_per_speed=preset.samples + preset.validation,
@@ -145,22 +150,27 @@ def collect_pair(env_params, expert, source, preset: Preset, speed: float, seed:
         steps=preset.rollout_steps,
         seed=seed,
     )
-    return dass.collect(env_params, expert, cfg, source), dass.collect(
+    dass_cfg = dataclasses.replace(cfg, tuples_per_speed=relabelled_size(preset) + preset.validation)
+    return dass.collect(env_params, expert, dass_cfg, source), dass.collect(
         env_params, expert, dataclasses.replace(cfg, action_std=0.0), source
     )
 
 
 def row_students(dass_set, bc_set, preset: Preset, seed: int):
-    """Per row: (training set, validation set). Validation is the DASS split for every row."""
-    train, val = dass.split(dass_set, preset.validation, seed)
+    """Per row (and SAME_SIZE_ROW where the preset has relabelling rounds): (training set,
+    validation set). Validation is the DASS split for every row."""
+    pool, val = dass.split(dass_set, preset.validation, seed)
     bc_train, _ = dass.split(bc_set, preset.validation, seed)
-    train = dass.subset(train, preset.samples, seed)
+    train = dass.subset(pool, preset.samples, seed)
     pools = {
         ("small", "dass"): dass.subset(train, preset.small_samples, seed),
         ("samples", "dass"): train,
         ("samples", "bc"): dass.subset(bc_train, preset.samples, seed),
     }
-    return {name: (pools[(size, data)], val) for name, _, size, data in ROWS}
+    splits = {name: (pools[(size, data)], val) for name, _, size, data in ROWS}
+    if preset.relabel_rounds:
+        splits[SAME_SIZE_ROW] = (pool, val)
+    return splits
 
 
 def robustness_rows(env_params, policies: dict, seed, preset, speed) -> dict:
@@ -219,6 +229,15 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
         student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
         policies[name] = student
         rows[name] = keep_student(out, name, seed, student, fit, cfg, train, source)
+    if preset.relabel_rounds:
+        train, val = splits[SAME_SIZE_ROW]
+        cfg = supervised.SupervisedConfig(
+            hidden=RELABEL_HIDDEN, max_iterations=max_iterations, window=preset.window, seed=seed
+        )
+        student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
+        policies[SAME_SIZE_ROW] = student
+        rows[SAME_SIZE_ROW] = keep_student(out, SAME_SIZE_ROW, seed, student, fit, cfg, train, source)
+        rows[SAME_SIZE_ROW]["tuples"] = len(train)
     for name, perturbed in RELABEL_ROWS if preset.relabel_rounds else ():
         train, val = splits["600 samples"]  # the paper's method is round 0
         cfg = supervised.SupervisedConfig(
@@ -264,6 +283,8 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
 def row_label(row: str, preset: Preset) -> str:
     """The paper's row names, with the preset's actual sample counts where they differ."""
     relabelled = dict(RELABEL_ROWS)
+    if row == SAME_SIZE_ROW:
+        return f"{relabelled_size(preset)} samples (the relabelled rows' size), {RELABEL_HIDDEN}"
     if row in relabelled:
         where = ", perturbed" if relabelled[row] else ""
         return (
@@ -374,6 +395,7 @@ def main(args: Args) -> dict:
             "max_iterations": max_iterations,
             "rows": [list(r) for r in ROWS],
             "relabel_rows": [list(r) for r in RELABEL_ROWS] if preset.relabel_rounds else [],
+            "same_size_row": SAME_SIZE_ROW if preset.relabel_rounds else None,
         },
     )
     write_json(out / "config.json", record)

@@ -3,8 +3,8 @@ the stepping-in-place expert compressed with DASS into small networks, every row
 robustness conditions.
 
 PRESETS: `cpu-smoke` checks in a few minutes that everything runs, `cpu` has the paper's sample
-counts on a laptop CPU, `full` is the paper's table (a GPU). ROWS and RELABEL_ROWS are the table's
-rows; relabelling_of and relabel_visit are the configs of a relabelling row, and
+counts on a laptop CPU, `full` is the paper's table (a GPU). ROWS, SAME_SIZE_ROW and RELABEL_ROWS are
+the table's rows; relabelling_of and relabel_visit are the configs of a relabelling row, and
 check_relabelling checks them before anything compiles.
 """
 
@@ -89,6 +89,14 @@ RELABEL_ROWS = (
     ("600 DASS + perturbed rounds", True),
 )
 RELABEL_HIDDEN = (16, 16)
+# The relabelling rows' control: as many plain DASS tuples as a relabelling row fits, into the same
+# network, so the table tells what relabelling adds from what more tuples add.
+SAME_SIZE_ROW = "DASS, relabelled size"
+
+
+def relabelled_size(preset: Preset) -> int:
+    """Tuples a relabelling row fits: the 600-sample row's plus every round's."""
+    return preset.samples + preset.relabel_rounds * preset.relabel_tuples
 
 
 def relabelling_of(preset: Preset, perturbed: bool) -> dass.Relabelling:
