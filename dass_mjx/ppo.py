@@ -202,25 +202,33 @@ def _optimizers(hp: HParams | PPOConfig):
 
 def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
+    ts = TrainState(
+        **_init_learner(program_config(cfg), cfg.log_std, k_actor, k_critic),
+        env_state=_reset_batch(env_params, jax.random.split(k_env, cfg.num_envs)),
+        rng=k_next,
+        iteration=jp.int32(0),
+        env_steps=jp.int32(0),
+    )
+    return strong_types(ts)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_learner(cfg: PPOConfig, log_std, k_actor, k_critic) -> dict:
+    """Networks, log std, optimizer states and normalizer in one program: run op by op, they were
+    dozens of small compiles in every process (about 3 s of a warm start on a 2-core CPU)."""
     dummy = jp.zeros((1, cm.OBS_SIZE))
     actor = networks.actor_net(cfg.actor_hidden).init(k_actor, dummy)
     critic = networks.critic_net(cfg.critic_hidden).init(k_critic, dummy)
-    log_std = jp.full((cm.ACTION_SIZE,), cfg.log_std, jp.float32)
+    log_std = jp.full((cm.ACTION_SIZE,), log_std, jp.float32)
     actor_tx, critic_tx = _optimizers(cfg)
-    env_state = _reset_batch(env_params, jax.random.split(k_env, cfg.num_envs))
-    ts = TrainState(
+    return dict(
         actor=actor,
         critic=critic,
         log_std=log_std,
         actor_opt=actor_tx.init((actor, log_std)),
         critic_opt=critic_tx.init(critic),
         normalizer=networks.init_normalizer(cm.OBS_SIZE),
-        env_state=env_state,
-        rng=k_next,
-        iteration=jp.int32(0),
-        env_steps=jp.int32(0),
     )
-    return strong_types(ts)
 
 
 def strong_types(tree):

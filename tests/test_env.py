@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax
+import jax.extend
 import jax.numpy as jp
 import numpy as np
 import pytest
@@ -242,3 +243,35 @@ def test_foot_lift_reward_is_paid_at_each_cycle_end_from_the_cycles_highest_poin
         judged |= ended
         prev = lift
     assert judged.all() and paid >= 4
+
+
+def _forward_calls(jaxpr) -> list:
+    """The jaxprs of every jit(forward) call in a program, at any depth."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("pjit", "jit") and eqn.params.get("name") == "forward":
+            found.append(eqn.params["jaxpr"])
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            found += _forward_calls(sub)
+    return found
+
+
+def test_the_env_physics_is_mjx_step_bitwise_and_is_traced_once(params):
+    """env steps with forward + integrator behind jit, so that every program shares one trace of
+    MJX's forward; the states are exactly mjx.step's."""
+    from mujoco import mjx
+
+    model = params.model
+    data = mjx.make_data(model).replace(qpos=model.qpos0, ctrl=jp.full(model.nu, 0.3))
+    ours, theirs = data, data
+    for _ in range(5):
+        ours, theirs = E._physics_step(model, ours), jax.jit(mjx.step)(model, theirs)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    key = jax.random.PRNGKey(0)
+    state = E.reset(params, key)
+    in_reset = _forward_calls(jax.make_jaxpr(lambda k: E.reset(params, k))(key).jaxpr)
+    in_step = _forward_calls(
+        jax.make_jaxpr(lambda s: E.step(params, s, jp.zeros(cm.ACTION_SIZE)))(state).jaxpr
+    )
+    assert len(in_reset) == 1 and in_step and all(f is in_reset[0] for f in in_step)
