@@ -207,6 +207,16 @@ def _every_condition(prefix: str, kind: str) -> str:
     return " and ".join(f"{prefix}_falls_{c} <= 0.1" for c in COND.values())
 
 
+def _keeps_robustness(prefix: str) -> str:
+    """The 600-tuple target for a row: its reward and its falls in every condition."""
+    return _every_condition(prefix, "reward") + " and " + _every_condition(prefix, "falls")
+
+
+def _mean_falls(src: Sources, row: str) -> float:
+    """A Table I row's fall rate, the mean over the four conditions."""
+    return sum(src.table1(row, f"{c}/fall_rate") for c in CONDITIONS) / len(CONDITIONS)
+
+
 def _stepping(stage: str) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
         out = {
@@ -321,7 +331,7 @@ CLAIMS: tuple[Claim, ...] = (
         "600 DASS tuples compress the stepping-in-place expert into (16, 16) and keep its robustness",
         "600 samples, (16, 16): 394.24 no noise, 388.66 / 375.03 / 363.56 under noise / mass / push "
         "(expert 394.53 / 389.82 / 378.32 / 367.28)",
-        _every_condition("s600", "reward") + " and " + _every_condition("s600", "falls"),
+        _keeps_robustness("s600"),
         (TABLE1,),
         _expert_and("600 samples", "s600"),
         note="the issue's target: >= 90 % of the expert's cumulative reward and at most 10 % falls in every condition",
@@ -332,7 +342,7 @@ CLAIMS: tuple[Claim, ...] = (
         "expert's robustness",
         "not in the paper; its 600-sample (16, 16) row: 394.24 no noise, 388.66 / 375.03 / 363.56 "
         "under noise / mass / push",
-        _every_condition("relab", "reward") + " and " + _every_condition("relab", "falls"),
+        _keeps_robustness("relab"),
         (TABLE1,),
         _expert_and("600 DASS + rounds", "relab"),
         mechanism="one round of on-policy relabelling (the student walks with the expert's noise, "
@@ -344,7 +354,7 @@ CLAIMS: tuple[Claim, ...] = (
         "table1-600-relabelled-perturbed",
         "The same with the relabelled states visited under the four robustness conditions",
         "not in the paper (see table1-600-relabelled)",
-        _every_condition("prelab", "reward") + " and " + _every_condition("prelab", "falls"),
+        _keeps_robustness("prelab"),
         (TABLE1,),
         _expert_and("600 DASS + perturbed rounds", "prelab"),
         mechanism="one round of on-policy relabelling, the student walking under the four conditions",
@@ -356,9 +366,9 @@ CLAIMS: tuple[Claim, ...] = (
         "relab_falls <= same_size_falls - 0.05",
         (TABLE1,),
         lambda src: {
-            "relab_falls": sum(src.table1("600 DASS + rounds", f"{c}/fall_rate") for c in CONDITIONS) / 4,
-            "same_size_falls": sum(src.table1("DASS, relabelled size", f"{c}/fall_rate") for c in CONDITIONS)
-            / 4,
+            "relab_falls": _mean_falls(src, "600 DASS + rounds"),
+            # presets.compress.SAME_SIZE_ROW (named here: this module reads JSON only, no jax)
+            "same_size_falls": _mean_falls(src, "DASS, relabelled size"),
         },
         mechanism="one round of on-policy relabelling, against as many plain DASS tuples",
         note="falls: the mean fall rate over the four conditions; the control row has as many DASS "

@@ -221,7 +221,9 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
     rows = {"expert": {"train_loss": 0.0, "validation_loss": 0.0}}
     policies = {"expert": expert}
     splits = row_students(dass_set, bc_set, preset, seed)
-    for name, hidden, _, _ in ROWS:
+    plain_rows = [(name, hidden) for name, hidden, _, _ in ROWS]
+    plain_rows += [(SAME_SIZE_ROW, RELABEL_HIDDEN)] if SAME_SIZE_ROW in splits else []
+    for name, hidden in plain_rows:
         train, val = splits[name]
         cfg = supervised.SupervisedConfig(
             hidden=hidden, max_iterations=max_iterations, window=preset.window, seed=seed
@@ -229,15 +231,8 @@ def run_seed(env_params, expert, source, preset, args, seed, max_iterations, out
         student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
         policies[name] = student
         rows[name] = keep_student(out, name, seed, student, fit, cfg, train, source)
-    if preset.relabel_rounds:
-        train, val = splits[SAME_SIZE_ROW]
-        cfg = supervised.SupervisedConfig(
-            hidden=RELABEL_HIDDEN, max_iterations=max_iterations, window=preset.window, seed=seed
-        )
-        student, fit = supervised.train_on_dataset(train, cfg, validation=val, log_std=expert.log_std)
-        policies[SAME_SIZE_ROW] = student
-        rows[SAME_SIZE_ROW] = keep_student(out, SAME_SIZE_ROW, seed, student, fit, cfg, train, source)
-        rows[SAME_SIZE_ROW]["tuples"] = len(train)
+    if SAME_SIZE_ROW in rows:
+        rows[SAME_SIZE_ROW]["tuples"] = len(splits[SAME_SIZE_ROW][0])
     for name, perturbed in RELABEL_ROWS if preset.relabel_rounds else ():
         train, val = splits["600 samples"]  # the paper's method is round 0
         cfg = supervised.SupervisedConfig(

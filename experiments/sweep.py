@@ -102,13 +102,18 @@ def main(args: Args) -> dict:
     evaluations: list[list[dict]] = [[] for _ in members]
     clock = {"eval_s": 0.0}
 
+    def policies_of(ts) -> list[networks.Policy]:
+        return [population.member(ts, i).policy(cfg.ppo.actor_hidden) for i in range(len(members))]
+
     def evaluate(it, ts):
         """Every member's deterministic policy judged on the expert's goal, in one stacked rollout
         (the same robots for each)."""
         t = time.perf_counter()
-        policies = [population.member(ts, i).policy(cfg.ppo.actor_hidden) for i in range(len(members))]
         ep = eval_lib.run_episodes(
-            env_params, networks.stack_policies(policies), jax.random.PRNGKey(1), eval_envs * len(members)
+            env_params,
+            networks.stack_policies(policies_of(ts)),
+            jax.random.PRNGKey(1),
+            eval_envs * len(members),
         )
         summaries = [eval_lib.summarize(g) for g in eval_lib.split_groups(ep, len(members))]
         clock["eval_s"] += time.perf_counter() - t
@@ -122,7 +127,6 @@ def main(args: Args) -> dict:
                     "goal_met": goal.passed(summary),
                 }
             )
-        return policies
 
     def log(it, records, ts):
         best = max(r["tracking"] for r in records)
@@ -130,7 +134,7 @@ def main(args: Args) -> dict:
             f"iteration {it}: {records[0]['iteration_s']:.2f} s, best rollout tracking {best:.3f}", flush=True
         )
         if it in eval_iterations:
-            final["policies"] = evaluate(it, ts)
+            evaluate(it, ts)
             for i, e in enumerate(evaluations):
                 e = e[-1]
                 print(
@@ -139,11 +143,10 @@ def main(args: Args) -> dict:
                     flush=True,
                 )
 
-    final = {}
     t0 = time.perf_counter()
     ts, histories = population.train(cfg, members, log=log)
     wall_s = time.perf_counter() - t0
-    policies = final["policies"]
+    policies = policies_of(ts)
 
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
