@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from benchmarks import common
+from benchmarks.time_to_walk import summarize as _summarize_time_to_walk
 
 
 def _num(x, digits: int = 0) -> str:
@@ -147,9 +148,36 @@ def _first_without_falls(run: dict) -> float | None:
     return next((e["wall_s"] for e in run["evaluations"] if e.get("wall_s") and e["fall_rate"] <= 0.05), None)
 
 
+def _by_setting(rec: dict) -> dict[str, list[dict]]:
+    """The runs of each setting (PPO and reward), in the file's order."""
+    groups: dict[str, list[dict]] = {}
+    for r in rec["runs"]:
+        groups.setdefault(r.get("setting", rec.get("config", {}).get("setting", "")), []).append(r)
+    return groups
+
+
+def _time_to_walk_spread(runs: list[dict]) -> str:
+    s = _summarize_time_to_walk(runs)
+    spread = (
+        f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
+        if "mean_s" in s
+        else "no seed met the goal"
+    )
+    stopped = [
+        f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s" for r in runs if not r["goal_met"]
+    ]
+    if stopped and "mean_s" in s:  # censored seeds: their times are only known to be longer
+        spread += (
+            f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
+            "are longer than these)"
+        )
+    return f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."
+
+
 def time_to_walk(rec: dict) -> list[str]:
     rows = [
         [
+            r.get("setting", ""),
             r["seed"],
             _num(r["goal_met"]),
             r["iterations"],
@@ -163,25 +191,11 @@ def time_to_walk(rec: dict) -> list[str]:
         ]
         for r in rec["runs"]
     ]
-    s = rec["results"]
-    spread = (
-        f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
-        if "mean_s" in s
-        else "no seed met the goal"
-    )
-    stopped = [
-        f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s"
-        for r in rec["runs"]
-        if not r["goal_met"]
-    ]
-    if stopped and "mean_s" in s:  # censored seeds: their times are only known to be longer
-        spread += (
-            f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
-            "are longer than these)"
-        )
+    spreads = [f"{label}: {_time_to_walk_spread(runs)}" for label, runs in _by_setting(rec).items()]
     return (
         _table(
             [
+                "setting",
                 "seed",
                 "goal met",
                 "iterations",
@@ -193,7 +207,8 @@ def time_to_walk(rec: dict) -> list[str]:
             ],
             rows,
         )
-        + ["", f"{s['seeds_meeting_goal']} of {s['seeds']} seeds met the goal: {spread}."]
+        + [""]
+        + [f"- {line}" for line in spreads]
         + _notes(rec)
     )
 
@@ -501,14 +516,17 @@ def _time_to_walk_figure(rec: dict) -> str:
         bound = "<= " if r["evaluations"][0].get("wall_s") is None else ""
         return f"seed {r['seed']}: {bound}{r['wall_s_to_goal'] / 60:.1f} min"
 
-    s = rec["results"]
-    spread = (
-        f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the {s['seeds_meeting_goal']} seeds"
-        " that met it"
-        if s["seeds_meeting_goal"] > 1
-        else ""
-    )
-    return ", ".join(one(r) for r in rec["runs"]) + spread
+    def group(label, runs):
+        s = _summarize_time_to_walk(runs)
+        spread = (
+            f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the "
+            f"{s['seeds_meeting_goal']} seeds that met it"
+            if s["seeds_meeting_goal"] > 1
+            else ""
+        )
+        return (f"{label}: " if label else "") + ", ".join(one(r) for r in runs) + spread
+
+    return "; ".join(group(label, runs) for label, runs in _by_setting(rec).items())
 
 
 def _dass_figure(rec: dict) -> str:

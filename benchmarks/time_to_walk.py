@@ -62,6 +62,15 @@ def parse_args(argv=None):
         "this (0: evaluate every --eval-every); the goal asks 0.75 of the deterministic "
         "policy, which tracks no worse than its noisy rollouts",
     )
+    parser.add_argument(
+        "--actor-lr", type=float, default=None, help="the actor's learning rate (default: the preset's)"
+    )
+    parser.add_argument(
+        "--speed-weight",
+        type=float,
+        default=None,
+        help="train on (1 - w) x the forward expert's reward + w x the speed term (default: its reward)",
+    )
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
     parser.add_argument(
         "--max-wall-s",
@@ -94,6 +103,10 @@ def parse_args(argv=None):
         parser.error("--eval-every and --max-iterations must be >= 1")
     if not 0.0 <= args.eval_min_tracking <= 1.0:
         parser.error("--eval-min-tracking must be within [0, 1]")
+    if args.actor_lr is not None and not args.actor_lr > 0:
+        parser.error(f"--actor-lr must be > 0, got {args.actor_lr}")
+    if args.speed_weight is not None and not 0.0 <= args.speed_weight <= 1.0:
+        parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
     if args.quick:
         args.eval_min_tracking = 0.0
     return args
@@ -102,13 +115,48 @@ def parse_args(argv=None):
 SITTINGS_FILE = "sittings.json"  # per seed folder: the wall time and evaluations of its sittings so far
 
 
+def training_config(args, seed: int):
+    """The forward expert's train.TrainConfig at --preset with this benchmark's overrides."""
+    from dass_mjx import rewards
+    from dass_mjx.presets.experts import preset_config
+
+    cfg = preset_config(
+        "forward",
+        args.preset,
+        seed=seed,
+        iterations=args.max_iterations,
+        eval_every=args.eval_every,
+        eval_min_tracking=args.eval_min_tracking,
+        checkpoint_every=10**9,
+        checkpoint_env_state=False,
+    )
+    ppo = dict(QUICK_PPO) if args.quick else {}
+    if args.actor_lr is not None:
+        ppo["actor_lr"] = args.actor_lr
+    env = cfg.env
+    if args.speed_weight is not None:
+        env = dataclasses.replace(env, reward=rewards.with_speed_term(env.reward, args.speed_weight))
+    return dataclasses.replace(
+        cfg,
+        env=env,
+        ppo=dataclasses.replace(cfg.ppo, **ppo),
+        eval_envs=QUICK_EVAL_ENVS if args.quick else cfg.eval_envs,
+    )
+
+
+def setting_of(cfg) -> str:
+    """What a seed's time depends on besides the seed, as one label: rows with the same label
+    are one setting's sample."""
+    reward = " + ".join(f"{name} {weight:g}" for name, weight in cfg.env.reward)
+    return f"{cfg.ppo.num_envs} envs, actor lr {cfg.ppo.actor_lr:g}, reward {reward}"
+
+
 def run_seed(args) -> dict:
     """One sitting of one seed in this process: train until the goal is met (or the limits), timing
     from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
     from dass_mjx import train
-    from dass_mjx.presets.experts import preset_config
 
     imports_s = time.perf_counter() - T_PROCESS
 
@@ -119,21 +167,10 @@ def run_seed(args) -> dict:
         else {"sittings": 0, "wall_s": 0.0, "evaluations": [], "steps_per_s": [], "first_iteration_s": None}
     )
     offset = earlier["wall_s"]  # main() checked that it leaves time and that the goal is not met yet
-    cfg = preset_config(
-        "forward",
-        args.preset,
-        seed=args.seed_case,
-        iterations=args.max_iterations,
-        eval_every=args.eval_every,
-        eval_min_tracking=args.eval_min_tracking,
-        checkpoint_every=10**9,
+    cfg = dataclasses.replace(
+        training_config(args, args.seed_case),
         time_budget_s=None if args.max_wall_s == float("inf") else args.max_wall_s - offset,
-        checkpoint_env_state=False,
     )
-    if args.quick:
-        cfg = dataclasses.replace(
-            cfg, ppo=dataclasses.replace(cfg.ppo, **QUICK_PPO), eval_envs=QUICK_EVAL_ENVS
-        )
     goal, evals = eval_lib.GoalCheck(), list(earlier["evaluations"])
 
     first_iteration_done = []
@@ -240,9 +277,9 @@ def main(argv=None) -> dict:
     info = common.print_device()
     path = common.result_path("time-to-walk", info=info)
     old = json.loads(path.read_text()) if path.exists() and not args.quick else {}
-    runs = [
-        r for r in old.get("runs", []) if r.get("seed") not in args.seeds and r.get("preset") == args.preset
-    ]
+    setting = setting_of(training_config(args, args.seeds[0]))
+    # Other settings' rows stay beside this one's; a seed run again replaces its row of this setting.
+    runs = [r for r in old.get("runs", []) if r.get("setting") != setting or r.get("seed") not in args.seeds]
     for seed in args.seeds:
         seed_dir = args.out / f"seed{seed}"
         if args.resume:
@@ -267,6 +304,8 @@ def main(argv=None) -> dict:
                 str(args.eval_min_tracking),
                 "--max-iterations",
                 str(args.max_iterations),
+                *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []),
+                *(["--speed-weight", str(args.speed_weight)] if args.speed_weight is not None else []),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",
@@ -301,14 +340,18 @@ def main(argv=None) -> dict:
             {
                 **row,
                 "preset": args.preset,
+                "setting": setting,
                 "protocol": f"{parts}; evaluated every {args.eval_every} iterations; stopped {stopped}",
             }
         )
-        runs.sort(key=lambda r: r["seed"])
+        runs.sort(key=lambda r: (r["setting"], r["seed"]))
         record = {
             "config": {
                 "expert": "forward",
                 "preset": args.preset,
+                "setting": setting,
+                "actor_lr": args.actor_lr,
+                "speed_weight": args.speed_weight,
                 "quick": args.quick,
                 "eval_every": args.eval_every,
                 "eval_min_tracking": args.eval_min_tracking,
@@ -318,7 +361,11 @@ def main(argv=None) -> dict:
                 "cold_start": "fresh process, empty persistent compilation cache",
             },
             "runs": runs,
-            "results": summarize(runs),
+            "results": summarize([r for r in runs if r["setting"] == setting]),
+            "results_by_setting": {
+                label: summarize([r for r in runs if r["setting"] == label])
+                for label in dict.fromkeys(r["setting"] for r in runs)
+            },
         }
         common.write_result(
             "time-to-walk", record

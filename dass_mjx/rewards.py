@@ -126,6 +126,13 @@ def evaluate_all(x: RewardInputs) -> dict[str, jax.Array]:
     return {name: term(x) for name, term in TERMS.items()}
 
 
+def with_speed_term(spec: tuple[tuple[str, float], ...], w: float) -> tuple[tuple[str, float], ...]:
+    """(1 - w) x the reward's terms + w x the speed term (the backward expert's w is 0.25)."""
+    terms = {name: (1.0 - w) * weight for name, weight in spec}
+    terms["speed"] = terms.get("speed", 0.0) + w
+    return tuple((name, weight) for name, weight in terms.items() if weight > 0)
+
+
 def weight_vector(spec: tuple[tuple[str, float], ...]) -> np.ndarray:
     """The reward spec as one weight per known term (in TERMS order), 0 where unused."""
     weights = dict(spec)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import jax
 
-from dass_mjx import cli_checks, networks, population, provenance
+from dass_mjx import cli_checks, networks, population, provenance, rewards
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 from dass_mjx.presets.experts import preset_config
@@ -47,18 +47,10 @@ class Args:
 
 def members_of(args: Args, base_reward) -> list[population.Member]:
     lrs = [(("actor_lr", lr),) for lr in args.actor_lr] or [()]
-    rewards = [(("reward", reward_with_speed(base_reward, w)),) for w in args.speed_weight] or [()]
+    specs = [(("reward", rewards.with_speed_term(base_reward, w)),) for w in args.speed_weight] or [()]
     return [
-        population.Member(seed=s, hparams=lr, env=r)
-        for s, lr, r in itertools.product(args.seeds, lrs, rewards)
+        population.Member(seed=s, hparams=lr, env=r) for s, lr, r in itertools.product(args.seeds, lrs, specs)
     ]
-
-
-def reward_with_speed(reward, w: float) -> tuple[tuple[str, float], ...]:
-    """(1 - w) x the reward's terms + w x the speed term."""
-    terms = {name: (1.0 - w) * weight for name, weight in reward}
-    terms["speed"] = terms.get("speed", 0.0) + w
-    return tuple((name, weight) for name, weight in terms.items() if weight > 0)
 
 
 def check_args(args: Args) -> None:

@@ -201,6 +201,23 @@ def test_time_to_walk_figure_gives_mean_and_spread_only_over_seeds_that_met_the_
     assert "mean" not in summary._time_to_walk_figure({"runs": one, "results": time_to_walk.summarize(one)})
 
 
+def test_time_to_walk_summarizes_each_setting_apart():
+    from benchmarks import summary
+
+    ev = [{"wall_s": 100.0, "mean_step_tracking_reward": 0.9, "mean_speed_error": 0.05, "fall_rate": 0.0}]
+    runs = [
+        {"setting": "old", "seed": 0, "goal_met": True, "wall_s_to_goal": 600.0, "evaluations": ev},
+        {"setting": "old", "seed": 1, "goal_met": True, "wall_s_to_goal": 720.0, "evaluations": ev},
+        {"setting": "new", "seed": 11, "goal_met": True, "wall_s_to_goal": 240.0, "evaluations": ev},
+        {"setting": "new", "seed": 12, "goal_met": True, "wall_s_to_goal": 300.0, "evaluations": ev},
+    ]
+    text = summary._time_to_walk_figure({"runs": runs})
+    assert text == (
+        "old: seed 0: 10.0 min, seed 1: 12.0 min; mean 11.0 min, std 1.0 min over the 2 seeds that met it; "
+        "new: seed 11: 4.0 min, seed 12: 5.0 min; mean 4.5 min, std 0.5 min over the 2 seeds that met it"
+    )
+
+
 @pytest.mark.parametrize(
     "bad, named",
     [

@@ -95,10 +95,11 @@ def test_the_sweep_refuses_bad_flags_before_compiling(changes, named):
 
 
 def test_a_sweep_member_mixes_the_speed_term_into_its_reward():
+    from dass_mjx import rewards
     from experiments import sweep
 
-    assert sweep.reward_with_speed((("tracking", 1.0),), 0.25) == (("tracking", 0.75), ("speed", 0.25))
-    assert sweep.reward_with_speed((("tracking", 1.0),), 0.0) == (("tracking", 1.0),)
+    assert rewards.with_speed_term((("tracking", 1.0),), 0.25) == (("tracking", 0.75), ("speed", 0.25))
+    assert rewards.with_speed_term((("tracking", 1.0),), 0.0) == (("tracking", 1.0),)
     members = sweep.members_of(sweep.Args(seeds=(7, 8), actor_lr=(2e-4, 6e-4)), (("tracking", 1.0),))
     assert [(m.seed, dict(m.hparams)["actor_lr"]) for m in members] == [
         (7, 2e-4),
