@@ -127,6 +127,10 @@ def main(args: Args) -> dict:
         )
         if it in eval_iterations:
             evaluate(it, ts)
+            # a sweep stopped before its end (a device call's limit) keeps its evaluations so far
+            write_results(
+                {**header(), "complete": False, "members": [member_row(i) for i in range(len(members))]}
+            )
             for i, e in enumerate(evaluations):
                 e = e[-1]
                 print(
@@ -135,12 +139,40 @@ def main(args: Args) -> dict:
                     flush=True,
                 )
 
+    def member_row(i: int) -> dict:
+        m, evals = members[i], evaluations[i]
+        met = next((e for e in evals if e["goal_met"]), None)
+        return {
+            "member": i,
+            "label": m.label(),
+            "seed": m.seed,
+            "hparams": dict(m.hparams),
+            "env": {k: v for k, v in m.env},
+            # the first evaluation that met the goal: env steps and the sweep's wall time to it
+            "goal_met_at": None if met is None else {k: met[k] for k in ("iteration", "env_steps", "wall_s")},
+            "evaluations": evals,
+        }
+
+    def header() -> dict:
+        return {
+            "command": command,
+            "device": provenance.device_description(),
+            "expert": args.expert,
+            "preset": args.preset,
+            "iterations": cfg.iterations,
+            "num_envs_per_member": cfg.ppo.num_envs,
+            "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size,
+        }
+
+    def write_results(result: dict) -> None:
+        provenance.write_text_atomic(args.out / "results.json", json.dumps(result, indent=1) + "\n")
+
+    args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     ts, histories = population.train(cfg, members, log=log)
     wall_s = time.perf_counter() - t0
     policies = policies_of(ts)
 
-    args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for i, (m, history, evals) in enumerate(zip(members, histories, evaluations)):
         member_cfg = dataclasses.replace(
@@ -155,26 +187,18 @@ def main(args: Args) -> dict:
         summary = {
             k: v for k, v in evals[-1].items() if k not in ("iteration", "env_steps", "wall_s", "goal_met")
         }
-        met = next((e for e in evals if e["goal_met"]), None)
+        row = member_row(i)
         rows.append(
             {
-                "member": i,
-                "label": m.label(),
-                "seed": m.seed,
-                "hparams": dict(m.hparams),
-                "env": {k: v for k, v in m.env},
+                **row,
                 "policy": path.name,
                 "diverged": history[-1]["diverged"],
                 "final": {k: history[-1][k] for k in ("reward", "tracking", "episode_length", "loss")},
                 "evaluation": summary,
                 "goal_met": evals[-1]["goal_met"],
-                # the first evaluation that met the goal: env steps and the sweep's wall time to it
-                "goal_met_at": None
-                if met is None
-                else {k: met[k] for k in ("iteration", "env_steps", "wall_s")},
-                "evaluations": evals,
             }
         )
+        met = row["goal_met_at"]
         print(
             f"member {i} ({m.label()}): falls {summary['fall_rate']:.2f}, tracking "
             f"{summary['mean_step_tracking_reward']:.3f}, speed error {summary['mean_speed_error']:.3f}"
@@ -182,20 +206,15 @@ def main(args: Args) -> dict:
             flush=True,
         )
     result = {
-        "command": command,
-        "device": provenance.device_description(),
-        "expert": args.expert,
-        "preset": args.preset,
-        "iterations": cfg.iterations,
-        "num_envs_per_member": cfg.ppo.num_envs,
-        "env_steps_per_member": cfg.iterations * cfg.ppo.batch_size,
+        **header(),
+        "complete": True,
         "wall_s": wall_s,  # training and the evaluations, from the first iteration's start
         "train_s": wall_s - clock["eval_s"],
         "eval_s": clock["eval_s"],
         "first_iteration_s": histories[0][0]["iteration_s"],
         "members": rows,
     }
-    provenance.write_text_atomic(args.out / "results.json", json.dumps(result, indent=1) + "\n")
+    write_results(result)
     print(
         f"wrote {args.out}/results.json and {len(rows)} policies ({wall_s - clock['eval_s']:.0f} s training, {clock['eval_s']:.0f} s evaluation)"
     )

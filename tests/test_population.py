@@ -2,6 +2,7 @@
 single-learner program, and a sweep compiles once."""
 
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -114,7 +115,19 @@ def test_a_sweep_evaluates_its_members_when_asked_and_says_when_the_goal_was_met
 
     # the tiny run above as the sweep's preset: its population program is already compiled
     monkeypatch.setattr(sweep, "preset_config", lambda expert, preset, **kw: dataclasses.replace(CFG, **kw))
+    written, write = [], sweep.provenance.write_text_atomic
+    monkeypatch.setattr(
+        sweep.provenance,
+        "write_text_atomic",
+        lambda path, text: (
+            (written.append(json.loads(text)) if path.name == "results.json" else None) or write(path, text)
+        ),
+    )
     result = sweep.main(sweep.Args(seeds=(0, 1), eval_envs=2, eval_at=(1,), out=tmp_path))
+    # after each evaluation the results so far are on disk: a sweep cut short keeps them
+    assert [w["complete"] for w in written] == [False, False, True]
+    assert [len(m["evaluations"]) for m in written[0]["members"]] == [1, 1]
+    assert json.loads((tmp_path / "results.json").read_text()) == written[-1]
     batch = CFG.ppo.batch_size
     assert len(result["members"]) == 2 and result["eval_s"] > 0
     assert result["wall_s"] == pytest.approx(result["train_s"] + result["eval_s"])
