@@ -148,6 +148,14 @@ def _first_without_falls(run: dict) -> float | None:
     return next((e["wall_s"] for e in run["evaluations"] if e.get("wall_s") and e["fall_rate"] <= 0.05), None)
 
 
+def _stopped_at(run: dict) -> str:
+    """Where a seed that missed the goal stopped: its last evaluation, or its cap where none ran
+    (evaluations wait for the rollouts' tracking to reach the benchmark's gate)."""
+    if run["evaluations"]:
+        return f"seed {run['seed']} at {_num(run['evaluations'][-1]['wall_s'])} s"
+    return f"seed {run['seed']} at iteration {run['iterations']}, before any evaluation"
+
+
 def _by_setting(rec: dict) -> dict[str, list[dict]]:
     """The runs of each setting (PPO and reward), in the file's order."""
     groups: dict[str, list[dict]] = {}
@@ -163,9 +171,7 @@ def _time_to_walk_spread(runs: list[dict]) -> str:
         if "mean_s" in s
         else "no seed met the goal"
     )
-    stopped = [
-        f"seed {r['seed']} at {_num(r['evaluations'][-1]['wall_s'])} s" for r in runs if not r["goal_met"]
-    ]
+    stopped = [_stopped_at(r) for r in runs if not r["goal_met"]]
     if stopped and "mean_s" in s:  # censored seeds: their times are only known to be longer
         spread += (
             f" over the seeds that met it; stopped before it: {', '.join(stopped)} (their times to the goal "
@@ -503,6 +509,8 @@ def _width_figure(rec: dict) -> str | None:
 
 def _time_to_walk_figure(rec: dict) -> str:
     def one(r):  # a wall time without a timed evaluation is an upper bound (the goal was met by then)
+        if not r["goal_met"] and not r["evaluations"]:
+            return f"{_stopped_at(r)}: not met"
         if not r["goal_met"]:
             last = r["evaluations"][-1]
             stable = _first_without_falls(r)

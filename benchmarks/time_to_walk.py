@@ -226,6 +226,7 @@ def run_seed(args) -> dict:
         "seed": args.seed_case,
         "goal_met": bool(met),
         "wall_s_to_goal": met[0]["wall_s"] if met else None,
+        "wall_s": sittings["wall_s"],  # all its sittings, to the goal or the cap
         "breakdown_last_sitting": breakdown,
         "iterations": last,
         "env_steps": last * cfg.ppo.batch_size,
@@ -329,6 +330,11 @@ def main(argv=None) -> dict:
             if row["goal_met"]
             else f"by the {args.max_wall_s:.0f} s / {args.max_iterations} iteration cap"
         )
+        evaluated = f"evaluated every {args.eval_every} iterations" + (
+            f" once the training rollouts' step tracking reached {args.eval_min_tracking:g}"
+            if args.eval_min_tracking > 0
+            else ""
+        )
         parts = (
             "fresh process, empty compile cache"
             if row["sittings"] == 1
@@ -341,7 +347,7 @@ def main(argv=None) -> dict:
                 **row,
                 "preset": args.preset,
                 "setting": setting,
-                "protocol": f"{parts}; evaluated every {args.eval_every} iterations; stopped {stopped}",
+                "protocol": f"{parts}; {evaluated}; stopped {stopped}",
             }
         )
         runs.sort(key=lambda r: (r["setting"], r["seed"]))
@@ -360,6 +366,7 @@ def main(argv=None) -> dict:
                 "goal": "<= 5 % falls, step tracking >= 0.75, speed error <= 0.1 m/s (issue 4)",
                 "cold_start": "fresh process, empty persistent compilation cache",
             },
+            **({"note": old["note"]} if "note" in old else {}),  # about the rows kept from earlier runs
             "runs": runs,
             "results": summarize([r for r in runs if r["setting"] == setting]),
             "results_by_setting": {
