@@ -1,6 +1,7 @@
 """Train a tracking expert with PPO: python -m experiments.train_expert --expert forward --preset gpu
 
-Presets name the scale: `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run.
+Presets name the scale: `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run
+(`paper`: the same with the paper's learning rates).
 Each expert is the paper's: a reference gait and the speed range it tracks (dass_mjx.presets.experts).
 Every field of the training config is a flag, its default the expert's at that preset (`--expert X
 --preset Y --help` lists them):

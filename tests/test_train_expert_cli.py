@@ -103,7 +103,7 @@ def _help(monkeypatch, capsys, *argv) -> str:
 
 def test_help_shows_the_presets_values_and_each_fields_comment(monkeypatch, capsys):
     text = _help(monkeypatch, capsys, "--expert", "backward", "--preset", "gpu")
-    assert "--ppo.actor-lr FLOAT Adam learning rate of the actor and its log std (default: 0.0002)" in text
+    assert "--ppo.actor-lr FLOAT Adam learning rate of the actor and its log std (default: 0.0006)" in text
     assert "--ppo.num-envs INT simulated robots, split over the devices (default: 8192)" in text
     assert "(default: tracking 0.75 speed 0.25)" in text  # backward's reward
     flags = [f"--{f.name}" for f in dataclasses.fields(train.TrainConfig) if f.name not in ("env", "ppo")]

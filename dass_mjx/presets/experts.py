@@ -6,7 +6,7 @@
 
 EXPERTS: each expert is the paper's, a reference gait and the speed range it tracks (its env
 config). PRESETS: the scale; `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the
-H100/H200 run.
+H100/H200 run, `paper` the same run with the paper's learning rates.
 """
 
 from __future__ import annotations
@@ -35,8 +35,13 @@ PRESETS = {
         eval_every=3,
         eval_envs=8,
     ),
+    # Actor lr 6e-4, not GPU_PPO's 2e-4 (which trained the shipped experts): of lr 2e-4 / 6e-4 x
+    # speed weight 0 / 0.25 at gpu-small (seed 11, H100), only lr 6e-4 on the tracking reward had
+    # stopped most falls by iteration 60; at 8192 envs it met the forward goal in 13.1 M env steps
+    # (seeds 11 and 12) where lr 2e-4 needed 22.9-26.2 M (seeds 0-2):
+    # benchmarks/results/time-to-walk-nvidia-h100-80gb-hbm3.json. Measured on the forward expert.
     "gpu": dict(
-        ppo=GPU_PPO,
+        ppo=dataclasses.replace(GPU_PPO, actor_lr=6e-4),
         iterations=1000,
         checkpoint_every=20,
         eval_every=100,
@@ -44,7 +49,17 @@ PRESETS = {
     ),
     # Half the envs, the same minibatch size: about as much progress per iteration at half its cost.
     "gpu-small": dict(
-        ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4),
+        ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4, actor_lr=6e-4),
+        iterations=1000,
+        checkpoint_every=20,
+        eval_every=100,
+        eval_envs=256,
+    ),
+    # The paper's PPO settings at the gpu batch: actor lr 1e-4, critic 1e-3 (the others, fixed log
+    # std -2, clip 0.2, gamma 0.99 and no entropy bonus, are every preset's). Its minibatches of 512
+    # from about 3000 samples per iteration do not carry over to 8192 robots; not timed here.
+    "paper": dict(
+        ppo=dataclasses.replace(GPU_PPO, actor_lr=1e-4, critic_lr=1e-3),
         iterations=1000,
         checkpoint_every=20,
         eval_every=100,
