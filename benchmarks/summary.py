@@ -274,6 +274,32 @@ def compile_once(rec: dict) -> list[str]:
     return _table(["phase", "iterations 1 / 2 / 3 s", "evaluations s", "first iteration since start s"], rows)
 
 
+def compile_flags(rec: dict) -> list[str]:
+    """Per invocation of the compile-flags benchmark: each variant's cold-process times and their
+    ratios to that invocation's default."""
+
+    def ratio(r, key):
+        return f" ({r[key]:.2f}x)" if key in r and r["variant"] != "default" else ""
+
+    rows = [
+        [i + 1, r["variant"], r["error"][:80], "", "", ""]
+        if "error" in r
+        else [
+            i + 1,
+            r["variant"],
+            "",
+            _num(r["to_first_iteration_s"], 1) + ratio(r, "to_first_iteration_vs_default"),
+            _num(r["first_iteration_s"], 1) + ratio(r, "first_iteration_vs_default"),
+            _num(r["steady_iteration_s"], 2) + ratio(r, "steady_iteration_vs_default"),
+        ]
+        for i, run in enumerate(rec["runs"])
+        for r in run["rows"]
+    ]
+    return _table(
+        ["run", "variant", "error", "to first iteration s", "first iteration s", "steady iteration s"], rows
+    )
+
+
 FORMATTERS = {
     "physics": physics,
     "env-overhead": env_overhead,
@@ -283,6 +309,7 @@ FORMATTERS = {
     "policy-latency": policy_latency,
     "timestep": timestep,
     "compile-once": compile_once,
+    "compile-flags": compile_flags,
 }
 TITLES = {
     "physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
@@ -293,6 +320,7 @@ TITLES = {
     "policy-latency": "Numpy policy latency (one core)",
     "timestep": "Timestep study",
     "compile-once": "Compile once: cold process, the same process with another reward, a warm process",
+    "compile-flags": "Cold compile against XLA's compile options (a fresh process per variant, empty cache)",
 }
 
 

@@ -294,3 +294,42 @@ def test_a_quick_run_never_writes_into_the_committed_results(monkeypatch, capsys
     ):
         suite.main(["--quick", "--results-dir", str(common.RESULTS_DIR / ".." / "results")])
     assert seen == {}  # refused before any benchmark ran
+
+
+def test_compile_flags_appends_xla_flags_and_gives_ratios_to_the_same_runs_default():
+    from benchmarks import compile_flags, summary
+
+    env = compile_flags.variant_env({"XLA_FLAGS": "--a=1", "X": "0"}, {"XLA_FLAGS": "--b=2", "X": "1"})
+    assert env == {"XLA_FLAGS": "--a=1 --b=2", "X": "1"}
+    assert compile_flags.variant_env({}, {"XLA_FLAGS": "--b=2"}) == {"XLA_FLAGS": "--b=2"}
+    times = ("to_first_iteration_s", "first_iteration_s", "steady_iteration_s")
+    rows = compile_flags.with_ratios(
+        [
+            {"variant": "default", **dict(zip(times, (100.0, 60.0, 2.0)))},
+            {"variant": "autotune-0", **dict(zip(times, (80.0, 30.0, 2.2)))},
+            {"variant": "effort-low", "error": "rc -6: unknown flag"},
+        ]
+    )
+    assert rows[1]["first_iteration_vs_default"] == 0.5 and rows[1]["to_first_iteration_vs_default"] == 0.8
+    assert rows[1]["steady_iteration_vs_default"] == pytest.approx(1.1)
+    assert "first_iteration_vs_default" not in rows[2]  # a refused variant keeps its error only
+    table = "\n".join(summary.compile_flags({"runs": [{"rows": rows}]}))
+    assert "| 1 | autotune-0 |  | 80.0 (0.80x) | 30.0 (0.50x) | 2.20 (1.10x) |" in table
+    assert "| 1 | effort-low | rc -6: unknown flag |" in table
+
+
+@pytest.mark.slow
+def test_compile_flags_quick_runs_the_default_first_and_records_a_refused_variant(tmp_path, monkeypatch):
+    from benchmarks import compile_flags
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
+    monkeypatch.setitem(compile_flags.VARIANTS, "bogus", {"XLA_FLAGS": "--xla_no_such_flag_here=1"})
+    record = compile_flags.main(["--quick", "--variants", "bogus"])
+    (run,) = record["runs"]
+    default, bogus = run["rows"]
+    assert (
+        default["variant"] == "default" and default["first_iteration_s"] > default["steady_iteration_s"] > 0
+    )
+    assert default["to_first_iteration_s"] >= default["first_iteration_s"]
+    assert bogus["variant"] == "bogus" and "xla_no_such_flag_here" in bogus["error"]
+    assert json.loads((tmp_path / "compile-flags-smoke-cpu.json").read_text())["runs"] == record["runs"]
