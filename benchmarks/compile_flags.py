@@ -36,6 +36,8 @@ VARIANTS = {
     "fusion-autotuner-off": {"XLA_FLAGS": "--xla_gpu_experimental_enable_fusion_autotuner=false"},
     # JAX's exec_time_optimization_effort in [-1, 1]: below 0 trades run time for compile time.
     "effort-low": {"JAX_EXEC_TIME_OPTIMIZATION_EFFORT": "-0.5"},
+    # The train iteration compiled beside the env reset's program (dass_mjx.train.AheadIteration).
+    "overlap-compiles": {"DASS_MJX_OVERLAP_COMPILES": "1"},
 }
 ITERATIONS = 3
 

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -167,6 +168,64 @@ def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     ts_shardings = ts_shardings.replace(env_state=batched)
     return jax.jit(
         ppo.make_train_iteration(cfg), donate_argnums=(2,), out_shardings=(ts_shardings, replicated)
+    )
+
+
+# Set to 1, train() compiles its iteration beside the initial state's program (AheadIteration).
+# Off by default: on a 2-core CPU the two compiles slow each other down (to the first iteration
+# 70 -> 76 s); benchmarks.compile_flags measures it on a GPU's host.
+OVERLAP_COMPILES_ENV = "DASS_MJX_OVERLAP_COMPILES"
+# Compiled train iterations of this process, by jitted iteration and argument signature.
+_COMPILED_ITERATIONS: dict[tuple, concurrent.futures.Future] = {}
+
+
+class AheadIteration:
+    """The train iteration, traced from the arguments' shapes before the initial state exists and
+    compiled in a background thread while the initial state's own program (the env reset)
+    compiles and runs in this one: the two compiles overlap. Traced in the caller's thread, as
+    AheadEvaluator says why. One compiled program per jitted iteration and argument signature in
+    a process, so a later run with another reward, guide or learning rate reuses it. Should the
+    first call's arguments not match the traced signature, the jitted function serves instead."""
+
+    def __init__(self, iteration, args):
+        self._jitted, self._signature = iteration, _signature(args)
+        key = (iteration, self._signature)
+        if key not in _COMPILED_ITERATIONS:
+            lowered = iteration.lower(*args)
+            pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="iteration-compile")
+            _COMPILED_ITERATIONS[key] = pool.submit(lowered.compile)
+            pool.shutdown(wait=False)
+        self._compiled, self._checked = _COMPILED_ITERATIONS[key], False
+
+    def __call__(self, *args):
+        if not self._checked:
+            self._checked = True
+            if _signature(jax.tree.map(_abstract, args)) != self._signature:
+                self._compiled = None
+        return (self._compiled.result() if self._compiled is not None else self._jitted)(*args)
+
+
+def compiled_iterations(iteration) -> int:
+    """How many programs of this jitted iteration the process has compiled ahead."""
+    return sum(key[0] is iteration for key in _COMPILED_ITERATIONS)
+
+
+def _signature(args) -> tuple:
+    leaves, treedef = jax.tree.flatten(args)
+    return treedef, tuple((x.shape, x.dtype, x.sharding, x.weak_type) for x in leaves)
+
+
+def _train_state_shapes(cfg: ppo.PPOConfig, env_params, key, mesh: Mesh) -> ppo.TrainState:
+    """ppo.init's result as shapes with the shardings shard_train_state gives it, without running
+    it (its traces are kept for the real call)."""
+    shapes = jax.eval_shape(functools.partial(ppo.init, cfg), env_params, key)
+    replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
+
+    def placed(tree, sharding):
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding), tree)
+
+    return placed(shapes.replace(env_state=None), replicated).replace(
+        env_state=placed(shapes.env_state, batched)
     )
 
 
@@ -488,7 +547,16 @@ def train(
     # The reward and speed commands are arrays, not constants of the compiled programs.
     env_params = env_lib.program_params(env_lib.make_params(cfg.env))
     mesh = make_mesh(cfg.num_devices)
-    ts = ppo.init(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed))
+    replicated = NamedSharding(mesh, P())
+    dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
+    placed_params = put(env_params, replicated)  # replicated, like the parameters
+    hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
+    init_key = jax.random.PRNGKey(cfg.seed)
+    iteration = jitted_iteration(cfg.ppo, mesh)
+    if os.environ.get(OVERLAP_COMPILES_ENV) == "1":
+        shapes = (placed_params, hparams(0), _train_state_shapes(cfg.ppo, env_params, init_key, mesh), dass)
+        iteration = AheadIteration(iteration, jax.tree.map(_abstract_of, shapes))
+    ts = ppo.init(cfg.ppo, env_params, init_key)
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     restored = restore_for_training(run, ts) if resume else None
     if restored is not None:
@@ -498,11 +566,7 @@ def train(
     kept = run.truncate_metrics(int(ts.iteration))
     before = kept[-1] if kept else {}
     wall_before = float(before.get("wall_s") or 0.0)
-    replicated = NamedSharding(mesh, P())
-    dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
-    env_params = put(env_params, replicated)  # replicated, like the parameters
-    iteration = jitted_iteration(cfg.ppo, mesh)
-    hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
+    env_params = placed_params
     eval_key = put(jax.random.PRNGKey(cfg.seed + 1_000_003), replicated)  # on the mesh, like the policy
     evaluator = None
 
@@ -580,6 +644,11 @@ def train(
 
 def _abstract(x):
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=jax.typeof(x).weak_type)
+
+
+def _abstract_of(x):
+    """_abstract of an array; a shape (jax.ShapeDtypeStruct) as it is."""
+    return x if isinstance(x, jax.ShapeDtypeStruct) else _abstract(x)
 
 
 def _as_buffer(dass: ppo.DassData, sharding, capacity: int | None = None) -> ppo.DassData:

@@ -222,7 +222,10 @@ def test_stop_when_ends_training_with_a_checkpoint(tmp_path):
 
 
 def _cache_size(cfg: train.TrainConfig) -> int:
-    return train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))._cache_size()
+    """Programs of the config's train iteration in this process: compiled ahead, or by the jitted
+    function itself (its fallback)."""
+    jitted = train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))
+    return train.compiled_iterations(jitted) + jitted._cache_size()
 
 
 def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp_path):
@@ -266,6 +269,24 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
             assert hist_b[i][key] == pytest.approx(float(metrics[key]), rel=1e-5, abs=1e-6)
     for a, b in zip(jax.tree.leaves(ts.actor), jax.tree.leaves(ts_b.actor)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_the_iteration_compiled_beside_the_initial_state_gives_the_same_run(tmp_path, monkeypatch):
+    """DASS_MJX_OVERLAP_COMPILES=1: the iteration traced from shapes and compiled in a thread while
+    the env reset compiles; the same history, and a later run reuses the program."""
+    cfg = dataclasses.replace(TINY, iterations=2)
+    _, plain = train.train(cfg, tmp_path / "plain", progress=False)
+    monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, "1")
+    jitted = train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))
+    before = (train.compiled_iterations(jitted), jitted._cache_size())
+    _, ahead = train.train(cfg, tmp_path / "ahead", progress=False)
+    after = (train.compiled_iterations(jitted), jitted._cache_size())
+    assert after[0] - before[0] <= 1 and after[1] == before[1]  # compiled ahead, not by the jit
+    for a, b in zip(plain, ahead, strict=True):
+        for key in ("loss", "reward", "tracking"):
+            assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-7)
+    train.train(cfg, tmp_path / "again", progress=False)
+    assert (train.compiled_iterations(jitted), jitted._cache_size()) == after
 
 
 def test_init_has_no_weakly_typed_leaves():
