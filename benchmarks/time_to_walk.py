@@ -3,13 +3,15 @@
 control steps at speeds sampled over the forward range), one seed per fresh process.
 
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
+    python -m benchmarks.time_to_walk --seeds 1 --actor-lr 2e-4 --speed-weight 0.25   # another setting
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
 construction and every compile are inside the time. Training is experiments.train_expert's (the
 preset gpu of dass_mjx.presets.experts), evaluated deterministically every --eval-every iterations on its
 eval envs (256 episodes); the clock stops after the first evaluation that meets the goal. Seeds
-merge into benchmarks/results/time-to-walk-<device>.json (a seed run again replaces its row).
+merge into benchmarks/results/time-to-walk-<device>.json, each row labelled with its setting (envs,
+actor lr, reward); a seed run again replaces its row of that setting.
 
 Sittings: where one process may not run long enough (a device call limit), --max-wall-s stops a
 seed with a checkpoint, and `--resume` on the same machine continues it from there, with the
