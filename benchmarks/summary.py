@@ -160,7 +160,7 @@ def _by_setting(rec: dict) -> dict[str, list[dict]]:
     """The runs of each setting (PPO and reward), in the file's order."""
     groups: dict[str, list[dict]] = {}
     for r in rec["runs"]:
-        groups.setdefault(r.get("setting", rec.get("config", {}).get("setting", "")), []).append(r)
+        groups.setdefault(r.get("setting", ""), []).append(r)
     return groups
 
 

@@ -161,13 +161,19 @@ def jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     return _jitted_iteration(ppo.program_config(cfg), mesh)
 
 
+def _train_state_shardings(mesh: Mesh) -> ppo.TrainState:
+    """Per field of the train state: envs over the batch axis, the rest replicated."""
+    replicated = NamedSharding(mesh, P())
+    shardings = ppo.TrainState(**{f.name: replicated for f in dataclasses.fields(ppo.TrainState)})
+    return shardings.replace(env_state=NamedSharding(mesh, P("batch")))
+
+
 @functools.lru_cache(maxsize=8)
 def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
-    replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
-    ts_shardings = ppo.TrainState(**{f.name: replicated for f in dataclasses.fields(ppo.TrainState)})
-    ts_shardings = ts_shardings.replace(env_state=batched)
     return jax.jit(
-        ppo.make_train_iteration(cfg), donate_argnums=(2,), out_shardings=(ts_shardings, replicated)
+        ppo.make_train_iteration(cfg),
+        donate_argnums=(2,),
+        out_shardings=(_train_state_shardings(mesh), NamedSharding(mesh, P())),
     )
 
 
@@ -219,14 +225,15 @@ def _train_state_shapes(cfg: ppo.PPOConfig, env_params, key, mesh: Mesh) -> ppo.
     """ppo.init's result as shapes with the shardings shard_train_state gives it, without running
     it (its traces are kept for the real call)."""
     shapes = jax.eval_shape(functools.partial(ppo.init, cfg), env_params, key)
-    replicated, batched = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
+    shardings = _train_state_shardings(mesh)
 
-    def placed(tree, sharding):
-        return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding), tree)
+    def placed(field):
+        sharding = getattr(shardings, field.name)
+        return jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding), getattr(shapes, field.name)
+        )
 
-    return placed(shapes.replace(env_state=None), replicated).replace(
-        env_state=placed(shapes.env_state, batched)
-    )
+    return ppo.TrainState(**{f.name: placed(f) for f in dataclasses.fields(ppo.TrainState)})
 
 
 class AheadEvaluator:
@@ -554,8 +561,9 @@ def train(
     init_key = jax.random.PRNGKey(cfg.seed)
     iteration = jitted_iteration(cfg.ppo, mesh)
     if os.environ.get(OVERLAP_COMPILES_ENV) == "1":
-        shapes = (placed_params, hparams(0), _train_state_shapes(cfg.ppo, env_params, init_key, mesh), dass)
-        iteration = AheadIteration(iteration, jax.tree.map(_abstract_of, shapes))
+        ts_shapes = _train_state_shapes(cfg.ppo, env_params, init_key, mesh)
+        params_hp, dass_shapes = jax.tree.map(_abstract, ((placed_params, hparams(0)), dass))
+        iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes))
     ts = ppo.init(cfg.ppo, env_params, init_key)
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     restored = restore_for_training(run, ts) if resume else None
@@ -644,11 +652,6 @@ def train(
 
 def _abstract(x):
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding, weak_type=jax.typeof(x).weak_type)
-
-
-def _abstract_of(x):
-    """_abstract of an array; a shape (jax.ShapeDtypeStruct) as it is."""
-    return x if isinstance(x, jax.ShapeDtypeStruct) else _abstract(x)
 
 
 def _as_buffer(dass: ppo.DassData, sharding, capacity: int | None = None) -> ppo.DassData:
