@@ -142,6 +142,59 @@ def peak_memory() -> dict:
     return out
 
 
+class CompileLog:
+    """Every program this process traces, lowers to MLIR and compiles (or loads from the persistent
+    cache), by name, from jax.monitoring's events: where a cold start's minutes go. Events come
+    from every thread, so programs compiled in the background are in it too."""
+
+    PARTS = {
+        "jaxpr_trace_duration": "trace_s",
+        "jaxpr_to_mlir_module_duration": "lower_s",
+        "backend_compile_duration": "compile_s",
+    }
+    MIN_S = 0.05  # shorter events (eager ops' small programs) are left out
+
+    def __init__(self):
+        import jax
+
+        self.t0 = time.perf_counter()
+        self.events: list[tuple[float, str, str, float]] = []  # (ended at, program, part, seconds)
+        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+
+    def _on_duration(self, event: str, duration: float, fun_name: str | None = None, **_):
+        part = self.PARTS.get(event.rsplit("/", 1)[-1])
+        if part is not None and duration >= self.MIN_S:
+            self.events.append((time.perf_counter() - self.t0, fun_name or "?", part, float(duration)))
+
+    def mark(self) -> int:
+        return len(self.events)
+
+    def summary(self, since: int = 0) -> dict:
+        """{program: {trace_s, lower_s, compile_s, count, ended_at_s}} for the events after mark
+        `since`, programs in the order they finished; ended_at_s counts from this log's start."""
+        out: dict[str, dict] = {}
+        for ended, name, part, seconds in self.events[since:]:
+            row = out.setdefault(name, {"trace_s": 0.0, "lower_s": 0.0, "compile_s": 0.0, "count": 0})
+            row[part] += seconds
+            row["count"] += part == "compile_s"
+            row["ended_at_s"] = round(ended, 2)
+        return {
+            name: {k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}
+            for name, row in out.items()
+        }
+
+
+_COMPILE_LOG: CompileLog | None = None
+
+
+def compile_log() -> CompileLog:
+    """This process's CompileLog, started on first use: start it before the first compile."""
+    global _COMPILE_LOG
+    if _COMPILE_LOG is None:
+        _COMPILE_LOG = CompileLog()
+    return _COMPILE_LOG
+
+
 def write_result(name: str, payload: dict) -> Path:
     """Write <results dir>/<name>-<device-slug>.json: the payload (with its 'config') plus device
     info and a timestamp."""

@@ -36,6 +36,8 @@ VARIANTS = {
     "fusion-autotuner-off": {"XLA_FLAGS": "--xla_gpu_experimental_enable_fusion_autotuner=false"},
     # JAX's exec_time_optimization_effort in [-1, 1]: below 0 trades run time for compile time.
     "effort-low": {"JAX_EXEC_TIME_OPTIMIZATION_EFFORT": "-0.5"},
+    # cuBLAS for every GEMM instead of Triton's, whose tilings the autotuner times at compile.
+    "triton-gemm-off": {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=false"},
     # The train iteration compiled beside the env reset's program (dass_mjx.train.AheadIteration).
     "overlap-compiles": {"DASS_MJX_OVERLAP_COMPILES": "1"},
 }
@@ -79,6 +81,7 @@ def run_variant(name: str, quick: bool) -> dict:
         "first_iteration_s": run["iteration_s"][0],
         "steady_iteration_s": min(run["iteration_s"][1:]),
         "steps_per_s_last": run["steps_per_s_last"],
+        "programs": run["programs"],
     }
 
 

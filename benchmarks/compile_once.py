@@ -65,8 +65,11 @@ def config(args, **env_changes):
 
 
 def timed_run(cfg, out: Path) -> dict:
+    from benchmarks import common
     from dass_mjx import train
 
+    log = common.compile_log()
+    since = log.mark()
     t0 = time.perf_counter()
     first = {}
 
@@ -81,6 +84,7 @@ def timed_run(cfg, out: Path) -> dict:
         "wall_s": time.perf_counter() - t0,
         "first_iteration_since_process_start_s": first["since_process_start_s"],
         "steps_per_s_last": hist[-1]["steps_per_s"],
+        "programs": log.summary(since),  # what each program's trace, lowering and compile took
     }
 
 

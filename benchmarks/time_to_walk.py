@@ -161,6 +161,7 @@ def run_seed(args) -> dict:
     from dass_mjx import train
 
     imports_s = time.perf_counter() - T_PROCESS
+    compiles = common.compile_log()
 
     seed_dir = args.out / f"seed{args.seed_case}"
     earlier = (
@@ -220,6 +221,7 @@ def run_seed(args) -> dict:
         "train_s": sum(h["iteration_s"] for h in history[1:]),
         "evaluation_s": sum(h.get("eval_s", 0.0) for h in history),
         "evaluations": sum("eval_s" in h for h in history),
+        "programs": compiles.summary(),  # each program's trace, lowering and compile (or cache load)
     }
     breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(
         time.perf_counter() - T_PROCESS, 1e-9
