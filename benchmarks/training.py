@@ -186,16 +186,16 @@ def run_ours(case: Case) -> dict:
     init_s = time.perf_counter() - t0
     dass = ppo.DassData.empty()
     hp = ppo.HParams.of(cfg)
+    pool = lambda i: ppo.reset_pool(env_params, jax.random.PRNGKey(i), cfg.num_envs)  # noqa: E731
     t0 = time.perf_counter()
-    # As dass_mjx.train: env params and hyperparameters first, the train state donated.
-    compiled = (
-        jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,)).lower(env_params, hp, ts, dass).compile()
-    )
+    # As dass_mjx.train: env params and hyperparameters first, the train state donated, a reset pool.
+    iteration = jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,))
+    compiled = iteration.lower(env_params, hp, ts, dass, pool(0)).compile()
     compile_s = time.perf_counter() - t0
     times = []
-    for _ in range(case.iterations + 1):  # the first run pays one-off transfers; not timed
-        t0 = time.perf_counter()
-        ts, metrics = compiled(env_params, hp, ts, dass)
+    for i in range(case.iterations + 1):  # the first run pays one-off transfers; not timed
+        t0 = time.perf_counter()  # the pool is part of an iteration's time, as in train
+        ts, metrics = compiled(env_params, hp, ts, dass, pool(i))
         loss = float(jax.device_get(metrics["loss"]))
         times.append(time.perf_counter() - t0)
     iteration_s = float(np.median(times[1:]))

@@ -4,6 +4,7 @@
     state = reset(params, key)                # one robot; jax.vmap for many
     state = step(params, state, action)       # 30 ms of control, PD at the sim rate
     state = step_autoreset(params, state, a)  # for batched training: resets ended episodes
+    state = step_autoreset(params, state, a, fresh)  # ... into states reset ahead
 
 Per-robot settings (commanded speed, action noise, pelvis mass scale, pushes) live in `state.task`,
 so one vmapped call can hold different settings per robot; `reset(..., task=...)` sets them.
@@ -577,14 +578,20 @@ def step(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
     )
 
 
-def step_autoreset(params: EnvParams, state: EnvState, action: jax.Array) -> EnvState:
+def step_autoreset(
+    params: EnvParams, state: EnvState, action: jax.Array, fresh: EnvState | None = None
+) -> EnvState:
     """step, then reset the robots whose episode ended; the ended episode's return is kept for logging.
 
     The returned state's reward/done belong to the step just taken; its obs is the new episode's first.
+    fresh: the state a new episode starts from, made ahead by reset (the PPO iteration's reset
+    pool: its program then holds MJX's forward once, in the step, not also in a reset at every
+    step); None resets here with the robot's own task and a new speed.
     """
     nxt = step(params, state, action)
     key, k_reset = jax.random.split(nxt.rng)
-    fresh = reset(params, k_reset, task=_resample_speed(params, nxt.task, k_reset))
+    if fresh is None:
+        fresh = reset(params, k_reset, task=_resample_speed(params, nxt.task, k_reset))
     keep = dict(
         reward=nxt.reward,
         done=nxt.done,

@@ -104,6 +104,21 @@ def init(cfg, members) -> tuple[env_lib.EnvParams, ppo.TrainState]:
     return jax.device_put((stacked, _stack(states)), _device())
 
 
+def member_params(env_params: env_lib.EnvParams, i: int) -> env_lib.EnvParams:
+    """Member i's env params, as a single run of it has them."""
+    return env_params.replace(**{f: getattr(env_params, f)[i] for f in MEMBER_ARRAYS})
+
+
+def reset_pools(cfg, members, env_params: env_lib.EnvParams, iteration: int) -> env_lib.EnvState:
+    """Each member's reset pool at an iteration, as its single run draws it (ppo.reset_pool),
+    stacked; one program for all of them (the initial states')."""
+    pools = [
+        ppo.reset_pool(member_params(env_params, i), ppo.reset_pool_key(m.seed, iteration), cfg.ppo.num_envs)
+        for i, m in enumerate(members)
+    ]
+    return jax.device_put(_stack(pools), _device())
+
+
 def hparams(cfg, members, iteration: int) -> ppo.HParams:
     """Each member's traced hyperparameters at an iteration (the config's guide-weight schedule
     unless the member sets dass_weight)."""
@@ -116,8 +131,9 @@ def hparams(cfg, members, iteration: int) -> ppo.HParams:
 
 
 def jitted_iteration(cfg: ppo.PPOConfig, env_params: env_lib.EnvParams):
-    """The train iteration over a population: (env_params, hp, ts, dass) -> (ts, metrics), with
-    env_params' MEMBER_ARRAYS, hp, ts and the metrics carrying the member axis first."""
+    """The train iteration over a population: (env_params, hp, ts, dass, fresh) -> (ts, metrics),
+    with env_params' MEMBER_ARRAYS, hp, ts, the reset pools (reset_pools) and the metrics carrying
+    the member axis first."""
     return _jitted(ppo.program_config(cfg), env_params.cfg, env_params.sim_dt)
 
 
@@ -130,7 +146,7 @@ def _jitted(cfg: ppo.PPOConfig, env_cfg: env_lib.EnvConfig, sim_dt: float):
     # Every input and output on one device, as train.jitted_iteration does over its mesh: the
     # outputs fed back in then match the inputs of the first call, and nothing compiles again.
     return jax.jit(
-        jax.vmap(ppo.make_train_iteration(cfg), in_axes=(axes, 0, 0, None)),
+        jax.vmap(ppo.make_train_iteration(cfg), in_axes=(axes, 0, 0, None, 0)),
         donate_argnums=(2,),
         out_shardings=_device(),
     )
@@ -161,7 +177,8 @@ def train(
     diverged = [False] * len(members)
     for it in range(cfg.iterations):
         t0 = time.perf_counter()
-        ts, metrics = iteration(env_params, jax.device_put(hparams(cfg, members, it), _device()), ts, dass)
+        hp = jax.device_put(hparams(cfg, members, it), _device())
+        ts, metrics = iteration(env_params, hp, ts, dass, reset_pools(cfg, members, env_params, it))
         metrics = jax.device_get(metrics)
         dt = time.perf_counter() - t0
         for i, history in enumerate(histories):

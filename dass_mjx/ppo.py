@@ -204,7 +204,7 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     k_actor, k_critic, k_env, k_next = jax.random.split(key, 4)
     ts = TrainState(
         **_init_learner(program_config(cfg), cfg.log_std, k_actor, k_critic),
-        env_state=_reset_batch(env_params, jax.random.split(k_env, cfg.num_envs)),
+        env_state=reset_pool(env_params, k_env, cfg.num_envs),
         rng=k_next,
         iteration=jp.int32(0),
         env_steps=jp.int32(0),
@@ -248,6 +248,20 @@ def _reset_batch(env_params, keys):
     return jax.vmap(env_lib.reset, in_axes=(None, 0))(env_params, keys)
 
 
+def reset_pool(env_params: env_lib.EnvParams, key, num_envs: int) -> env_lib.EnvState:
+    """A reset state per env, by the initial state's own program: the iteration's auto-resets
+    start their new episodes from these (one pool per iteration; an env whose episode ends twice in
+    one unroll starts both from its pool state). Resetting inside the rollout instead puts a
+    second copy of MJX's forward into the iteration's program (on a 2-core CPU a scan of env steps
+    compiled in 51 s with it, 32 s without) and runs it at every step."""
+    return strong_types(_reset_batch(env_params, jax.random.split(key, num_envs)))
+
+
+def reset_pool_key(seed: int, iteration: int):
+    """The key of a run's reset pool at an iteration: a resumed run draws the same pools."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed + 2_000_003), iteration)
+
+
 def gaussian_log_prob(x, mean, log_std):
     return jp.sum(-0.5 * ((x - mean) / jp.exp(log_std)) ** 2 - log_std - 0.5 * jp.log(2 * jp.pi), axis=-1)
 
@@ -263,11 +277,13 @@ class Transition:
     truncated: jax.Array
 
 
-def rollout(cfg: PPOConfig, env_params, ts: TrainState, key):
-    """Unroll the stochastic policy for cfg.unroll_length steps in all envs (auto-reset)."""
+def rollout(cfg: PPOConfig, env_params, ts: TrainState, key, fresh: env_lib.EnvState | None = None):
+    """Unroll the stochastic policy for cfg.unroll_length steps in all envs; ended episodes start
+    again from `fresh` (reset_pool), or are reset in the rollout where it is None."""
     actor_apply = networks.actor_net(cfg.actor_hidden).apply
     critic_apply = networks.critic_net(cfg.critic_hidden).apply
-    env_step = jax.vmap(functools.partial(env_lib.step_autoreset, env_params))
+    autoreset = functools.partial(env_lib.step_autoreset, env_params)
+    env_step = jax.vmap(autoreset) if fresh is None else lambda s, a: jax.vmap(autoreset)(s, a, fresh)
 
     def one_step(env_state, k):
         obs = env_state.obs
@@ -341,8 +357,9 @@ def loss_fn(cfg: PPOConfig, hp: HParams, actor_and_std, critic, normalizer, mb, 
 
 
 def make_train_iteration(cfg: PPOConfig):
-    """The whole training iteration as one pure function (env_params, hp, ts, dass) -> (ts, metrics);
-    jit it (or take jitted_iteration's).
+    """The whole training iteration as one pure function (env_params, hp, ts, dass, fresh) ->
+    (ts, metrics); jit it (or take jitted_iteration's). fresh: the reset pool the rollout's ended
+    episodes start from (reset_pool; None resets inside the rollout, a larger program).
 
     Everything a design iteration changes is an argument, not a closure: the env params (model,
     reference tables, reward weights, speed commands), the hyperparameters hp (learning rates, the
@@ -368,9 +385,15 @@ def make_train_iteration(cfg: PPOConfig):
         critic = optax.apply_updates(critic, upd)
         return (actor, log_std, critic, actor_opt, critic_opt), metrics
 
-    def iteration(env_params: env_lib.EnvParams, hp: HParams, ts: TrainState, dass: DassData):
+    def iteration(
+        env_params: env_lib.EnvParams,
+        hp: HParams,
+        ts: TrainState,
+        dass: DassData,
+        fresh: env_lib.EnvState | None = None,
+    ):
         key, k_roll, k_epochs = jax.random.split(ts.rng, 3)
-        env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll)
+        env_state, traj, last_value, states = rollout(cfg, env_params, ts, k_roll, fresh)
         advantage, target = gae(hp, traj, last_value)
         flat = lambda x: x.reshape((cfg.batch_size,) + x.shape[2:])  # noqa: E731
         batch = {

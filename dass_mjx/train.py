@@ -154,7 +154,7 @@ def _comparable(cfg_json: dict) -> dict:
 
 
 def jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
-    """The jitted train iteration (env_params, hp, ts, dass) -> (ts, metrics), one per program
+    """The jitted train iteration (env_params, hp, ts, dass, fresh) -> (ts, metrics), one per program
     config and mesh in a process: runs that differ in reward, guide, hyperparameters or gait
     tables reuse its compiled program. Outputs keep the inputs' shardings (envs over the batch
     axis, the rest replicated), so the second call reuses the first one's program."""
@@ -560,10 +560,16 @@ def train(
     hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
     init_key = jax.random.PRNGKey(cfg.seed)
     iteration = jitted_iteration(cfg.ppo, mesh)
+    reset_params = env_params  # as ppo.init resets: the reset pools reuse its compiled program
+
+    def reset_pool(it: int) -> env_lib.EnvState:
+        pool = ppo.reset_pool(reset_params, ppo.reset_pool_key(cfg.seed, it), cfg.ppo.num_envs)
+        return put(pool, NamedSharding(mesh, P("batch")))
+
     if os.environ.get(OVERLAP_COMPILES_ENV) == "1":
         ts_shapes = _train_state_shapes(cfg.ppo, env_params, init_key, mesh)
         params_hp, dass_shapes = jax.tree.map(_abstract, ((placed_params, hparams(0)), dass))
-        iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes))
+        iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes, ts_shapes.env_state))
     ts = ppo.init(cfg.ppo, env_params, init_key)
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     restored = restore_for_training(run, ts) if resume else None
@@ -587,7 +593,8 @@ def train(
     }
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
-        ts, metrics = iteration(env_params, hparams(int(ts.iteration)), ts, dass)
+        it = int(ts.iteration)
+        ts, metrics = iteration(env_params, hparams(it), ts, dass, reset_pool(it))
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         if totals["compile_s"] is None:

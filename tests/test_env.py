@@ -146,6 +146,26 @@ def test_nan_is_contained_and_resets(params, run):
     assert np.all(np.asarray(out.step_count[1:]) == 1)  # the others stepped on
 
 
+def test_an_ended_episode_starts_from_its_reset_pool_state(params, run):
+    """step_autoreset with states reset ahead (PPO's reset pool): the robot whose episode ended
+    starts from its pool state, with the ended episode's return kept; the others step on as step does."""
+    reset, step = run
+    s = reset(params, jax.random.split(jax.random.PRNGKey(8), 4))
+    s = s.replace(data=s.data.replace(qpos=s.data.qpos.at[0, 2].set(0.3)))  # env 0 ends: too low
+    fresh = reset(params, jax.random.split(jax.random.PRNGKey(9), 4))
+    action = jp.zeros((4, 10))
+    out = jax.jit(jax.vmap(E.step_autoreset, in_axes=(None, 0, 0, 0)))(params, s, action, fresh)
+    plain = step(params, s, action)
+    assert np.asarray(out.done).tolist() == [True, False, False, False]
+    np.testing.assert_array_equal(np.asarray(out.obs[0]), np.asarray(fresh.obs[0]))
+    np.testing.assert_array_equal(np.asarray(out.data.qpos[0]), np.asarray(fresh.data.qpos[0]))
+    assert float(out.task.speed[0]) == float(fresh.task.speed[0]) and int(out.step_count[0]) == 0
+    assert int(out.episodes_done[0]) == int(s.episodes_done[0]) + 1
+    assert float(out.last_return[0]) == pytest.approx(float(plain.episode_return[0]))
+    np.testing.assert_array_equal(np.asarray(out.obs[1:]), np.asarray(plain.obs[1:]))
+    assert np.all(np.asarray(out.step_count[1:]) == 1)
+
+
 def test_push_and_mass_perturbations(params, run):
     reset, _ = run
     task = E.default_task(params, 0.4).replace(push_force=jp.float32(50.0), push_period=jp.float32(3.0))

@@ -38,7 +38,9 @@ def _alone(m: population.Member, iterations: int):
         hp = train.put(
             ppo.HParams.of(CFG.ppo, dass_weight=CFG.dass_weight_at(it), **dict(m.hparams)), replicated
         )
-        ts, metrics = step(params, hp, ts, dass)
+        fresh = ppo.reset_pool(params, ppo.reset_pool_key(m.seed, it), CFG.ppo.num_envs)
+        batched = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+        ts, metrics = step(params, hp, ts, dass, train.put(fresh, batched))
     return ts, metrics
 
 

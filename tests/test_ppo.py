@@ -232,10 +232,12 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
     """Iterations after the first, and a run with another reward, termination threshold, speed
     command, learning rates, guide (another size, a schedule of its weight, a hook that grows it)
     reuse the first run's compiled program, and give what a program jitted for that run alone gives."""
-    before = _cache_size(TINY)
+    before, resets_before = _cache_size(TINY), ppo._reset_batch._cache_size()
     train.train(dataclasses.replace(TINY, iterations=3), tmp_path / "a", progress=False)
     after_a = _cache_size(TINY)
     assert after_a - before <= 1  # the second and third iterations compiled nothing new
+    # every iteration's reset pool came from the initial state's program
+    assert ppo._reset_batch._cache_size() - resets_before <= 1
 
     env_b = dataclasses.replace(
         TINY.env, reward=(("tracking", 0.75), ("speed", 0.25)), min_reward=0.2, speeds=(0.0,)
@@ -264,7 +266,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
     ts = ppo.init(ppo_b, env_params, jax.random.PRNGKey(cfg_b.seed))
     alone = jax.jit(ppo.make_train_iteration(ppo_b))
     for i, data in enumerate((guide, grown)):
-        ts, metrics = alone(env_params, ppo.HParams.of(ppo_b, dass_weight=cfg_b.dass_weight_at(i)), ts, data)
+        hp = ppo.HParams.of(ppo_b, dass_weight=cfg_b.dass_weight_at(i))
+        fresh = ppo.reset_pool(env_params, ppo.reset_pool_key(cfg_b.seed, i), ppo_b.num_envs)
+        ts, metrics = alone(env_params, hp, ts, data, fresh)
         for key in ("loss", "reward", "dass_loss"):
             assert hist_b[i][key] == pytest.approx(float(metrics[key]), rel=1e-5, abs=1e-6)
     for a, b in zip(jax.tree.leaves(ts.actor), jax.tree.leaves(ts_b.actor)):
