@@ -114,6 +114,7 @@ def parse_args(argv=None):
     return args
 
 
+ROLLOUT_EVERY = 10  # iterations between the training-rollout figures kept in a row
 SITTINGS_FILE = "sittings.json"  # per seed folder: the wall time and evaluations of its sittings so far
 
 
@@ -237,7 +238,14 @@ def run_seed(args) -> dict:
         "sittings": sittings["sittings"],
         "first_iteration_s": first,
         "median_steps_per_s": float(np.median(rates or [history[0]["steps_per_s"]])),
+        # what the training rollouts did (this sitting's), so a seed that missed the goal shows how far it got
+        "rollouts": [
+            {k: h[k] for k in ("iteration", "tracking", "episode_length", "reward")}
+            for h in history
+            if h["iteration"] % ROLLOUT_EVERY == 0 or h is history[-1]
+        ],
         "evaluations": evals,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),  # compile options change compile and step times
         "peak_memory": common.peak_memory(),
     }
 
