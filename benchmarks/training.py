@@ -186,7 +186,7 @@ def run_ours(case: Case) -> dict:
     init_s = time.perf_counter() - t0
     dass = ppo.DassData.empty()
     hp = ppo.HParams.of(cfg)
-    pool = lambda i: ppo.reset_pool(env_params, jax.random.PRNGKey(i), cfg.num_envs)  # noqa: E731
+    pool = lambda i: ppo.reset_pool(env_params, ppo.reset_pool_key(case.seed, i), cfg.num_envs)  # noqa: E731
     t0 = time.perf_counter()
     # As dass_mjx.train: env params and hyperparameters first, the train state donated, a reset pool.
     iteration = jax.jit(ppo.make_train_iteration(cfg), donate_argnums=(2,))

@@ -283,7 +283,7 @@ def rollout(cfg: PPOConfig, env_params, ts: TrainState, key, fresh: env_lib.EnvS
     actor_apply = networks.actor_net(cfg.actor_hidden).apply
     critic_apply = networks.critic_net(cfg.critic_hidden).apply
     autoreset = functools.partial(env_lib.step_autoreset, env_params)
-    env_step = jax.vmap(autoreset) if fresh is None else lambda s, a: jax.vmap(autoreset)(s, a, fresh)
+    env_step = functools.partial(jax.vmap(autoreset), fresh=fresh)  # vmap maps keyword args over axis 0
 
     def one_step(env_state, k):
         obs = env_state.obs

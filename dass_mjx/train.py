@@ -560,10 +560,10 @@ def train(
     hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
     init_key = jax.random.PRNGKey(cfg.seed)
     iteration = jitted_iteration(cfg.ppo, mesh)
-    reset_params = env_params  # as ppo.init resets: the reset pools reuse its compiled program
 
     def reset_pool(it: int) -> env_lib.EnvState:
-        pool = ppo.reset_pool(reset_params, ppo.reset_pool_key(cfg.seed, it), cfg.ppo.num_envs)
+        # from env_params as ppo.init resets: the pools reuse the initial state's compiled program
+        pool = ppo.reset_pool(env_params, ppo.reset_pool_key(cfg.seed, it), cfg.ppo.num_envs)
         return put(pool, NamedSharding(mesh, P("batch")))
 
     if os.environ.get(OVERLAP_COMPILES_ENV) == "1":
@@ -580,7 +580,6 @@ def train(
     kept = run.truncate_metrics(int(ts.iteration))
     before = kept[-1] if kept else {}
     wall_before = float(before.get("wall_s") or 0.0)
-    env_params = placed_params
     eval_key = put(jax.random.PRNGKey(cfg.seed + 1_000_003), replicated)  # on the mesh, like the policy
     evaluator = None
 
@@ -594,7 +593,7 @@ def train(
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
         it = int(ts.iteration)
-        ts, metrics = iteration(env_params, hparams(it), ts, dass, reset_pool(it))
+        ts, metrics = iteration(placed_params, hparams(it), ts, dass, reset_pool(it))
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         if totals["compile_s"] is None:
@@ -607,7 +606,11 @@ def train(
             # Compiled while the next iterations run: started after the first one, whose tracing it
             # would slow down (both hold Python's lock), it costs training no time.
             evaluator = AheadEvaluator(
-                env_params, ts.policy(cfg.ppo.actor_hidden), eval_key, cfg.eval_envs, env_params.cfg.max_steps
+                placed_params,
+                ts.policy(cfg.ppo.actor_hidden),
+                eval_key,
+                cfg.eval_envs,
+                placed_params.cfg.max_steps,
             )
         it = int(ts.iteration)
         if not math.isfinite(metrics["loss"]):
@@ -627,7 +630,7 @@ def train(
         scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
         if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
             t_eval = time.perf_counter()
-            ep = evaluator(env_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
+            ep = evaluator(placed_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
             record["eval_s"] = time.perf_counter() - t_eval
             totals["eval_s_total"] += record["eval_s"]
