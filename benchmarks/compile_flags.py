@@ -38,8 +38,10 @@ VARIANTS = {
     "effort-low": {"JAX_EXEC_TIME_OPTIMIZATION_EFFORT": "-0.5"},
     # cuBLAS for every GEMM instead of Triton's, whose tilings the autotuner times at compile.
     "triton-gemm-off": {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=false"},
-    # The train iteration compiled beside the env reset's program (dass_mjx.train.AheadIteration).
+    # The train iteration compiled beside the env reset's program (dass_mjx.train.AheadIteration),
+    # and one after the other: the default on a GPU is the first, on a CPU the second.
     "overlap-compiles": {"DASS_MJX_OVERLAP_COMPILES": "1"},
+    "no-overlap": {"DASS_MJX_OVERLAP_COMPILES": "0"},
 }
 ITERATIONS = 3
 

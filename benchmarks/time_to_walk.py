@@ -246,6 +246,7 @@ def run_seed(args) -> dict:
         ],
         "evaluations": evals,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),  # compile options change compile and step times
+        "overlap_compiles": train.overlap_compiles(),
         "peak_memory": common.peak_memory(),
     }
 

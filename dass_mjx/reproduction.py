@@ -348,7 +348,7 @@ CLAIMS: tuple[Claim, ...] = (
         mechanism="one round of on-policy relabelling (the student walks with the expert's noise, "
         "the expert labels its states)",
         note="the 600-tuple target, with the tuples of one relabelling round added (1200 in all); "
-        "a 1200-tuple DASS row, the control for the data's size, is not run",
+        "table1-relabelling-beats-more-tuples compares it with 1200 plain DASS tuples",
     ),
     Claim(
         "table1-600-relabelled-perturbed",

@@ -177,10 +177,23 @@ def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
     )
 
 
-# Set to 1, train() compiles its iteration beside the initial state's program (AheadIteration).
-# Off by default: on a 2-core CPU the two compiles slow each other down (to the first iteration
-# 70 -> 76 s); benchmarks.compile_flags measures it on a GPU's host.
+# 1: train() compiles its iteration beside the initial state's program (AheadIteration); 0: one
+# after the other. Unset: on where the backend is a GPU, whose host has cores to spare (an H100's,
+# benchmarks.compile_flags: process start to the first iteration 108.8 -> 75.0 s), off on a CPU,
+# where the two compiles share the cores the programs run on (2 cores: 70 -> 76 s).
 OVERLAP_COMPILES_ENV = "DASS_MJX_OVERLAP_COMPILES"
+
+
+def overlap_compiles() -> bool:
+    """Whether train() compiles its iteration ahead, beside the env reset's (OVERLAP_COMPILES_ENV)."""
+    value = os.environ.get(OVERLAP_COMPILES_ENV, "")
+    if value == "":
+        return jax.default_backend() == "gpu"
+    if value not in ("0", "1"):
+        raise ppo.ConfigError(f"{OVERLAP_COMPILES_ENV} must be 0 or 1 (or unset), not {value!r}")
+    return value == "1"
+
+
 # Compiled train iterations of this process, by jitted iteration and argument signature.
 _COMPILED_ITERATIONS: dict[tuple, concurrent.futures.Future] = {}
 
@@ -566,7 +579,7 @@ def train(
         pool = ppo.reset_pool(env_params, ppo.reset_pool_key(cfg.seed, it), cfg.ppo.num_envs)
         return put(pool, NamedSharding(mesh, P("batch")))
 
-    if os.environ.get(OVERLAP_COMPILES_ENV) == "1":
+    if overlap_compiles():
         ts_shapes = _train_state_shapes(cfg.ppo, env_params, init_key, mesh)
         params_hp, dass_shapes = jax.tree.map(_abstract, ((placed_params, hparams(0)), dass))
         iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes, ts_shapes.env_state))

@@ -293,6 +293,18 @@ def row_label(row: str, preset: Preset) -> str:
     )
 
 
+def plot_label(row: str, preset: Preset) -> str:
+    """row_label, short enough for a tick label."""
+    relabelled = dict(RELABEL_ROWS)
+    if row == SAME_SIZE_ROW:
+        return f"{relabelled_size(preset)} DASS"
+    if row in relabelled:
+        rounds = preset.relabel_rounds
+        where = " perturbed" if relabelled[row] else ""
+        return f"{preset.samples} DASS + {rounds}{where} round{'s' if rounds > 1 else ''}"
+    return row_label(row, preset)
+
+
 def table_markdown(per_seed: list[dict], preset: Preset) -> str:
     conditions = list(eval_lib.ROBUSTNESS_CONDITIONS)
     lines = [
@@ -324,7 +336,7 @@ def plot_table(per_seed: list[dict], preset: Preset, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows, conditions = list(per_seed[0]), list(eval_lib.ROBUSTNESS_CONDITIONS)
-    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(13, 4.5), gridspec_kw={"width_ratios": [2, 1]})
+    fig, (ax_r, ax_l) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [2, 1]})
     width = 0.8 / len(conditions)
     for j, c in enumerate(conditions):
         stats = [mean_std([s[r][c] for s in per_seed]) for r in rows]
@@ -335,8 +347,9 @@ def plot_table(per_seed: list[dict], preset: Preset, path: Path) -> Path:
             yerr=[s for _, s in stats],
             label=c,
         )
-    labels = [row_label(r, preset) for r in rows]
-    ax_r.set_xticks(np.arange(len(rows)) + width * (len(conditions) - 1) / 2, labels, rotation=20)
+    labels = [plot_label(r, preset) for r in rows]
+    ticks = dict(rotation=30, ha="right", rotation_mode="anchor")
+    ax_r.set_xticks(np.arange(len(rows)) + width * (len(conditions) - 1) / 2, labels, **ticks)
     (
         ax_r.set_ylabel("cumulative reward"),
         ax_r.legend(fontsize=8),
@@ -352,7 +365,7 @@ def plot_table(per_seed: list[dict], preset: Preset, path: Path) -> Path:
             yerr=[s for _, s in stats],
             label=key,
         )
-    ax_l.set_yscale("log"), ax_l.set_xticks(np.arange(len(students)) + 0.2, labels[1:], rotation=20)
+    ax_l.set_yscale("log"), ax_l.set_xticks(np.arange(len(students)) + 0.2, labels[1:], **ticks)
     ax_l.legend(fontsize=8), ax_l.set_title("supervised loss")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

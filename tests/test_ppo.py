@@ -293,6 +293,17 @@ def test_the_iteration_compiled_beside_the_initial_state_gives_the_same_run(tmp_
     assert (train.compiled_iterations(jitted), jitted._cache_size()) == after
 
 
+def test_overlapped_compiles_default_to_the_gpu_and_reject_other_values(monkeypatch):
+    monkeypatch.delenv(train.OVERLAP_COMPILES_ENV, raising=False)
+    assert train.overlap_compiles() is (jax.default_backend() == "gpu")
+    for value, expected in (("1", True), ("0", False)):
+        monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, value)
+        assert train.overlap_compiles() is expected
+    monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, "yes")
+    with pytest.raises(ppo.ConfigError, match="DASS_MJX_OVERLAP_COMPILES must be 0 or 1"):
+        train.overlap_compiles()
+
+
 def test_init_has_no_weakly_typed_leaves():
     """The iteration's outputs are strongly typed; a weak input leaf would compile a second program."""
     ts = ppo.init(TINY.ppo, env_lib.make_params(TINY.env), jax.random.PRNGKey(0))
