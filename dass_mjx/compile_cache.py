@@ -6,9 +6,10 @@ process loads them in seconds. The folder is per user ($XDG_CACHE_HOME/dass-mjx/
 DASS_MJX_NO_COMPILE_CACHE=1 turns it off (for timing a cold compile, say). A cache folder the
 caller configured already (the tests, a benchmark's own) is kept.
 
-Programs are traced in one thread at a time; only their compiles run in background threads. JAX
-names the functions inside a program by what its tracing caches hold at that moment, so a program
-traced while another thread traces gets other text in every run and is never found in the cache
+Programs are traced one at a time: in the caller's thread, or (train's evaluation program, where
+compiles overlap) in a background thread while the caller runs compiled programs only. JAX names
+the functions inside a program by what its tracing caches hold at that moment, so a program traced
+while another thread traces gets other text in every run and is never found in the cache
 (measured: experiments.main took as long warm as cold until its background work was split so).
 """
 

@@ -251,18 +251,37 @@ def _train_state_shapes(cfg: ppo.PPOConfig, env_params, key, mesh: Mesh) -> ppo.
 
 class AheadEvaluator:
     """The evaluation program, compiled in a background thread while training runs (its compile
-    would otherwise stop training for about a minute on a GPU at the first evaluation). It is
-    traced here, in the caller's thread: JAX names a program's functions by what its tracing
-    caches hold, so a trace beside another thread's trace gives other text each run, and the
-    persistent cache then never finds it (dass_mjx.compile_cache)."""
+    would otherwise stop training for about a minute on a GPU at the first evaluation).
 
-    def __init__(self, env_params, policy: networks.Policy, key, num_envs: int, steps: int):
+    Traced here, in the caller's thread, unless trace_in_background: JAX names a program's
+    functions by what its tracing caches hold, so a trace beside another thread's trace gives other
+    text each run, and the persistent cache then never finds it (dass_mjx.compile_cache). train()
+    traces it in the background only once its own programs are traced, and waits for the trace
+    (wait_traced) before anything of its own that may trace: an evaluation, a checkpoint, a hook."""
+
+    def __init__(
+        self,
+        env_params,
+        policy: networks.Policy,
+        key,
+        num_envs: int,
+        steps: int,
+        trace_in_background: bool = False,
+    ):
         # Shapes, dtypes and shardings only: the train state's buffers are donated meanwhile.
         args = jax.tree.map(_abstract, (env_params, policy, key))
-        lowered = eval_lib._run.lower(*args, num_envs, steps, None, 0.0)
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
-        self._compiled = self._pool.submit(lowered.compile)
-        self._pool.shutdown(wait=False)
+        lower = functools.partial(eval_lib._run.lower, *args, num_envs, steps, None, 0.0)
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
+        if trace_in_background:
+            self._lowered = pool.submit(lower)
+        else:
+            self._lowered = concurrent.futures.Future()
+            self._lowered.set_result(lower())
+        self._compiled = pool.submit(lambda: self._lowered.result().compile())
+        pool.shutdown(wait=False)
+
+    def wait_traced(self) -> None:
+        self._lowered.result()
 
     def __call__(self, env_params, policy: networks.Policy, key) -> dict:
         return jax.device_get(self._compiled.result()(env_params, policy, key, None, 0.0))
@@ -554,7 +573,8 @@ def train(
     init_policy: start the actor, log-std and normalizer from this policy (fine-tuning); a resume's
     checkpoint wins over it. stop_when(record) is asked after every iteration (the record holds
     "eval/..." keys after an evaluation); True stops training there, with a checkpoint (e.g. once
-    a goal is met). dass_hook(ts, record) is asked after every iteration but the last: a DassData it
+    a goal is met); it should only read the record, as the evaluation program may be tracing in
+    a background thread meanwhile (AheadEvaluator). dass_hook(ts, record) is asked after every iteration but the last: a DassData it
     returns (of the same capacity) is the guide from the next iteration on (relabelling rounds).
 
     Each record times its parts: iteration_s (the first pays the compile), eval_s, and the
@@ -579,7 +599,8 @@ def train(
         pool = ppo.reset_pool(env_params, ppo.reset_pool_key(cfg.seed, it), cfg.ppo.num_envs)
         return put(pool, NamedSharding(mesh, P("batch")))
 
-    if overlap_compiles():
+    overlap = overlap_compiles()
+    if overlap:
         ts_shapes = _train_state_shapes(cfg.ppo, env_params, init_key, mesh)
         params_hp, dass_shapes = jax.tree.map(_abstract, ((placed_params, hparams(0)), dass))
         iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes, ts_shapes.env_state))
@@ -595,6 +616,10 @@ def train(
     wall_before = float(before.get("wall_s") or 0.0)
     eval_key = put(jax.random.PRNGKey(cfg.seed + 1_000_003), replicated)  # on the mesh, like the policy
     evaluator = None
+
+    def settle():  # the evaluation program traced before this thread may trace again
+        if evaluator is not None:
+            evaluator.wait_traced()
 
     history, bar = [], _progress(progress, cfg.iterations, int(ts.iteration))
     last_good = int(ts.iteration)
@@ -617,13 +642,15 @@ def train(
             totals["train_s"] += dt
         if evaluator is None and cfg.eval_every:
             # Compiled while the next iterations run: started after the first one, whose tracing it
-            # would slow down (both hold Python's lock), it costs training no time.
+            # would slow down (both hold Python's lock). Where compiles overlap (a GPU's host), it is
+            # traced beside the next iterations too, which trace nothing.
             evaluator = AheadEvaluator(
                 placed_params,
                 ts.policy(cfg.ppo.actor_hidden),
                 eval_key,
                 cfg.eval_envs,
                 placed_params.cfg.max_steps,
+                trace_in_background=overlap,
             )
         it = int(ts.iteration)
         if not math.isfinite(metrics["loss"]):
@@ -643,6 +670,7 @@ def train(
         scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
         if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
             t_eval = time.perf_counter()
+            evaluator.wait_traced()  # before the key's fold_in, which may trace
             ep = evaluator(placed_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
             record["eval_s"] = time.perf_counter() - t_eval
@@ -659,6 +687,7 @@ def train(
         # Every process stops at the same iteration: process 0's clock decides.
         stop = distributed.agree(out_of_time or asked)
         if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
+            settle()
             run.save(ts)
             last_good = it
             if on_checkpoint is not None and run.main:  # it writes files (policies): process 0's
@@ -666,10 +695,12 @@ def train(
         if stop:
             break
         if dass_hook is not None and it < cfg.iterations:  # a guide for the iterations still to come
+            settle()
             new = dass_hook(ts, record)
             if new is not None:
                 dass = _as_buffer(new, replicated, capacity=dass.obs.shape[0])
     bar(None, None)
+    settle()  # the caller's next trace must not run beside it
     return ts, history
 
 

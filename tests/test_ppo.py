@@ -2,6 +2,11 @@
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import jax
 import jax.numpy as jp
@@ -277,8 +282,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
 
 def test_the_iteration_compiled_beside_the_initial_state_gives_the_same_run(tmp_path, monkeypatch):
     """DASS_MJX_OVERLAP_COMPILES=1: the iteration traced from shapes and compiled in a thread while
-    the env reset compiles; the same history, and a later run reuses the program."""
-    cfg = dataclasses.replace(TINY, iterations=2)
+    the env reset compiles, the evaluation traced in a thread beside the second iteration; the same
+    history and evaluations, and a later run reuses the program."""
+    cfg = dataclasses.replace(TINY, iterations=2, eval_every=1, eval_envs=2)
     _, plain = train.train(cfg, tmp_path / "plain", progress=False)
     monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, "1")
     jitted = train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))
@@ -287,7 +293,7 @@ def test_the_iteration_compiled_beside_the_initial_state_gives_the_same_run(tmp_
     after = (train.compiled_iterations(jitted), jitted._cache_size())
     assert after[0] - before[0] <= 1 and after[1] == before[1]  # compiled ahead, not by the jit
     for a, b in zip(plain, ahead, strict=True):
-        for key in ("loss", "reward", "tracking"):
+        for key in ("loss", "reward", "tracking", "eval/fall_rate", "eval/mean_step_tracking_reward"):
             assert a[key] == pytest.approx(b[key], rel=1e-6, abs=1e-7)
     train.train(cfg, tmp_path / "again", progress=False)
     assert (train.compiled_iterations(jitted), jitted._cache_size()) == after
@@ -362,3 +368,52 @@ def test_the_evaluation_compiled_ahead_is_traced_in_the_callers_thread(monkeypat
     assert threads["lower"] is threading.current_thread()
     assert evaluator(jp.zeros(3), jp.ones(2), jax.random.PRNGKey(1)) == {"fall_rate": 0.25}
     assert threads["compile"] is not threading.current_thread()
+    # Where train() overlaps compiles, it is traced in the background too, and waited for
+    evaluator = train.AheadEvaluator(
+        jp.zeros(3), jp.ones(2), jax.random.PRNGKey(0), num_envs=4, steps=5, trace_in_background=True
+    )
+    evaluator.wait_traced()
+    assert threads["lower"] is not threading.current_thread()
+    assert evaluator(jp.zeros(3), jp.ones(2), jax.random.PRNGKey(1)) == {"fall_rate": 0.25}
+
+
+TRAIN_TWICE = textwrap.dedent("""
+    import dataclasses, json, sys
+    from dass_mjx import xla_cpu
+    xla_cpu.configure()
+    import jax
+    jax.config.update("jax_compilation_cache_dir", sys.argv[2])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    sys.path.insert(0, sys.argv[3])
+    from test_ppo import TINY
+    from dass_mjx import train
+    cfg = dataclasses.replace(TINY, iterations=4, eval_every=4, eval_envs=2, checkpoint_every=2)
+    _, history = train.train(cfg, sys.argv[1], progress=False)
+    print(json.dumps(history[-1]["eval/fall_rate"]))
+""")
+
+
+@pytest.mark.slow
+def test_a_second_process_finds_every_program_in_the_persistent_cache(tmp_path):
+    """With compiles overlapped and the evaluation traced in the background, a second identical
+    process compiles nothing new: every program it traces has the first one's cache key."""
+    cache = tmp_path / "cache"
+    env = {**os.environ, train.OVERLAP_COMPILES_ENV: "1"}
+
+    def run(name):
+        out = subprocess.run(
+            [sys.executable, "-c", TRAIN_TWICE, str(tmp_path / name), str(cache), str(Path(__file__).parent)],
+            cwd=Path(__file__).parent.parent,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1]), sorted(p.name for p in cache.iterdir())
+
+    falls, entries = run("first")
+    assert len(entries) >= 3  # the reset, the iteration and the evaluation at least
+    again, entries_again = run("second")
+    assert entries_again == entries and again == falls
