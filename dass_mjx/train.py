@@ -574,8 +574,9 @@ def train(
     checkpoint wins over it. stop_when(record) is asked after every iteration (the record holds
     "eval/..." keys after an evaluation); True stops training there, with a checkpoint (e.g. once
     a goal is met); it should only read the record, as the evaluation program may be tracing in
-    a background thread meanwhile (AheadEvaluator). dass_hook(ts, record) is asked after every iteration but the last: a DassData it
-    returns (of the same capacity) is the guide from the next iteration on (relabelling rounds).
+    a background thread meanwhile (AheadEvaluator). dass_hook(ts, record) is asked after every
+    iteration but the last: a DassData it returns (of the same capacity) is the guide from the next
+    iteration on (relabelling rounds).
 
     Each record times its parts: iteration_s (the first pays the compile), eval_s, and the
     run's totals so far (compile_s, train_s, eval_s_total) for where the minutes go."""
@@ -670,7 +671,7 @@ def train(
         scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
         if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
             t_eval = time.perf_counter()
-            evaluator.wait_traced()  # before the key's fold_in, which may trace
+            settle()  # before the key's fold_in, which may trace
             ep = evaluator(placed_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
             record["eval_s"] = time.perf_counter() - t_eval
