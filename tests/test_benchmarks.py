@@ -333,3 +333,26 @@ def test_compile_flags_quick_runs_the_default_first_and_records_a_refused_varian
     assert default["to_first_iteration_s"] >= default["first_iteration_s"]
     assert bogus["variant"] == "bogus" and "xla_no_such_flag_here" in bogus["error"]
     assert json.loads((tmp_path / "compile-flags-smoke-cpu.json").read_text())["runs"] == record["runs"]
+
+
+def test_design_iteration_times_a_cold_and_a_warm_guided_iteration(tmp_path, monkeypatch):
+    """The cpu-smoke preset's B_rl and B, each phase a fresh process on one cache: both run the
+    stages (none found done), the parts add up to the stage's time, and the warm phase's PPO run
+    loads what the cold one compiled."""
+    from benchmarks import design_iteration
+    from dass_mjx.presets.pipeline import PRESETS
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
+    record = design_iteration.main(["--quick"])
+    cold, warm = record["results"]["cold"], record["results"]["warm"]
+    for r in (cold, warm):
+        stages, parts = r["stages"], r["parts"]
+        assert not stages["B_rl"]["skipped"] and not stages["B"]["skipped"]
+        assert parts["ppo_iterations"] == PRESETS["cpu-smoke"].iterations
+        assert 0 < parts["ppo_s"] < stages["B_rl"]["wall_s"] and parts["guide_collection_s"] > 0
+        assert parts["ppo_setup_s"] > 0
+        assert r["design_iteration_s"] == pytest.approx(stages["B_rl"]["wall_s"] + stages["B"]["wall_s"])
+        assert r["since_process_start_s"] > r["design_iteration_s"]
+    assert warm["parts"]["ppo_compile_s"] < cold["parts"]["ppo_compile_s"]
+    assert record["results"]["summary"]["met"] is None  # the 180 s target is the gpu preset's
+    assert (tmp_path / f"design-iteration-smoke-{common.device_slug()}.json").is_file()

@@ -1,0 +1,143 @@
+"""One DASS-guided design iteration of a pipeline preset, timed from a cold and from a warm start:
+B_rl (its guide collected from the in-place expert, then the guided PPO run) and its compression B,
+as experiments.pipeline runs them.
+
+    python -m benchmarks.design_iteration             # GPU: the gpu preset (target: 180 s warm)
+    python -m benchmarks.design_iteration --quick     # smoke run: the cpu-smoke preset
+
+Each phase is a fresh process on one persistent compilation cache that starts empty: the cold
+phase fills it, the warm phase runs the same stages again into a new folder. Stage A (compressing
+the in-place expert, not part of B's design iteration) is copied from the shipped run
+(docs/pipeline-<preset>/A) where there is one, else run and timed apart. Per phase: process start
+to B done, each stage's wall time (its stage.json), and the PPO run's compile, training and
+evaluation totals (its metrics.jsonl); the guide's collection is B_rl's wall time less its PPO run.
+Writes benchmarks/results/design-iteration-<device>.json.
+"""
+
+from __future__ import annotations
+
+import time
+
+T_PROCESS = time.perf_counter()  # before jax is imported: a cold start's imports are in the time
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+TAG = "DESIGN_ITERATION "
+STAGES = ("A", "B_rl", "B")  # the pipeline's order up to B; B_rl and B are the design iteration
+TARGET_WARM_S = 180.0  # the time-to-walk issue's target for one guided design iteration
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="the cpu-smoke preset (a smoke run)")
+    parser.add_argument("--phase", choices=("cold", "warm"), help=argparse.SUPPRESS)  # one phase's process
+    parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def preset_of(args) -> str:
+    return "cpu-smoke" if args.quick else "gpu"
+
+
+def ppo_totals(run_dir: Path) -> dict:
+    """The PPO run's totals from its last metrics record (train.train's compile_s, train_s, ...)."""
+    from dass_mjx import train
+
+    last = train.read_metrics(run_dir / "metrics.jsonl")[-1]
+    return {k: last.get(k) for k in ("iteration", "compile_s", "train_s", "eval_s_total", "wall_s")}
+
+
+def phase(args) -> dict:
+    from experiments import setup_jax
+
+    setup_jax()
+    from dass_mjx import pipeline
+
+    preset, out = preset_of(args), args.out
+    shipped = Path(__file__).resolve().parent.parent / "docs" / f"pipeline-{preset}" / "A"
+    if shipped.is_dir():  # found done by the pipeline if its config still matches, else run again
+        shutil.copytree(shipped, out / "A")
+    run = pipeline.Pipeline(
+        preset, out, pipeline.EXPERTS, log=lambda *a, **k: None, stop_after="B", rerun_changed=True
+    )
+    try:
+        run.run()
+    except pipeline.StoppedAfter:
+        pass
+    stages = {
+        name: {"skipped": run.records[name]["skipped"], "wall_s": run.records[name]["wall_s"]}
+        for name in STAGES
+    }
+    ppo = ppo_totals(out / "B_rl" / "run")
+    iteration_s = stages["B_rl"]["wall_s"] + stages["B"]["wall_s"]
+    return {
+        "since_process_start_s": time.perf_counter() - T_PROCESS,
+        "stages": stages,
+        "design_iteration_s": iteration_s,
+        "parts": {
+            "guide_collection_s": stages["B_rl"]["wall_s"] - ppo["wall_s"],
+            "ppo_s": ppo["wall_s"],
+            # env construction, the initial state and its compile, before the first iteration
+            "ppo_setup_s": ppo["wall_s"] - ppo["compile_s"] - ppo["train_s"] - ppo["eval_s_total"],
+            "ppo_compile_s": ppo["compile_s"],
+            "ppo_train_s": ppo["train_s"],
+            "ppo_eval_s": ppo["eval_s_total"],
+            "ppo_iterations": ppo["iteration"],
+            "compression_s": stages["B"]["wall_s"],
+        },
+    }
+
+
+def run_phase(args, name: str, cache: Path, out: Path) -> dict:
+    cmd = [sys.executable, "-m", "benchmarks.design_iteration", "--phase", name, "--out", str(out)]
+    cmd += ["--quick"] if args.quick else []
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
+    if proc.returncode or not lines:
+        raise RuntimeError(
+            f"design_iteration phase {name} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}"
+        )
+    return json.loads(lines[-1][len(TAG) :])
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.phase:
+        print(TAG + json.dumps(phase(args)), flush=True)
+        return {}
+    from benchmarks import common
+
+    common.print_device()
+    work = Path(tempfile.mkdtemp(prefix="design-iteration-"))
+    try:
+        cache = work / "jax-cache"
+        cache.mkdir()
+        result = {name: run_phase(args, name, cache, work / name) for name in ("cold", "warm")}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    warm = result["warm"]["design_iteration_s"]
+    result["summary"] = {
+        "cold_design_iteration_s": result["cold"]["design_iteration_s"],
+        "warm_design_iteration_s": warm,
+        "target_warm_s": TARGET_WARM_S,
+        "met": None if args.quick else warm <= TARGET_WARM_S,  # the target is the gpu preset's
+    }
+    for k, v in result["summary"].items():
+        print(f"{k}: {v}", flush=True)
+    record = {"config": {"preset": preset_of(args), "stages": list(STAGES)}, "results": result}
+    common.write_result("design-iteration" + ("-smoke" if args.quick else ""), record)
+    return record
+
+
+if __name__ == "__main__":
+    main()
