@@ -11,7 +11,11 @@ the in-place expert, not part of B's design iteration) is copied from the shippe
 (docs/pipeline-<preset>/A) where there is one, else run and timed apart. Per phase: process start
 to B done, each stage's wall time (its stage.json), and the PPO run's compile, training and
 evaluation totals (its metrics.jsonl); the guide's collection is B_rl's wall time less its PPO run.
-Writes benchmarks/results/design-iteration-<device>.json.
+Writes benchmarks/results/design-iteration-<device>.json. Where one process may not run both
+phases (a device call limit), run them as two sittings on one kept cache:
+
+    python -m benchmarks.design_iteration --phases cold --cache /tmp/di-cache
+    python -m benchmarks.design_iteration --phases warm --cache /tmp/di-cache   # merges the cold row
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from pathlib import Path  # noqa: E402
 
 TAG = "DESIGN_ITERATION "
 STAGES = ("A", "B_rl", "B")  # the pipeline's order up to B; B_rl and B are the design iteration
+PHASES = ("cold", "warm")
 TARGET_WARM_S = 180.0  # the time-to-walk issue's target for one guided design iteration
 
 
@@ -39,9 +44,26 @@ def parse_args(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--quick", action="store_true", help="the cpu-smoke preset (a smoke run)")
-    parser.add_argument("--phase", choices=("cold", "warm"), help=argparse.SUPPRESS)  # one phase's process
+    parser.add_argument(
+        "--phases",
+        nargs="+",
+        choices=PHASES,
+        default=list(PHASES),
+        help="run only these; with --cache, `--phases cold` then `--phases warm` split the run in two "
+        "sittings (a device call limit), the second merging into the first's result file",
+    )
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        help="the persistent compilation cache to use and keep (default: a new one, removed after); "
+        "emptied before a cold phase",
+    )
+    parser.add_argument("--phase", choices=PHASES, help=argparse.SUPPRESS)  # one phase's process
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if "cold" not in args.phases and not (args.cache and args.cache.is_dir() and any(args.cache.iterdir())):
+        parser.error("a warm phase alone needs --cache: the folder an earlier cold phase filled")
+    return args
 
 
 def preset_of(args) -> str:
@@ -118,24 +140,37 @@ def main(argv=None) -> dict:
     from benchmarks import common
 
     common.print_device()
+    name = "design-iteration" + ("-smoke" if args.quick else "")
+    config = {"preset": preset_of(args), "stages": list(STAGES)}
+    path = common.result_path(name)
+    # an earlier sitting's phases of the same config (--phases), unless this one runs them again
+    earlier = json.loads(path.read_text()) if path.exists() and args.phases != list(PHASES) else {}
+    result = (
+        {k: v for k, v in earlier.get("results", {}).items() if k in PHASES}
+        if earlier.get("config") == config
+        else {}
+    )
     work = Path(tempfile.mkdtemp(prefix="design-iteration-"))
     try:
-        cache = work / "jax-cache"
-        cache.mkdir()
-        result = {name: run_phase(args, name, cache, work / name) for name in ("cold", "warm")}
+        cache = args.cache or work / "jax-cache"
+        if "cold" in args.phases:
+            shutil.rmtree(cache, ignore_errors=True)
+        cache.mkdir(parents=True, exist_ok=True)
+        result.update({phase: run_phase(args, phase, cache, work / phase) for phase in args.phases})
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    warm = result["warm"]["design_iteration_s"]
+    warm = result["warm"]["design_iteration_s"] if "warm" in result else None
     result["summary"] = {
-        "cold_design_iteration_s": result["cold"]["design_iteration_s"],
+        "cold_design_iteration_s": result["cold"]["design_iteration_s"] if "cold" in result else None,
         "warm_design_iteration_s": warm,
         "target_warm_s": TARGET_WARM_S,
-        "met": None if args.quick else warm <= TARGET_WARM_S,  # the target is the gpu preset's
+        # the target is the gpu preset's
+        "met": None if args.quick or warm is None else warm <= TARGET_WARM_S,
     }
     for k, v in result["summary"].items():
         print(f"{k}: {v}", flush=True)
-    record = {"config": {"preset": preset_of(args), "stages": list(STAGES)}, "results": result}
-    common.write_result("design-iteration" + ("-smoke" if args.quick else ""), record)
+    record = {"config": config, "results": result}
+    common.write_result(name, record)
     return record
 
 

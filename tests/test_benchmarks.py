@@ -356,3 +356,12 @@ def test_design_iteration_times_a_cold_and_a_warm_guided_iteration(tmp_path, mon
     assert warm["parts"]["ppo_compile_s"] < cold["parts"]["ppo_compile_s"]
     assert record["results"]["summary"]["met"] is None  # the 180 s target is the gpu preset's
     assert (tmp_path / f"design-iteration-smoke-{common.device_slug()}.json").is_file()
+
+
+def test_design_iteration_refuses_a_warm_phase_without_a_filled_cache(tmp_path, capsys):
+    from benchmarks import design_iteration
+
+    for extra in ([], ["--cache", str(tmp_path)]):  # none, and an empty one
+        with pytest.raises(SystemExit):
+            design_iteration.main(["--quick", "--phases", "warm", *extra])
+        assert "a warm phase alone needs --cache" in capsys.readouterr().err
