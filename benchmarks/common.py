@@ -11,6 +11,7 @@ import os
 import platform
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -196,6 +197,18 @@ def compile_log() -> CompileLog:
     if _COMPILE_LOG is None:
         _COMPILE_LOG = CompileLog()
     return _COMPILE_LOG
+
+
+def run_phase(module: str, args: list[str], cache: Path, tag: str) -> dict:
+    """`python -m MODULE ARGS` in a fresh process on the persistent compilation cache CACHE: the
+    JSON it printed after TAG on its last such line. A process that fails or prints none raises
+    RuntimeError with the end of its output."""
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    proc = subprocess.run([sys.executable, "-m", module, *args], env=env, stdout=subprocess.PIPE, text=True)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(tag)]
+    if proc.returncode or not lines:
+        raise RuntimeError(f"{module} {' '.join(args)} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}")
+    return json.loads(lines[-1][len(tag) :])
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -19,10 +19,7 @@ T_PROCESS = time.perf_counter()
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
-import os  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -101,22 +98,10 @@ def phase(args) -> dict:
 
 
 def run_phase(args, name: str, cache: Path) -> dict:
-    cmd = [
-        sys.executable,
-        "-m",
-        "benchmarks.compile_once",
-        "--phase",
-        name,
-        "--iterations",
-        str(args.iterations),
-    ]
-    cmd += ["--quick"] if args.quick else []
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
-    proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
-    if proc.returncode or not lines:
-        raise RuntimeError(f"compile_once phase {name} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}")
-    return json.loads(lines[-1][len(TAG) :])
+    from benchmarks import common
+
+    extra = ["--phase", name, "--iterations", str(args.iterations)] + (["--quick"] if args.quick else [])
+    return common.run_phase("benchmarks.compile_once", extra, cache, TAG)
 
 
 def main(argv=None) -> dict:

@@ -26,10 +26,7 @@ T_PROCESS = time.perf_counter()  # before jax is imported: a cold start's import
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import os  # noqa: E402
 import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -120,16 +117,10 @@ def phase(args) -> dict:
 
 
 def run_phase(args, name: str, cache: Path, out: Path) -> dict:
-    cmd = [sys.executable, "-m", "benchmarks.design_iteration", "--phase", name, "--out", str(out)]
-    cmd += ["--quick"] if args.quick else []
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
-    proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(TAG)]
-    if proc.returncode or not lines:
-        raise RuntimeError(
-            f"design_iteration phase {name} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}"
-        )
-    return json.loads(lines[-1][len(TAG) :])
+    from benchmarks import common
+
+    extra = ["--phase", name, "--out", str(out)] + (["--quick"] if args.quick else [])
+    return common.run_phase("benchmarks.design_iteration", extra, cache, TAG)
 
 
 def main(argv=None) -> dict:
