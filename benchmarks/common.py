@@ -199,16 +199,22 @@ def compile_log() -> CompileLog:
     return _COMPILE_LOG
 
 
+def last_tagged(lines, tag: str) -> dict | None:
+    """The JSON a child process printed after TAG on the last line starting with it; None if none."""
+    tagged = [ln for ln in lines if ln.startswith(tag)]
+    return json.loads(tagged[-1][len(tag) :]) if tagged else None
+
+
 def run_phase(module: str, args: list[str], cache: Path, tag: str) -> dict:
     """`python -m MODULE ARGS` in a fresh process on the persistent compilation cache CACHE: the
     JSON it printed after TAG on its last such line. A process that fails or prints none raises
     RuntimeError with the end of its output."""
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
     proc = subprocess.run([sys.executable, "-m", module, *args], env=env, stdout=subprocess.PIPE, text=True)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(tag)]
-    if proc.returncode or not lines:
+    result = last_tagged(proc.stdout.splitlines(), tag)
+    if proc.returncode or result is None:
         raise RuntimeError(f"{module} {' '.join(args)} failed (rc {proc.returncode}):\n{proc.stdout[-3000:]}")
-    return json.loads(lines[-1][len(tag) :])
+    return result
 
 
 def write_result(name: str, payload: dict) -> Path:

@@ -66,17 +66,18 @@ def variant_env(base: dict, changes: dict) -> dict:
 
 def run_variant(name: str, quick: bool) -> dict:
     """The variant's cold process: its timings, or the error it stopped with."""
+    from benchmarks import common
+
     cache = Path(tempfile.mkdtemp()) / "jax-cache"  # empty: a cold start
     cache.mkdir(parents=True)
     env = variant_env({**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}, VARIANTS[name])
     cmd = [sys.executable, "-m", "benchmarks.compile_flags", "--case"] + (["--quick"] if quick else [])
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     shutil.rmtree(cache.parent, ignore_errors=True)
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(compile_once.TAG)]
+    run = common.last_tagged(proc.stdout.splitlines(), compile_once.TAG)
     row = {"variant": name, "env": VARIANTS[name]}
-    if proc.returncode or not lines:
+    if proc.returncode or run is None:
         return {**row, "error": f"rc {proc.returncode}: {(proc.stderr or proc.stdout)[-800:]}"}
-    run = json.loads(lines[-1][len(compile_once.TAG) :])
     return {
         **row,
         "to_first_iteration_s": run["first_iteration_since_process_start_s"],

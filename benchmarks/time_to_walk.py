@@ -334,10 +334,10 @@ def main(argv=None) -> dict:
         ) as proc:  # stderr passes through
             for line in proc.stdout:  # echoed as they come: a run cut short still shows its evaluations
                 print(line, end="", flush=True)
-                lines += [line] if line.startswith(CASE_TAG) else []
-        if proc.returncode or not lines:
+                lines.append(line)
+        row = common.last_tagged(lines, CASE_TAG)
+        if proc.returncode or row is None:
             raise RuntimeError(f"time-to-walk seed {seed} failed (rc {proc.returncode}); its output is above")
-        row = json.loads(lines[-1][len(CASE_TAG) :])
         stopped = (
             "at the goal"
             if row["goal_met"]

@@ -631,8 +631,8 @@ def train(
     }
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
-        it = int(ts.iteration)
-        ts, metrics = iteration(placed_params, hparams(it), ts, dass, reset_pool(it))
+        index = int(ts.iteration)  # of the iteration about to run, from 0
+        ts, metrics = iteration(placed_params, hparams(index), ts, dass, reset_pool(index))
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         if totals["compile_s"] is None:
@@ -653,26 +653,26 @@ def train(
                 placed_params.cfg.max_steps,
                 trace_in_background=overlap,
             )
-        it = int(ts.iteration)
+        done = int(ts.iteration)  # iterations run, this one included
         if not math.isfinite(metrics["loss"]):
             raise TrainingDiverged(
-                f"loss became {metrics['loss']} at iteration {it}; stopped. The last good "
+                f"loss became {metrics['loss']} at iteration {done}; stopped. The last good "
                 f"checkpoint (iteration {last_good}) in {run.dir / 'checkpoints'} is kept."
             )
         record = {
-            "iteration": it,
-            "env_steps": it * cfg.ppo.batch_size,
+            "iteration": done,
+            "env_steps": done * cfg.ppo.batch_size,
             "steps_per_s": cfg.ppo.batch_size / dt,
             "iteration_s": dt,
-            "dass_weight": cfg.dass_weight_at(it - 1),
+            "dass_weight": cfg.dass_weight_at(done - 1),
             "wall_s": wall_before + time.perf_counter() - t_start,
             **metrics,
         }
-        scheduled = cfg.eval_every and (it % cfg.eval_every == 0 or it == cfg.iterations)
-        if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or it == cfg.iterations):
+        scheduled = cfg.eval_every and (done % cfg.eval_every == 0 or done == cfg.iterations)
+        if scheduled and (metrics["tracking"] >= cfg.eval_min_tracking or done == cfg.iterations):
             t_eval = time.perf_counter()
             settle()  # before the key's fold_in, which may trace
-            ep = evaluator(placed_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, it))
+            ep = evaluator(placed_params, ts.policy(cfg.ppo.actor_hidden), jax.random.fold_in(eval_key, done))
             record.update({f"eval/{k}": v for k, v in eval_lib.summarize(ep).items()})
             record["eval_s"] = time.perf_counter() - t_eval
             totals["eval_s_total"] += record["eval_s"]
@@ -682,20 +682,20 @@ def train(
         record.update(totals, wall_s=wall_before + elapsed)
         run.log(record)
         history.append(record)
-        bar(it, record)
+        bar(done, record)
         out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
         asked = stop_when is not None and bool(stop_when(record))  # sees every record, out of time or not
         # Every process stops at the same iteration: process 0's clock decides.
         stop = distributed.agree(out_of_time or asked)
-        if it % cfg.checkpoint_every == 0 or it == cfg.iterations or stop:
+        if done % cfg.checkpoint_every == 0 or done == cfg.iterations or stop:
             settle()
             run.save(ts)
-            last_good = it
+            last_good = done
             if on_checkpoint is not None and run.main:  # it writes files (policies): process 0's
                 on_checkpoint(ts, history)
         if stop:
             break
-        if dass_hook is not None and it < cfg.iterations:  # a guide for the iterations still to come
+        if dass_hook is not None and done < cfg.iterations:  # a guide for the iterations still to come
             settle()
             new = dass_hook(ts, record)
             if new is not None:
