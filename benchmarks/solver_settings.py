@@ -4,6 +4,7 @@ Newton / line-search iterations, a longer timestep (fewer substeps) and the matm
 on one device in one run, so the rows compare as ratios.
 
     python -m benchmarks.solver_settings                 # GPU: 8192 envs
+    python -m benchmarks.solver_settings --settings "dt 3 ms (10 substeps)"   # the model's row and this one
     python -m benchmarks.solver_settings --quick         # smoke run: 2 envs, 1 control step
 
 A setting is only a candidate here: adopting one needs experts trained with it to pass the
@@ -15,6 +16,7 @@ robots that fell holding the PD pose with zero actions, nothing more.
 from __future__ import annotations
 
 import argparse
+import json
 
 import jax
 
@@ -44,12 +46,28 @@ def parse_args(argv=None):
     parser.add_argument("--batch", type=int, default=8192)
     parser.add_argument("--control-steps", type=int, default=10, help="control steps per timed scan")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        metavar="NAME",
+        help="these rows of SETTINGS only (the model's row is always measured first); default all",
+    )
     args = parser.parse_args(argv)
+    unknown = sorted(set(args.settings or ()) - {row[0] for row in SETTINGS})
+    if unknown:
+        parser.error(f"unknown --settings {unknown}; known: {[row[0] for row in SETTINGS]}")
     if args.quick:
         args.batch, args.control_steps, args.repeats = 2, 1, 1
     if min(args.batch, args.control_steps, args.repeats) < 1:
         parser.error("--batch, --control-steps and --repeats must be >= 1")
     return args
+
+
+def selected(args) -> tuple:
+    """The settings to measure, the model's first."""
+    if args.settings:
+        return (SETTINGS[0], *(row for row in SETTINGS[1:] if row[0] in args.settings))
+    return SETTINGS[:2] if args.quick else SETTINGS
 
 
 def model_with(variant: str, iterations: int, ls_iterations: int, timestep: float):
@@ -83,19 +101,33 @@ def measure_setting(name, iterations, ls_iterations, timestep, precision, args) 
     }
 
 
+def with_ratios(rows: list[dict]) -> list[dict]:
+    """rows with their speeds as ratios to the first row's (the model's settings, same run)."""
+    base = rows[0]
+    return [
+        {
+            **r,
+            "control_steps_per_s_vs_model": r["control_steps_per_s"] / base["control_steps_per_s"],
+            "raw_physics_steps_per_s_vs_model": r["raw_physics_steps_per_s"]
+            / base["raw_physics_steps_per_s"],
+        }
+        for r in rows
+    ]
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     xla_cpu.configure()  # before the first JAX computation (dass_mjx.xla_cpu)
-    common.print_device()
-    settings = SETTINGS[:2] if args.quick else SETTINGS
-    rows, record = [], {}
-    for setting in settings:  # the result is written after each row: a run cut short keeps its rows
-        r = measure_setting(*setting, args)
-        r["control_steps_per_s_vs_model"] = r["control_steps_per_s"] / (rows or [r])[0]["control_steps_per_s"]
-        r["raw_physics_steps_per_s_vs_model"] = (
-            r["raw_physics_steps_per_s"] / (rows or [r])[0]["raw_physics_steps_per_s"]
-        )
-        rows.append(r)
+    info = common.print_device()
+    name = "solver-settings" + ("-smoke" if args.quick else "")
+    path = common.result_path(name, info=info)
+    # Each run keeps its own baseline row, so ratios only ever compare rows of one process.
+    earlier = json.loads(path.read_text())["runs"] if path.exists() and not args.quick else []
+    run = {"config": vars(args), "commit": info.get("git_commit"), "rows": []}
+    for setting in selected(args):  # the result is written after each row: a run cut short keeps its rows
+        rows = with_ratios([*run["rows"], measure_setting(*setting, args)])
+        run["rows"] = rows
+        r = rows[-1]
         print(
             f"{r['setting']:32s} env {r['control_steps_per_s']:10.0f} control steps/s "
             f"({r['control_steps_per_s_vs_model']:.2f}x), raw physics {r['raw_physics_steps_per_s_vs_model']:.2f}x, "
@@ -104,11 +136,11 @@ def main(argv=None) -> dict:
         )
         record = {
             "config": vars(args),
-            "rows": rows,
+            "runs": [*earlier, run],
             "adopted": None,
             "note": "speed only; a setting is adopted only after experts trained with it pass sim2sim",
         }
-        common.write_result("solver-settings" + ("-smoke" if args.quick else ""), record)
+        common.write_result(name, record)
     return record
 
 

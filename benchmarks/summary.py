@@ -300,6 +300,43 @@ def compile_flags(rec: dict) -> list[str]:
     )
 
 
+def solver_settings(rec: dict) -> list[str]:
+    """Per run of the solver-settings benchmark: each setting's speeds as ratios to that run's model row."""
+    rows = [
+        [
+            i + 1,
+            r["setting"],
+            f"{_k(r['control_steps_per_s'])} ({r['control_steps_per_s_vs_model']:.2f}x)",
+            f"{_k(r['raw_physics_steps_per_s'])} ({r['raw_physics_steps_per_s_vs_model']:.2f}x)",
+            _num(r["fell_fraction"], 2),
+        ]
+        for i, run in enumerate(rec["runs"])
+        for r in run["rows"]
+    ]
+    return _table(
+        ["run", "setting", "env control steps/s", "raw physics steps/s", "fell (zero actions)"], rows
+    )
+
+
+def design_iteration(rec: dict) -> list[str]:
+    """Per phase (cold, warm) of one guided design iteration: its parts in seconds."""
+    keys = (
+        "guide_collection_s",
+        "ppo_setup_s",
+        "ppo_compile_s",
+        "ppo_train_s",
+        "ppo_eval_s",
+        "compression_s",
+    )
+    rows = [
+        [phase, _num(r["design_iteration_s"], 1), *(_num(r["parts"][k], 1) for k in keys)]
+        for phase, r in rec["results"].items()
+        if phase != "summary"
+    ]
+    head = ["phase", "design iteration s", *(k.removesuffix("_s").replace("_", " ") + " s" for k in keys)]
+    return _table(head, rows)
+
+
 FORMATTERS = {
     "physics": physics,
     "env-overhead": env_overhead,
@@ -310,6 +347,8 @@ FORMATTERS = {
     "timestep": timestep,
     "compile-once": compile_once,
     "compile-flags": compile_flags,
+    "solver-settings": solver_settings,
+    "design-iteration": design_iteration,
 }
 TITLES = {
     "physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
@@ -321,6 +360,8 @@ TITLES = {
     "timestep": "Timestep study",
     "compile-once": "Compile once: cold process, the same process with another reward, a warm process",
     "compile-flags": "Cold compile against XLA's compile options (a fresh process per variant, empty cache)",
+    "solver-settings": "Physics cost per control step by solver setting (speed only; none adopted)",
+    "design-iteration": "One guided design iteration (B_rl's guide, its PPO run, compression B), cold and warm",
 }
 
 
@@ -573,6 +614,27 @@ def _dass_figure(rec: dict) -> str:
     )
 
 
+def _solver_figure(rec: dict) -> str:
+    rows = [r for run in rec["runs"] for r in run["rows"][1:]]
+    base = rec["runs"][0]["rows"][0]
+    return f"model's settings {_k(base['control_steps_per_s'])} at {base['batch']} envs; " + ", ".join(
+        f"{r['setting']} {r['control_steps_per_s_vs_model']:.2f}x" for r in rows
+    )
+
+
+def _design_iteration_figure(rec: dict) -> str | None:
+    res = rec["results"]
+    if "warm" not in res:
+        return None
+    warm = res["warm"]
+    return (
+        f"cold {res['cold']['design_iteration_s']:.0f} s, warm {warm['design_iteration_s']:.0f} s "
+        f"(target {res['summary']['target_warm_s']:.0f} s); warm: PPO training {warm['parts']['ppo_train_s']:.0f} s "
+        f"({warm['parts']['ppo_iterations']} iterations), guide collection {warm['parts']['guide_collection_s']:.0f} s, "
+        f"compression {warm['parts']['compression_s']:.0f} s"
+    )
+
+
 # (benchmark name, README row label, figure from its record or None); the README table keeps this order
 _README_ROWS = [
     ("physics", "MJX physics steps/s (dt 0.002, Newton x4)", _physics_figure),
@@ -588,6 +650,16 @@ _README_ROWS = [
     ("training", "PPO env steps/s incl. learning by network width (ours)", _width_figure),
     ("time-to-walk", "cold start to a forward expert that meets the goal", _time_to_walk_figure),
     ("dass", "DASS tuples/s", _dass_figure),
+    (
+        "solver-settings",
+        "env control steps/s by solver setting, as ratios to the model's (not adopted)",
+        _solver_figure,
+    ),
+    (
+        "design-iteration",
+        "one guided design iteration of the gpu preset (B_rl + B)",
+        _design_iteration_figure,
+    ),
 ]
 
 

@@ -365,3 +365,30 @@ def test_design_iteration_refuses_a_warm_phase_without_a_filled_cache(tmp_path, 
         with pytest.raises(SystemExit):
             design_iteration.main(["--quick", "--phases", "warm", *extra])
         assert "a warm phase alone needs --cache" in capsys.readouterr().err
+
+
+def test_solver_settings_compares_each_run_to_its_own_model_row_and_refuses_an_unknown_setting(capsys):
+    from benchmarks import solver_settings, summary
+
+    args = solver_settings.parse_args(["--settings", "dt 3 ms (10 substeps)"])
+    assert [row[0] for row in solver_settings.selected(args)] == [
+        "model (newton 4, ls 8, dt 2 ms)",
+        "dt 3 ms (10 substeps)",
+    ]
+    with pytest.raises(SystemExit):
+        solver_settings.parse_args(["--settings", "dt 9 ms"])
+    assert "unknown --settings ['dt 9 ms']" in capsys.readouterr().err
+
+    def row(name, env, raw):
+        return {"setting": name, "batch": 8, "control_steps_per_s": env, "raw_physics_steps_per_s": raw}
+
+    runs = [
+        {"rows": solver_settings.with_ratios([row("model", 100.0, 1000.0), row("newton 2", 150.0, 1400.0)])},
+        {"rows": solver_settings.with_ratios([row("model", 80.0, 900.0), row("dt 3 ms", 120.0, 900.0)])},
+    ]
+    assert runs[0]["rows"][0]["control_steps_per_s_vs_model"] == 1.0
+    assert runs[0]["rows"][1]["control_steps_per_s_vs_model"] == 1.5
+    assert runs[1]["rows"][1]["control_steps_per_s_vs_model"] == 1.5  # to run 2's own model row, not run 1's
+    assert runs[1]["rows"][1]["raw_physics_steps_per_s_vs_model"] == 1.0
+    figure = summary._solver_figure({"runs": runs})
+    assert figure == "model's settings 0.1 k at 8 envs; newton 2 1.50x, dt 3 ms 1.50x"
