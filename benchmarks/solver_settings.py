@@ -70,22 +70,15 @@ def selected(args) -> tuple:
     return SETTINGS[:2] if args.quick else SETTINGS
 
 
-def model_with(variant: str, iterations: int, ls_iterations: int, timestep: float):
-    from cassie_model import robot
-
-    mj = robot.load_mj_model(variant, timestep)
-    mj.opt.iterations, mj.opt.ls_iterations = iterations, ls_iterations
-    return mj
-
-
 def measure_setting(name, iterations, ls_iterations, timestep, precision, args) -> dict:
-    from mujoco import mjx
-
+    from cassie_model import robot
     from dass_mjx import env as env_lib
 
-    cfg = env_lib.EnvConfig(gaits=("forward",), sim_dt=timestep)
-    mj = model_with(cfg.model_variant, iterations, ls_iterations, timestep)
-    params = env_lib.make_params(cfg).replace(model=mjx.put_model(mj))
+    cfg = env_lib.EnvConfig(
+        gaits=("forward",), sim_dt=timestep, solver_iterations=iterations, ls_iterations=ls_iterations
+    )
+    mj = robot.load_mj_model(cfg.model_variant, timestep, iterations=iterations, ls_iterations=ls_iterations)
+    params = env_lib.make_params(cfg)
     ns = argparse.Namespace(
         control_steps=args.control_steps, repeats=args.repeats, actions="zero", hidden=[256, 256], seed=0
     )

@@ -318,6 +318,25 @@ def solver_settings(rec: dict) -> list[str]:
     )
 
 
+def solver_fidelity(rec: dict) -> list[str]:
+    """Per expert and setting: its falls, tracking and speed in MuJoCo C, and their change from the
+    model's settings."""
+    rows = [
+        [
+            expert,
+            r["setting"],
+            f"{r['fall_rate']:.2f} ({r['fall_rate_vs_model']:+.2f})",
+            f"{r['non_finite_episodes']}",
+            f"{r['mean_step_tracking_reward']:.3f} ({r['mean_step_tracking_reward_vs_model']:+.3f})",
+            f"{r['mean_speed']:+.3f} ({r['mean_speed_vs_model']:+.3f})",
+        ]
+        for expert, expert_rows in rec["experts"].items()
+        for r in expert_rows
+    ]
+    head = ["expert", "setting", "falls", "diverged", "step tracking", "speed m/s"]
+    return _table(head, rows)
+
+
 def design_iteration(rec: dict) -> list[str]:
     """Per phase (cold, warm) of one guided design iteration: its parts in seconds."""
     keys = (
@@ -348,6 +367,7 @@ FORMATTERS = {
     "compile-once": compile_once,
     "compile-flags": compile_flags,
     "solver-settings": solver_settings,
+    "solver-fidelity": solver_fidelity,
     "design-iteration": design_iteration,
 }
 TITLES = {
@@ -361,6 +381,7 @@ TITLES = {
     "compile-once": "Compile once: cold process, the same process with another reward, a warm process",
     "compile-flags": "Cold compile against XLA's compile options (a fresh process per variant, empty cache)",
     "solver-settings": "Physics cost per control step by solver setting (speed only; none adopted)",
+    "solver-fidelity": "The shipped experts in MuJoCo C under each solver setting (change from the model's)",
     "design-iteration": "One guided design iteration (B_rl's guide, its PPO run, compression B), cold and warm",
 }
 

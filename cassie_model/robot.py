@@ -58,8 +58,11 @@ def load_mj_model(
     timestep: float | None = None,
     xml_path: Path | str | None = None,
     hold_pelvis: bool = False,
+    iterations: int | None = None,
+    ls_iterations: int | None = None,
 ) -> mujoco.MjModel:
-    """MuJoCo C model of Cassie. `variant` picks the collision set; `timestep` overrides the file's.
+    """MuJoCo C model of Cassie. `variant` picks the collision set; `timestep`, `iterations` (the
+    Newton solver's) and `ls_iterations` (its line search's) override the file's.
 
     hold_pelvis welds the pelvis to the world HOLD_LIFT above its home pose, feet in the air (for
     checks of the legs; qpos/qvel keep their layout, and the keyframe is lifted to match).
@@ -90,6 +93,11 @@ def load_mj_model(
         if not timestep > 0:
             raise ModelError(f"timestep must be > 0, got {timestep}")
         spec.option.timestep = timestep
+    for name, value in (("iterations", iterations), ("ls_iterations", ls_iterations)):
+        if value is not None:
+            if not (isinstance(value, int) and value >= 1):
+                raise ModelError(f"{name} must be an integer >= 1, got {value!r}")
+            setattr(spec.option, name, value)
     model = spec.compile()
     _check_layout(model, path)
     return model
@@ -133,11 +141,13 @@ def load_mjx_model(
     timestep: float | None = None,
     xml_path: Path | str | None = None,
     hold_pelvis: bool = False,
+    iterations: int | None = None,
+    ls_iterations: int | None = None,
 ):
     """MJX model built from the same MuJoCo C model (one source for both engines)."""
     from mujoco import mjx
 
-    return mjx.put_model(load_mj_model(variant, timestep, xml_path, hold_pelvis))
+    return mjx.put_model(load_mj_model(variant, timestep, xml_path, hold_pelvis, iterations, ls_iterations))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -84,6 +84,10 @@ class EnvConfig:
     control_dt: float = ref_lib.CONTROL_DT  # s, one policy step; a multiple of the sim timestep
     model_variant: str = "feet"  # contacts: "feet" (training) or "full" (leg and pelvis capsules too)
     sim_dt: float | None = None  # s, the physics timestep; None: the model's
+    # Cheaper physics (benchmarks.solver_settings); a policy trained with it is checked in MuJoCo C
+    # at the model file's settings.
+    solver_iterations: int | None = None  # the Newton solver's iteration cap; None: the model file's (4)
+    ls_iterations: int | None = None  # its line search's iteration cap; None: the model file's (8)
     # (term, weight) pairs: the step reward is their weighted sum (terms: dass_mjx.rewards.TERMS).
     reward: tuple[tuple[str, float], ...] = (("tracking", 1.0),)
     min_reward: float | None = 0.3  # end the episode when the step reward falls below (None: never)
@@ -141,6 +145,10 @@ class EnvConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0, got {value}")
+        for name in ("solver_iterations", "ls_iterations"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"{name} must be an integer >= 1 or None (the model file's), got {value!r}")
         non_negative = {
             "push_duration": self.push_duration,
             "action_noise": self.action_noise,
@@ -233,7 +241,9 @@ class EnvState:
 
 def make_params(cfg: EnvConfig) -> EnvParams:
     cfg.validate()
-    model = cm.load_mjx_model(cfg.model_variant, cfg.sim_dt)
+    model = cm.load_mjx_model(
+        cfg.model_variant, cfg.sim_dt, iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
+    )
     qpos, qvel, design, lo, hi = [], [], [], [], []
     for name in cfg.gaits:
         traj = ref_lib.load_gait(name)

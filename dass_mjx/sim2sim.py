@@ -41,6 +41,8 @@ class Sim2SimConfig:
     model: Path | None = None  # another MJCF of Cassie with the same joint/body/site names
     model_variant: str | None = None  # collision set; None: the policy's training variant
     sim_dt: float | None = None  # None: the model file's timestep
+    solver_iterations: int | None = None  # None: the model file's (Newton, 4)
+    ls_iterations: int | None = None  # None: the model file's line-search iterations (8)
     action_latency_ms: float = 0.0
     steps: int | None = None  # None: the training env's max_steps (400)
     min_height: float | None = None  # None: the training env's value (0.4 m)
@@ -60,7 +62,9 @@ class EpisodeStart:
 
 def load_model(policy: DeployedPolicy, cfg: Sim2SimConfig) -> mujoco.MjModel:
     variant = cfg.model_variant or policy.header["training_env"].get("model_variant", "feet")
-    model = cm.load_mj_model(variant, cfg.sim_dt, cfg.model)
+    model = cm.load_mj_model(
+        variant, cfg.sim_dt, cfg.model, iterations=cfg.solver_iterations, ls_iterations=cfg.ls_iterations
+    )
     # A diverging simulation must show up as a fall, not be silently reset by MuJoCo.
     model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
     return model
@@ -200,13 +204,17 @@ def run_episode(
 
 
 def is_finite_step(data: mujoco.MjData, accel_rows: slice) -> bool:
-    """State and accelerometer finite, and no torque command MuJoCo refused: it replaces a NaN or
-    huge ctrl by zero with a warning, so the robot would seem to fall, not to fail."""
+    """State and accelerometer finite, no torque command MuJoCo refused (it replaces a NaN or huge
+    ctrl by zero with a warning, so the robot would seem to fall, not to fail), and no position,
+    velocity or acceleration MuJoCo flagged as NaN or huge: without its auto-reset a diverged
+    solve goes on with finite but absurd values (1e11 m/s)."""
+    bad = (mujoco.mjtWarning.mjWARN_BADCTRL, mujoco.mjtWarning.mjWARN_BADQPOS)
+    bad += (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
     return bool(
         np.isfinite(data.qpos).all()
         and np.isfinite(data.qvel).all()
         and np.isfinite(data.sensordata[accel_rows]).all()
-        and data.warning[mujoco.mjtWarning.mjWARN_BADCTRL].number == 0
+        and all(data.warning[w].number == 0 for w in bad)
     )
 
 

@@ -199,6 +199,8 @@ SIM2SIM_BAD = [
     (["--steps", "0"], "--steps must be > 0, got 0"),
     (["--sim-dt", "0"], "--sim-dt must be > 0"),
     (["--action-latency-ms", "-1"], "--action-latency-ms must be >= 0"),
+    (["--solver-iterations", "0"], "--solver-iterations must be > 0, got 0"),
+    (["--model-variant", "arms"], "--model-variant must be one of \\('feet', 'full'\\), got 'arms'"),
     (["--tracking-tolerance", "nan"], "--tracking-tolerance must be >= 0"),
 ]
 

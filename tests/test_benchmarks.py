@@ -392,3 +392,19 @@ def test_solver_settings_compares_each_run_to_its_own_model_row_and_refuses_an_u
     assert runs[1]["rows"][1]["raw_physics_steps_per_s_vs_model"] == 1.0
     figure = summary._solver_figure({"runs": runs})
     assert figure == "model's settings 0.1 k at 8 envs; newton 2 1.50x, dt 3 ms 1.50x"
+
+
+def test_solver_fidelity_runs_an_expert_from_the_same_starts_under_each_setting(tmp_path, monkeypatch):
+    from benchmarks import solver_fidelity, solver_settings, summary
+
+    monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
+    monkeypatch.chdir(tmp_path)  # MuJoCo's warnings go to MUJOCO_LOG.TXT in the working directory
+    record = solver_fidelity.main(["--quick"])
+    (rows,) = record["experts"].values()
+    assert [r["setting"] for r in rows] == [s[0] for s in solver_settings.SETTINGS[:2]]
+    assert rows[0]["fall_rate_vs_model"] == 0.0 and rows[0]["episodes"] == 2
+    assert rows[1]["newton_iterations"] == 2
+    assert rows[1]["mean_speed_vs_model"] == pytest.approx(rows[1]["mean_speed"] - rows[0]["mean_speed"])
+    assert _load(tmp_path, "solver-fidelity-smoke")["experts"] == json.loads(json.dumps(record["experts"]))
+    table = "\n".join(summary.solver_fidelity(record))
+    assert f"| in_place | {rows[1]['setting']} |" in table

@@ -478,3 +478,21 @@ def test_sim2sim_counts_a_refused_torque_command_as_non_finite(deployed, monkeyp
         deployed, [S.EpisodeStart(speed=0.4, phase=0, yaw=0.0)], S.Sim2SimConfig(steps=5)
     )
     assert episode["end"] == "non_finite" and episode["steps"] == 1 and episode["tracking"].tolist() == [0.0]
+
+
+def test_sim2sim_counts_a_diverged_solve_as_non_finite(deployed, monkeypatch, tmp_path):
+    """One Newton iteration makes the shipped expert's simulation diverge within a few control
+    steps (or its tracking drop first); MuJoCo flags the huge accelerations but, without its auto-reset, goes on with finite
+    absurd values. Those episodes end as non_finite with finite figures; four iterations walk on."""
+    monkeypatch.chdir(tmp_path)  # MuJoCo's warnings go to MUJOCO_LOG.TXT in the working directory
+    starts = S.sample_starts(deployed, 2, seed=0)
+    one = S.run_episodes(deployed, starts, S.Sim2SimConfig(steps=40, solver_iterations=1))
+    ends = [e["end"] for e in one]
+    assert "non_finite" in ends and "max_steps" not in ends  # the other may first drop below min_reward
+    summary = S.summarize(one)
+    assert summary["non_finite_episodes"] >= 1 and abs(summary["mean_speed"]) < 5.0
+    four = S.run_episodes(deployed, starts, S.Sim2SimConfig(steps=40, solver_iterations=4, ls_iterations=8))
+    assert [e["end"] for e in four] == ["max_steps"] * 2
+    assert (
+        S.load_model(deployed, S.Sim2SimConfig(solver_iterations=2, ls_iterations=4)).opt.ls_iterations == 4
+    )

@@ -191,6 +191,8 @@ def test_push_and_mass_perturbations(params, run):
         (dict(push_duration=-0.1), "push_duration must be >= 0"),
         (dict(gaits=("sideways",)), "unknown gait"),
         (dict(obs_delay_ms=20.0), "obs_delay_ms"),
+        (dict(solver_iterations=0), "solver_iterations must be an integer >= 1"),
+        (dict(ls_iterations=2.5), "ls_iterations must be an integer >= 1"),
     ],
 )
 def test_bad_env_config_is_rejected(change, match):
@@ -295,3 +297,11 @@ def test_the_env_physics_is_mjx_step_bitwise_and_is_traced_once(params):
         jax.make_jaxpr(lambda s: E.step(params, s, jp.zeros(cm.ACTION_SIZE)))(state).jaxpr
     )
     assert len(in_reset) == 1 and in_step and all(f is in_reset[0] for f in in_step)
+
+
+def test_solver_iterations_reach_the_mjx_model_and_default_to_the_model_files():
+    default = E.make_params(E.EnvConfig())
+    cheap = E.make_params(E.EnvConfig(solver_iterations=2, ls_iterations=4, sim_dt=0.0025))
+    assert (int(default.model.opt.iterations), int(default.model.opt.ls_iterations)) == (4, 8)
+    assert (int(cheap.model.opt.iterations), int(cheap.model.opt.ls_iterations)) == (2, 4)
+    assert cheap.substeps == 12 and default.substeps == 15
