@@ -4,6 +4,7 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
 
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
     python -m benchmarks.time_to_walk --seeds 1 --actor-lr 2e-4 --speed-weight 0.25   # another setting
+    python -m benchmarks.time_to_walk --seeds 21 --solver-iterations 2      # cheaper physics
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
@@ -11,7 +12,8 @@ construction and every compile are inside the time. Training is experiments.trai
 preset gpu of dass_mjx.presets.experts), evaluated deterministically every --eval-every iterations on its
 eval envs (256 episodes); the clock stops after the first evaluation that meets the goal. Seeds
 merge into benchmarks/results/time-to-walk-<device>.json, each row labelled with its setting (envs,
-actor lr, reward); a seed run again replaces its row of that setting.
+actor lr, reward, physics where not the model's); a seed run again replaces its row of that setting.
+Each seed folder keeps the policy it ended with (policy.npz) for the sim-to-sim check.
 
 Sittings: where one process may not run long enough (a device call limit), --max-wall-s stops a
 seed with a checkpoint, and `--resume` on the same machine continues it from there, with the
@@ -73,6 +75,15 @@ def parse_args(argv=None):
         default=None,
         help="train on (1 - w) x the forward expert's reward + w x the speed term (default: its reward)",
     )
+    parser.add_argument(
+        "--solver-iterations",
+        type=int,
+        default=None,
+        help="train with this Newton iteration cap (default: the model file's 4; benchmarks.solver_settings)",
+    )
+    parser.add_argument(
+        "--sim-dt", type=float, default=None, help="train with this physics timestep (default: the model's)"
+    )
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
     parser.add_argument(
         "--max-wall-s",
@@ -109,13 +120,16 @@ def parse_args(argv=None):
         parser.error(f"--actor-lr must be > 0, got {args.actor_lr}")
     if args.speed_weight is not None and not 0.0 <= args.speed_weight <= 1.0:
         parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
+    if args.solver_iterations is not None and args.solver_iterations < 1:
+        parser.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
     if args.quick:
         args.eval_min_tracking = 0.0
     return args
 
 
 ROLLOUT_EVERY = 10  # iterations between the training-rollout figures kept in a row
-SITTINGS_FILE = "sittings.json"  # per seed folder: the wall time and evaluations of its sittings so far
+SITTINGS_FILE = "sittings.json"
+POLICY_FILE = "policy.npz"  # per seed folder: the policy of its last sitting  # per seed folder: the wall time and evaluations of its sittings so far
 
 
 def training_config(args, seed: int):
@@ -136,7 +150,8 @@ def training_config(args, seed: int):
     ppo = dict(QUICK_PPO) if args.quick else {}
     if args.actor_lr is not None:
         ppo["actor_lr"] = args.actor_lr
-    env = cfg.env
+    physics = {"solver_iterations": args.solver_iterations, "sim_dt": args.sim_dt}
+    env = dataclasses.replace(cfg.env, **{k: v for k, v in physics.items() if v is not None})
     if args.speed_weight is not None:
         env = dataclasses.replace(env, reward=rewards.with_speed_term(env.reward, args.speed_weight))
     return dataclasses.replace(
@@ -151,7 +166,12 @@ def setting_of(cfg) -> str:
     """What a seed's time depends on besides the seed, as one label: rows with the same label
     are one setting's sample."""
     reward = " + ".join(f"{name} {weight:g}" for name, weight in cfg.env.reward)
-    return f"{cfg.ppo.num_envs} envs, actor lr {cfg.ppo.actor_lr:g}, reward {reward}"
+    physics = "".join(
+        f", {label} {value:g}"
+        for label, value in (("Newton", cfg.env.solver_iterations), ("dt", cfg.env.sim_dt))
+        if value is not None
+    )
+    return f"{cfg.ppo.num_envs} envs, actor lr {cfg.ppo.actor_lr:g}, reward {reward}{physics}"
 
 
 def run_seed(args) -> dict:
@@ -159,7 +179,7 @@ def run_seed(args) -> dict:
     from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
-    from dass_mjx import train
+    from dass_mjx import provenance, train
 
     imports_s = time.perf_counter() - T_PROCESS
     compiles = common.compile_log()
@@ -200,7 +220,7 @@ def run_seed(args) -> dict:
         return met
 
     t_train = time.perf_counter()
-    _, history = train.train(cfg, seed_dir, resume=args.resume, progress=False, stop_when=goal_met)
+    ts, history = train.train(cfg, seed_dir, resume=args.resume, progress=False, stop_when=goal_met)
     # A sitting's first iteration pays the compile (or the cache load): not a steady-state figure.
     rates = earlier["steps_per_s"] + [h["steps_per_s"] for h in history[1:]]
     first = earlier["first_iteration_s"] or history[0]["wall_s"]
@@ -226,6 +246,10 @@ def run_seed(args) -> dict:
     }
     breakdown["evaluation_fraction_of_wall"] = breakdown["evaluation_s"] / max(
         time.perf_counter() - T_PROCESS, 1e-9
+    )
+    # The policy it ended with, for the sim-to-sim check (experiments.sim2sim --policy); after the clock.
+    provenance.save_trained_policy(
+        seed_dir / POLICY_FILE, ts.policy(cfg.ppo.actor_hidden), cfg, history, command=" ".join(sys.argv)
     )
     return {
         "seed": args.seed_case,
@@ -320,6 +344,8 @@ def main(argv=None) -> dict:
                 str(args.max_iterations),
                 *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []),
                 *(["--speed-weight", str(args.speed_weight)] if args.speed_weight is not None else []),
+                *(["--solver-iterations", str(args.solver_iterations)] if args.solver_iterations else []),
+                *(["--sim-dt", str(args.sim_dt)] if args.sim_dt is not None else []),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",

@@ -234,6 +234,20 @@ def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
         dass_bench.main(dass_bench.Args(**bad))
 
 
+def test_time_to_walk_trains_with_cheaper_physics_as_its_own_setting():
+    from benchmarks import time_to_walk
+
+    default = time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "21"]), 21)
+    cheap = time_to_walk.training_config(
+        time_to_walk.parse_args(["--seeds", "21", "--solver-iterations", "2", "--sim-dt", "0.0025"]), 21
+    )
+    assert default.env.solver_iterations is None and default.env.sim_dt is None
+    assert (cheap.env.solver_iterations, cheap.env.sim_dt) == (2, 0.0025)
+    assert time_to_walk.setting_of(cheap) == time_to_walk.setting_of(default) + ", Newton 2, dt 0.0025"
+    with pytest.raises(SystemExit):
+        time_to_walk.parse_args(["--solver-iterations", "0"])
+
+
 @pytest.mark.slow
 def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     # Two sittings of the quick run (tiny learner): the second resumes the first's checkpoint
@@ -249,6 +263,10 @@ def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
         and [e["iteration"] for e in first["evaluations"]] == [2]
     )
     assert "empty compile cache" in first["protocol"]
+    from dass_mjx import networks
+
+    _, header = networks.load_policy(tmp_path / "runs" / "seed0" / time_to_walk.POLICY_FILE)
+    assert header["metadata"]["iterations"] == 2  # the policy it ended with, for the sim-to-sim check
     with pytest.raises(SystemExit, match="no earlier sitting"):
         time_to_walk.main(out + ["--resume", "--out", str(tmp_path / "elsewhere")])
     record = time_to_walk.main(out + ["--resume", "--max-iterations", "4"])
