@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 from benchmarks import common
-from benchmarks.solver_settings import SETTINGS
+from benchmarks.solver_settings import SETTINGS, described
 
 EXPERTS = ("in_place", "forward", "backward", "fast")
 EXPERT_DIR = common.REPO_DIR / "dass_mjx" / "data" / "experts"
@@ -57,18 +57,11 @@ def measure(policy, starts, setting: tuple, steps: int | None) -> dict:
     """One expert under one setting: sim2sim.summarize's figures."""
     from dass_mjx import sim2sim
 
-    name, iterations, ls_iterations, timestep, _ = setting
+    _, iterations, ls_iterations, timestep, _ = setting
     cfg = sim2sim.Sim2SimConfig(
         sim_dt=timestep, solver_iterations=iterations, ls_iterations=ls_iterations, steps=steps
     )
-    summary = sim2sim.summarize(sim2sim.run_episodes(policy, starts, cfg))
-    return {
-        "setting": name,
-        "newton_iterations": iterations,
-        "ls_iterations": ls_iterations,
-        "timestep": timestep,
-        **summary,
-    }
+    return {**described(setting), **sim2sim.summarize(sim2sim.run_episodes(policy, starts, cfg))}
 
 
 def with_differences(rows: list[dict]) -> list[dict]:

@@ -70,10 +70,24 @@ def selected(args) -> tuple:
     return SETTINGS[:2] if args.quick else SETTINGS
 
 
-def measure_setting(name, iterations, ls_iterations, timestep, precision, args) -> dict:
+def described(setting: tuple) -> dict:
+    """A row of SETTINGS as the leading fields of a result row."""
+    name, iterations, ls_iterations, timestep, precision = setting
+    return {
+        "setting": name,
+        "newton_iterations": iterations,
+        "ls_iterations": ls_iterations,
+        "timestep": timestep,
+        "matmul_precision": precision,
+    }
+
+
+def measure_setting(setting: tuple, args) -> dict:
+    """One row of SETTINGS: env and raw physics speed at args.batch envs."""
     from cassie_model import robot
     from dass_mjx import env as env_lib
 
+    _, iterations, ls_iterations, timestep, precision = setting
     cfg = env_lib.EnvConfig(
         gaits=("forward",), sim_dt=timestep, solver_iterations=iterations, ls_iterations=ls_iterations
     )
@@ -84,14 +98,7 @@ def measure_setting(name, iterations, ls_iterations, timestep, precision, args) 
     )
     with jax.default_matmul_precision(None if precision == "default" else precision):
         row = env_overhead.measure(params, mj, args.batch, ns)
-    return {
-        "setting": name,
-        "newton_iterations": iterations,
-        "ls_iterations": ls_iterations,
-        "timestep": timestep,
-        "matmul_precision": precision,
-        **row,
-    }
+    return {**described(setting), **row}
 
 
 def with_ratios(rows: list[dict]) -> list[dict]:
@@ -118,7 +125,7 @@ def main(argv=None) -> dict:
     earlier = json.loads(path.read_text())["runs"] if path.exists() and not args.quick else []
     run = {"config": vars(args), "commit": info.get("git_commit"), "rows": []}
     for setting in selected(args):  # the result is written after each row: a run cut short keeps its rows
-        rows = with_ratios([*run["rows"], measure_setting(*setting, args)])
+        rows = with_ratios([*run["rows"], measure_setting(setting, args)])
         run["rows"] = rows
         r = rows[-1]
         print(
