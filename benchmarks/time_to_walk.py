@@ -128,8 +128,8 @@ def parse_args(argv=None):
 
 
 ROLLOUT_EVERY = 10  # iterations between the training-rollout figures kept in a row
-SITTINGS_FILE = "sittings.json"
-POLICY_FILE = "policy.npz"  # per seed folder: the policy of its last sitting  # per seed folder: the wall time and evaluations of its sittings so far
+SITTINGS_FILE = "sittings.json"  # per seed folder: the wall time and evaluations of its sittings so far
+POLICY_FILE = "policy.npz"  # per seed folder: the policy of its last sitting
 
 
 def training_config(args, seed: int):
@@ -344,7 +344,11 @@ def main(argv=None) -> dict:
                 str(args.max_iterations),
                 *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []),
                 *(["--speed-weight", str(args.speed_weight)] if args.speed_weight is not None else []),
-                *(["--solver-iterations", str(args.solver_iterations)] if args.solver_iterations else []),
+                *(
+                    ["--solver-iterations", str(args.solver_iterations)]
+                    if args.solver_iterations is not None
+                    else []
+                ),
                 *(["--sim-dt", str(args.sim_dt)] if args.sim_dt is not None else []),
                 "--max-wall-s",
                 str(args.max_wall_s),

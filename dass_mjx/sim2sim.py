@@ -203,18 +203,20 @@ def run_episode(
     return out
 
 
+_W = mujoco.mjtWarning
+_BAD_STATE_WARNINGS = (_W.mjWARN_BADCTRL, _W.mjWARN_BADQPOS, _W.mjWARN_BADQVEL, _W.mjWARN_BADQACC)
+
+
 def is_finite_step(data: mujoco.MjData, accel_rows: slice) -> bool:
     """State and accelerometer finite, no torque command MuJoCo refused (it replaces a NaN or huge
     ctrl by zero with a warning, so the robot would seem to fall, not to fail), and no position,
     velocity or acceleration MuJoCo flagged as NaN or huge: without its auto-reset a diverged
     solve goes on with finite but absurd values (1e11 m/s)."""
-    bad = (mujoco.mjtWarning.mjWARN_BADCTRL, mujoco.mjtWarning.mjWARN_BADQPOS)
-    bad += (mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
     return bool(
         np.isfinite(data.qpos).all()
         and np.isfinite(data.qvel).all()
         and np.isfinite(data.sensordata[accel_rows]).all()
-        and all(data.warning[w].number == 0 for w in bad)
+        and all(data.warning[w].number == 0 for w in _BAD_STATE_WARNINGS)
     )
 
 

@@ -482,8 +482,9 @@ def test_sim2sim_counts_a_refused_torque_command_as_non_finite(deployed, monkeyp
 
 def test_sim2sim_counts_a_diverged_solve_as_non_finite(deployed, monkeypatch, tmp_path):
     """One Newton iteration makes the shipped expert's simulation diverge within a few control
-    steps (or its tracking drop first); MuJoCo flags the huge accelerations but, without its auto-reset, goes on with finite
-    absurd values. Those episodes end as non_finite with finite figures; four iterations walk on."""
+    steps (or its tracking drop first); MuJoCo flags the huge accelerations but, without its
+    auto-reset, goes on with finite absurd values. Those episodes end as non_finite with finite
+    figures; four iterations walk on."""
     monkeypatch.chdir(tmp_path)  # MuJoCo's warnings go to MUJOCO_LOG.TXT in the working directory
     starts = S.sample_starts(deployed, 2, seed=0)
     one = S.run_episodes(deployed, starts, S.Sim2SimConfig(steps=40, solver_iterations=1))
