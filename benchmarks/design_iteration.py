@@ -4,6 +4,7 @@ as experiments.pipeline runs them.
 
     python -m benchmarks.design_iteration             # GPU: the gpu preset (target: 180 s warm)
     python -m benchmarks.design_iteration --quick     # smoke run: the cpu-smoke preset
+    python -m benchmarks.design_iteration --preset gpu-newton2   # a variant of the gpu preset
 
 Each phase is a fresh process on one persistent compilation cache that starts empty: the cold
 phase fills it, the warm phase runs the same stages again into a new folder. Stage A (compressing
@@ -34,6 +35,7 @@ TAG = "DESIGN_ITERATION "
 STAGES = ("A", "B_rl", "B")  # the pipeline's order up to B; B_rl and B are the design iteration
 PHASES = ("cold", "warm")
 TARGET_WARM_S = 180.0  # the time-to-walk issue's target for one guided design iteration
+GPU_PRESETS = ("gpu", "gpu-newton2")  # the gpu preset and its variants that change only the physics
 
 
 def parse_args(argv=None):
@@ -41,6 +43,12 @@ def parse_args(argv=None):
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--quick", action="store_true", help="the cpu-smoke preset (a smoke run)")
+    parser.add_argument(
+        "--preset",
+        default="gpu",
+        choices=GPU_PRESETS,
+        help="the gpu preset or a variant of it (its result file is named after the variant)",
+    )
     parser.add_argument(
         "--phases",
         nargs="+",
@@ -64,7 +72,13 @@ def parse_args(argv=None):
 
 
 def preset_of(args) -> str:
-    return "cpu-smoke" if args.quick else "gpu"
+    return "cpu-smoke" if args.quick else args.preset
+
+
+def base_preset(preset: str) -> str:
+    from dass_mjx.presets.pipeline import VARIANTS
+
+    return VARIANTS.get(preset, (preset, {}))[0]
 
 
 def ppo_totals(run_dir: Path) -> dict:
@@ -82,7 +96,7 @@ def phase(args) -> dict:
     from dass_mjx import pipeline
 
     preset, out = preset_of(args), args.out
-    shipped = Path(__file__).resolve().parent.parent / "docs" / f"pipeline-{preset}" / "A"
+    shipped = Path(__file__).resolve().parent.parent / "docs" / f"pipeline-{base_preset(preset)}" / "A"
     if shipped.is_dir():  # found done by the pipeline if its config still matches, else run again
         shutil.copytree(shipped, out / "A")
     run = pipeline.Pipeline(
@@ -119,7 +133,9 @@ def phase(args) -> dict:
 def run_phase(args, name: str, cache: Path, out: Path) -> dict:
     from benchmarks import common
 
-    extra = ["--phase", name, "--out", str(out)] + (["--quick"] if args.quick else [])
+    extra = ["--phase", name, "--out", str(out), "--preset", args.preset] + (
+        ["--quick"] if args.quick else []
+    )
     return common.run_phase("benchmarks.design_iteration", extra, cache, TAG)
 
 
@@ -131,7 +147,8 @@ def main(argv=None) -> dict:
     from benchmarks import common
 
     common.print_device()
-    name = "design-iteration" + ("-smoke" if args.quick else "")
+    variant = "" if args.quick or args.preset == "gpu" else f"-{args.preset}"
+    name = "design-iteration" + ("-smoke" if args.quick else variant)
     config = {"preset": preset_of(args), "stages": list(STAGES)}
     path = common.result_path(name)
     # an earlier sitting's phases of the same config (--phases), unless this one runs them again

@@ -167,7 +167,8 @@ def _by_setting(rec: dict) -> dict[str, list[dict]]:
 def _time_to_walk_spread(runs: list[dict]) -> str:
     s = _summarize_time_to_walk(runs)
     spread = (
-        f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
+        (f"median {_num(s['median_s'])} s, " if s.get("median_s") is not None else "")
+        + f"mean {_num(s['mean_s'])} s, std {_num(s['std_s'])} s, range {_num(s['min_s'])}-{_num(s['max_s'])} s"
         if "mean_s" in s
         else "no seed met the goal"
     )
@@ -369,6 +370,7 @@ FORMATTERS = {
     "solver-settings": solver_settings,
     "solver-fidelity": solver_fidelity,
     "design-iteration": design_iteration,
+    "design-iteration-gpu-newton2": design_iteration,
 }
 TITLES = {
     "physics": "Physics: MJX vs native MuJoCo (steps/s summed over the batch)",
@@ -380,9 +382,10 @@ TITLES = {
     "timestep": "Timestep study",
     "compile-once": "Compile once: cold process, the same process with another reward, a warm process",
     "compile-flags": "Cold compile against XLA's compile options (a fresh process per variant, empty cache)",
-    "solver-settings": "Physics cost per control step by solver setting (speed only; none adopted)",
+    "solver-settings": "Physics cost per control step by solver setting (speed only; Newton 2 adopted by the gpu expert presets)",
     "solver-fidelity": "The shipped experts in MuJoCo C under each solver setting (change from the model's)",
     "design-iteration": "One guided design iteration (B_rl's guide, its PPO run, compression B), cold and warm",
+    "design-iteration-gpu-newton2": "The same design iteration at the gpu-newton2 variant (Newton 2 training physics)",
 }
 
 
@@ -616,8 +619,10 @@ def _time_to_walk_figure(rec: dict) -> str:
 
     def group(label, runs):
         s = _summarize_time_to_walk(runs)
+        median = s.get("median_s") if len(runs) > 1 else None
         spread = (
-            f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the "
+            (f"; median {median / 60:.1f} min" if median is not None else "")
+            + f"; mean {s['mean_s'] / 60:.1f} min, std {s['std_s'] / 60:.1f} min over the "
             f"{s['seeds_meeting_goal']} seeds that met it"
             if s["seeds_meeting_goal"] > 1
             else ""
@@ -673,12 +678,17 @@ _README_ROWS = [
     ("dass", "DASS tuples/s", _dass_figure),
     (
         "solver-settings",
-        "env control steps/s by solver setting, as ratios to the model's (not adopted)",
+        "env control steps/s by solver setting, as ratios to the model's (Newton 2 adopted for the gpu expert presets)",
         _solver_figure,
     ),
     (
         "design-iteration",
         "one guided design iteration of the gpu preset (B_rl + B)",
+        _design_iteration_figure,
+    ),
+    (
+        "design-iteration-gpu-newton2",
+        "the same at the gpu-newton2 variant (Newton 2 training physics)",
         _design_iteration_figure,
     ),
 ]

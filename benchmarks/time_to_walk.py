@@ -4,7 +4,7 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
 
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
     python -m benchmarks.time_to_walk --seeds 1 --actor-lr 2e-4 --speed-weight 0.25   # another setting
-    python -m benchmarks.time_to_walk --seeds 21 --solver-iterations 2      # cheaper physics
+    python -m benchmarks.time_to_walk --seeds 21 --solver-iterations 4      # the model file's physics
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
@@ -79,7 +79,7 @@ def parse_args(argv=None):
         "--solver-iterations",
         type=int,
         default=None,
-        help="train with this Newton iteration cap (default: the model file's 4; benchmarks.solver_settings)",
+        help="train with this Newton iteration cap (default: the preset's, gpu: 2; the model file's is 4)",
     )
     parser.add_argument(
         "--sim-dt", type=float, default=None, help="train with this physics timestep (default: the model's)"
@@ -293,7 +293,10 @@ def summarize(runs: list[dict]) -> dict:
     walls = [r["wall_s_to_goal"] for r in runs if r["goal_met"]]
     out = {"seeds": len(runs), "seeds_meeting_goal": len(walls)}
     if walls:
+        # over every seed, one that missed the goal counting as never: None once half of them missed it
+        median = float(np.median([r["wall_s_to_goal"] if r["goal_met"] else np.inf for r in runs]))
         out.update(
+            median_s=median if np.isfinite(median) else None,
             mean_s=float(np.mean(walls)),
             std_s=float(np.std(walls)),
             min_s=float(min(walls)),

@@ -347,6 +347,9 @@ class Iteration:
     # The guide weight at the iteration's last PPO iteration, reached linearly from dass_weight
     # (None: constant, the paper's w).
     dass_weight_final: float | None = None
+    # Newton iterations of the PPO run's physics (None: the model's 4); the guide's collections and
+    # every evaluation keep the model's.
+    solver_iterations: int | None = None
 
     def env_config(self) -> env_lib.EnvConfig:
         return env_lib.EnvConfig(
@@ -354,6 +357,7 @@ class Iteration:
             speed_range=tuple(self.speed_range),
             reward=tuple(self.reward),
             min_reward=self.min_reward,
+            solver_iterations=self.solver_iterations,
         )
 
     def spec(self) -> dict:
@@ -363,6 +367,7 @@ class Iteration:
         beyond_paper = {
             "relabelling": self.relabelling.rounds == 0,
             "dass_weight_final": self.dass_weight_final is None,
+            "solver_iterations": self.solver_iterations is None,
         }
         return {k: v for k, v in out.items() if not beyond_paper.get(k, False)}
 

@@ -110,7 +110,12 @@ def main(args: Args) -> dict:
             episodes = sim2sim.run_episodes(
                 policy, sim2sim.sample_starts(policy, args.episodes, args.seed), cfg
             )
-            result = {"deploy_file": str(args.deploy or args.policy), "sim2sim": sim2sim.summarize(episodes)}
+            result = {
+                "deploy_file": str(args.deploy or args.policy),
+                # which trained policy this is, where its file is not shipped beside the result
+                "policy_checksum": policy.header["source"]["policy_checksum"],
+                "sim2sim": sim2sim.summarize(episodes),
+            }
     text = json.dumps(result, indent=1)
     print(text)
     if args.out is not None:

@@ -196,7 +196,7 @@ def test_time_to_walk_figure_gives_mean_and_spread_only_over_seeds_that_met_the_
     rec = {"runs": runs, "results": time_to_walk.summarize(runs)}
     text = summary._time_to_walk_figure(rec)
     assert text.startswith("seed 0: 8.0 min, seed 1: 12.0 min, seed 2: not met")
-    assert text.endswith("; mean 10.0 min, std 2.0 min over the 2 seeds that met it")
+    assert text.endswith("; median 12.0 min; mean 10.0 min, std 2.0 min over the 2 seeds that met it")
     one = runs[:1] + runs[2:]
     assert "mean" not in summary._time_to_walk_figure({"runs": one, "results": time_to_walk.summarize(one)})
 
@@ -213,9 +213,22 @@ def test_time_to_walk_summarizes_each_setting_apart():
     ]
     text = summary._time_to_walk_figure({"runs": runs})
     assert text == (
-        "old: seed 0: 10.0 min, seed 1: 12.0 min; mean 11.0 min, std 1.0 min over the 2 seeds that met it; "
-        "new: seed 11: 4.0 min, seed 12: 5.0 min; mean 4.5 min, std 0.5 min over the 2 seeds that met it"
+        "old: seed 0: 10.0 min, seed 1: 12.0 min; median 11.0 min; mean 11.0 min, std 1.0 min over the 2 "
+        "seeds that met it; new: seed 11: 4.0 min, seed 12: 5.0 min; median 4.5 min; mean 4.5 min, std "
+        "0.5 min over the 2 seeds that met it"
     )
+
+
+def test_time_to_walk_median_counts_a_seed_that_missed_the_goal_as_never():
+    from benchmarks import time_to_walk
+
+    def runs(*walls):
+        return [{"goal_met": w is not None, "wall_s_to_goal": w} for w in walls]
+
+    assert time_to_walk.summarize(runs(200.0, 250.0, 300.0))["median_s"] == 250.0
+    assert time_to_walk.summarize(runs(200.0, 250.0, None))["median_s"] == 250.0  # the miss is the longest
+    assert time_to_walk.summarize(runs(360.0, 364.0, None, None))["median_s"] is None  # half missed
+    assert time_to_walk.summarize(runs(None, None)) == {"seeds": 2, "seeds_meeting_goal": 0}
 
 
 @pytest.mark.parametrize(
@@ -237,13 +250,16 @@ def test_dass_benchmark_names_a_bad_argument_before_compiling(bad, named):
 def test_time_to_walk_trains_with_cheaper_physics_as_its_own_setting():
     from benchmarks import time_to_walk
 
-    default = time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "21"]), 21)
-    cheap = time_to_walk.training_config(
-        time_to_walk.parse_args(["--seeds", "21", "--solver-iterations", "2", "--sim-dt", "0.0025"]), 21
-    )
-    assert default.env.solver_iterations is None and default.env.sim_dt is None
+    def config(*flags):
+        return time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "21", *flags]), 21)
+
+    default, paper = config(), config("--preset", "paper")
+    cheap = config("--preset", "paper", "--solver-iterations", "2", "--sim-dt", "0.0025")
+    assert default.env.solver_iterations == 2 and default.env.sim_dt is None  # the gpu preset's physics
+    assert paper.env.solver_iterations is None and paper.env.sim_dt is None  # the model file's
     assert (cheap.env.solver_iterations, cheap.env.sim_dt) == (2, 0.0025)
-    assert time_to_walk.setting_of(cheap) == time_to_walk.setting_of(default) + ", Newton 2, dt 0.0025"
+    assert time_to_walk.setting_of(cheap) == time_to_walk.setting_of(paper) + ", Newton 2, dt 0.0025"
+    assert time_to_walk.setting_of(default).endswith("reward tracking 1, Newton 2")
     with pytest.raises(SystemExit):
         time_to_walk.parse_args(["--solver-iterations", "0"])
 

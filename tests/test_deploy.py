@@ -312,6 +312,20 @@ def test_sim2sim_options_run(deployed):
         S.substeps(deployed, S.load_model(deployed, S.Sim2SimConfig(sim_dt=0.0007)))
 
 
+def test_sim2sim_result_file_names_the_policy_it_checked(deploy_path, tmp_path):
+    """--out without --compare: the command, the summary, and the checksum of the trained policy the
+    deployment file came from (a check's policy file is often not shipped beside its result)."""
+    from experiments import sim2sim as cli
+
+    out = tmp_path / "check.json"
+    cli.main(cli.Args(deploy=deploy_path, compare=False, episodes=1, steps=3, out=out))
+    record = json.loads(out.read_text())
+    assert record["policy_checksum"] == networks.load_policy(EXPERT)[1]["checksum"]
+    assert record["sim2sim"]["episodes"] == 1 and record["command"].startswith(
+        "python -m experiments.sim2sim"
+    )
+
+
 def _claims_walking(metadata: dict) -> bool:
     """True once the expert's file records that it met the walking goal of the PPO issue."""
     evaluation = metadata.get("evaluation", {})

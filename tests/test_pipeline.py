@@ -13,7 +13,7 @@ import pytest
 from dass_mjx import dass, design, networks, pipeline, ppo, provenance, report, stages, supervised, train
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx.presets.pipeline import PRESETS, VARIANTS, check_preset
+from dass_mjx.presets.pipeline import GUIDED_AND_FINE_TUNED, PRESETS, VARIANTS, check_preset
 
 # ---------------------------------------------------------------------------------------------
 # Stages (cheap fake stage functions)
@@ -1045,7 +1045,8 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     iterations = [s for s in stages.STAGES if s.iteration is not None]
     assert all(stages.iteration_of(s, "gpu") == s.iteration for s in iterations)
     it = stages.STAGE["B_rl"].iteration
-    assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - {"relabelling", "dass_weight_final"}
+    beyond_paper = {"relabelling", "dass_weight_final", "solver_iterations"}
+    assert set(it.spec()) == {f.name for f in dataclasses.fields(it)} - beyond_paper
     variant = {s.name: stages.iteration_of(s, "gpu-relabel") for s in iterations}
     assert variant["B_rl"].relabelling.rounds == 1 and variant["E_rl"] == stages.STAGE["E_rl"].iteration
     assert variant["F"].dass_weight_final == 1.0
@@ -1082,3 +1083,17 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):
         variant.run()
     assert list(variant.records) == ["A"] and variant.records["A"]["skipped"]
+
+
+def test_newton2_variant_changes_the_training_physics_only():
+    """gpu-newton2 gives every PPO stage (and only those) Newton 2 in its training env; the stage's
+    spec records it, and the guide's collections and evaluations keep the model's physics."""
+    ppo_stages = {s.name for s in stages.STAGES if s.iteration is not None}
+    assert set(GUIDED_AND_FINE_TUNED) == ppo_stages
+    base, changes = VARIANTS["gpu-newton2"]
+    assert base == "gpu" and set(changes) == ppo_stages
+    for name in ppo_stages:
+        it = stages.iteration_of(stages.STAGE[name], "gpu-newton2")
+        assert it.env_config().solver_iterations == 2 and it.spec()["solver_iterations"] == 2
+        assert stages.STAGE[name].iteration.env_config().solver_iterations is None
+    assert "solver_iterations" not in stages.STAGE["B_rl"].iteration.spec()

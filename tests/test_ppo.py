@@ -135,6 +135,20 @@ def test_unknown_preset_and_expert():
     assert train_expert.preset_config is experts.preset_config  # the CLI trains the library's presets
 
 
+def test_gpu_presets_train_on_newton_2_and_the_paper_preset_on_the_model_files_physics():
+    from dass_mjx.presets import experts
+
+    for name in experts.EXPERTS:
+        for preset in ("gpu", "gpu-small"):
+            cfg = experts.preset_config(name, preset)
+            assert cfg.env.solver_iterations == 2
+            # the rest of the expert's env (gaits, reward) is the expert's own
+            assert dataclasses.replace(cfg.env, solver_iterations=None) == experts.EXPERTS[name]
+        assert experts.preset_config(name, "paper").env == experts.EXPERTS[name]
+        assert experts.preset_config(name, "cpu-smoke").env.solver_iterations is None
+    assert "physics" in experts.PRESETS["gpu"]  # the preset dict itself is left as it is
+
+
 TINY = train.TrainConfig(
     env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
     ppo=ppo.PPOConfig(

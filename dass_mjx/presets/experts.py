@@ -5,8 +5,9 @@
     cfg = experts.preset_config("forward", "gpu", seed=1)   # a train.TrainConfig
 
 EXPERTS: each expert is the paper's, a reference gait and the speed range it tracks (its env
-config). PRESETS: the scale; `cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the
-H100/H200 run, `paper` the same run with the paper's learning rates.
+config). PRESETS: the scale (and, as `physics`, EnvConfig fields of the training physics);
+`cpu-smoke` finishes in minutes on a laptop CPU, `gpu` is the H100/H200 run, `paper` the same run
+with the paper's learning rates and the model file's physics.
 """
 
 from __future__ import annotations
@@ -27,6 +28,13 @@ EXPERTS = {
     "fast": env_lib.EnvConfig(gaits=("fast",)),
 }
 
+# The gpu presets' training physics: Newton 2 instead of the model file's 4, 1.36x env steps/s at
+# 8192 robots on an H100 (benchmarks/results/solver-settings-*.json). Forward experts trained with it
+# (seeds 21-23) met the goal in 199-251 s and pass the sim-to-sim check in MuJoCo C at the model
+# file's settings, 2 kHz, every capsule colliding (docs/results/sim2sim-newton2-seed*-check.json);
+# the timestep study's loop closure stays within 5 mm. The shipped experts were trained at Newton 4.
+GPU_PHYSICS = dict(solver_iterations=2)
+
 PRESETS = {
     "cpu-smoke": dict(
         ppo=SMOKE_PPO,
@@ -42,6 +50,7 @@ PRESETS = {
     # benchmarks/results/time-to-walk-nvidia-h100-80gb-hbm3.json. Measured on the forward expert.
     "gpu": dict(
         ppo=dataclasses.replace(GPU_PPO, actor_lr=6e-4),
+        physics=GPU_PHYSICS,
         iterations=1000,
         checkpoint_every=20,
         eval_every=100,
@@ -50,13 +59,15 @@ PRESETS = {
     # Half the envs, the same minibatch size: about as much progress per iteration at half its cost.
     "gpu-small": dict(
         ppo=ppo.PPOConfig(num_envs=4096, unroll_length=20, num_minibatches=8, update_epochs=4, actor_lr=6e-4),
+        physics=GPU_PHYSICS,
         iterations=1000,
         checkpoint_every=20,
         eval_every=100,
         eval_envs=256,
     ),
-    # The paper's PPO settings at the gpu batch: actor lr 1e-4, critic 1e-3 (the others, fixed log
-    # std -2, clip 0.2, gamma 0.99 and no entropy bonus, are every preset's). Its minibatches of 512
+    # The paper's PPO settings at the gpu batch and the model file's physics: actor lr 1e-4, critic
+    # 1e-3 (the others, fixed log std -2, clip 0.2, gamma 0.99 and no entropy bonus, are every
+    # preset's). Its minibatches of 512
     # from about 3000 samples per iteration do not carry over to 8192 robots; not timed here.
     "paper": dict(
         ppo=dataclasses.replace(GPU_PPO, actor_lr=1e-4, critic_lr=1e-3),
@@ -72,5 +83,6 @@ def preset_config(expert: str, preset: str, **overrides) -> train.TrainConfig:
     """The training config of EXPERT at scale PRESET, with overrides of TrainConfig's fields; an
     unknown name raises ConfigError naming the valid ones."""
     env = preset_of(expert, EXPERTS, "unknown expert")
-    scale = preset_of(preset, PRESETS, "unknown preset")
+    scale = dict(preset_of(preset, PRESETS, "unknown preset"))
+    env = dataclasses.replace(env, **scale.pop("physics", {}))
     return dataclasses.replace(train.TrainConfig(env=env, **scale), **overrides)

@@ -101,6 +101,9 @@ PRESETS = {
 }
 
 
+# The stages that run PPO (dass_mjx.stages holds them; a test checks the two agree).
+GUIDED_AND_FINE_TUNED = ("B_rl", "B_finetune", "C_mid", "C_back", "C_fast", "E_rl", "F")
+
 # Variants of a preset that change some design iterations beyond the paper's method. Their other
 # stages keep the configs of the preset's own run, so pointed at a copy of it (--out), a variant
 # reruns only the stages it changes and what depends on them.
@@ -118,6 +121,13 @@ VARIANTS = {
             },
             "F": {"dass_weight_final": 1.0},
         },
+    ),
+    # The paper's method on cheaper training physics: Newton 2 instead of the model's 4 (1.36x env
+    # steps/s at 8192 robots on an H100, benchmarks/results/solver-settings-*.json; the shipped
+    # experts walk unchanged under it in MuJoCo C, benchmarks/results/solver-fidelity-cpu.json).
+    "gpu-newton2": (
+        "gpu",
+        {name: {"solver_iterations": 2} for name in GUIDED_AND_FINE_TUNED},
     ),
 }
 PRESETS.update({name: PRESETS[base] for name, (base, _) in VARIANTS.items()})
