@@ -101,6 +101,16 @@ def measure_setting(setting: tuple, args) -> dict:
     return {**described(setting), **row}
 
 
+def adopted() -> str:
+    """The row of SETTINGS that the gpu expert presets train with (dass_mjx.presets.experts)."""
+    from dass_mjx.presets.experts import GPU_PHYSICS
+
+    model = dict(zip(("solver_iterations", "ls_iterations", "sim_dt"), SETTINGS[0][1:4], strict=True))
+    want = tuple({**model, **GPU_PHYSICS}.values())
+    name = next(row[0] for row in SETTINGS if row[1:4] == want and row[4] == "default")
+    return f"{name}: the gpu expert presets' training physics (dass_mjx.presets.experts.GPU_PHYSICS)"
+
+
 def with_ratios(rows: list[dict]) -> list[dict]:
     """rows with their speeds as ratios to the first row's (the model's settings, same run)."""
     base = rows[0]
@@ -137,7 +147,7 @@ def main(argv=None) -> dict:
         record = {
             "config": vars(args),
             "runs": [*earlier, run],
-            "adopted": None,
+            "adopted": adopted(),
             "note": "speed only; a setting is adopted only after experts trained with it pass sim2sim",
         }
         common.write_result(name, record)

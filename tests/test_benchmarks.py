@@ -428,6 +428,15 @@ def test_solver_settings_compares_each_run_to_its_own_model_row_and_refuses_an_u
     assert figure == "model's settings 0.1 k at 8 envs; newton 2 1.50x, dt 3 ms 1.50x"
 
 
+def test_solver_settings_names_the_row_the_gpu_presets_train_with(monkeypatch):
+    from benchmarks import solver_settings
+    from dass_mjx.presets import experts
+
+    assert solver_settings.adopted().startswith("newton 2, ls 8: ")
+    monkeypatch.setattr(experts, "GPU_PHYSICS", {"sim_dt": 0.0025})
+    assert solver_settings.adopted().startswith("dt 2.5 ms (12 substeps): ")
+
+
 def test_solver_fidelity_runs_an_expert_from_the_same_starts_under_each_setting(tmp_path, monkeypatch):
     from benchmarks import solver_fidelity, solver_settings, summary
 
