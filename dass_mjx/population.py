@@ -41,18 +41,26 @@ MEMBER_ARRAYS = (
 
 @dataclasses.dataclass(frozen=True)
 class Member:
-    """One learner: its seed, the PPOConfig hyperparameters it changes (ppo.HPARAM_FIELDS) and the
+    """One learner: its seed, the PPOConfig hyperparameters it changes (ppo.HPARAM_FIELDS, e.g.
+    learn_std 1 to train its action std), its initial log std (None: the config's) and the
     EnvConfig fields it changes (env_lib.TRACED_FIELDS: reward, min_reward, clearance_height,
     speed_range, speeds)."""
 
     seed: int = 0
     hparams: tuple[tuple[str, float], ...] = ()
     env: tuple[tuple[str, object], ...] = ()
+    log_std: float | None = None
+
+    def ppo_config(self, cfg: ppo.PPOConfig) -> ppo.PPOConfig:
+        """cfg as a single run of this member has it."""
+        init = {} if self.log_std is None else {"log_std": self.log_std}
+        return dataclasses.replace(cfg, **dict(self.hparams), **init)
 
     def label(self) -> str:
         parts = [
             f"seed={self.seed}",
             *(f"{k}={v}" for k, v in self.hparams),
+            *([f"log_std={self.log_std}"] if self.log_std is not None else []),
             *(f"{k}={v}" for k, v in self.env),
         ]
         return " ".join(parts)
@@ -72,6 +80,10 @@ def check_members(members) -> tuple[Member, ...]:
                 )
             if not math.isfinite(float(value)):
                 raise ppo.ConfigError(f"member {i}: {name} = {value} is not finite")
+            if name == "learn_std" and float(value) not in (0.0, 1.0):
+                raise ppo.ConfigError(f"member {i}: learn_std = {value} must be 0 or 1")
+        if m.log_std is not None and not math.isfinite(float(m.log_std)):
+            raise ppo.ConfigError(f"member {i}: log_std = {m.log_std} is not finite")
         for name, _ in m.env:
             if name not in env_lib.TRACED_FIELDS:
                 raise ppo.ConfigError(
@@ -99,7 +111,7 @@ def init(cfg, members) -> tuple[env_lib.EnvParams, ppo.TrainState]:
         env_cfg = dataclasses.replace(cfg.env, **dict(m.env)).validate()
         params.append(env_lib.program_params(env_lib.make_params(env_cfg)))
     shared = params[0]
-    states = [ppo.init(cfg.ppo, p, jax.random.PRNGKey(m.seed)) for p, m in zip(params, members)]
+    states = [ppo.init(m.ppo_config(cfg.ppo), p, jax.random.PRNGKey(m.seed)) for p, m in zip(params, members)]
     stacked = shared.replace(**{f: jp.stack([getattr(p, f) for p in params]) for f in MEMBER_ARRAYS})
     return jax.device_put((stacked, _stack(states)), _device())
 

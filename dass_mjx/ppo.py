@@ -47,10 +47,10 @@ class PPOConfig:
     max_grad_norm: float = 1.0  # gradients are clipped to this global norm (actor and critic each)
     actor_hidden: tuple[int, ...] = (256, 256)  # widths of the actor MLP's hidden layers (ReLU)
     critic_hidden: tuple[int, ...] = (256, 256)  # widths of the critic MLP's hidden layers (ReLU)
-    # Log std of the rollouts' Gaussian action noise (exp(-2) ~ 0.135 rad, as the paper); trained
-    # only with learn_std.
+    # Initial log std of the rollouts' Gaussian action noise (exp(-2) ~ 0.135 rad, as the paper);
+    # it stays there unless learn_std.
     log_std: float = -2.0
-    learn_std: bool = False  # train the log std along with the actor
+    learn_std: bool = False  # train the log std along with the actor (traced: 0 or 1 in HParams)
     rl_weight: float = 1.0  # weight of the PPO loss (0: pure imitation of the DASS tuples)
     dass_weight: float = 0.0  # the paper's w: weight of the DASS regression loss (10 when guided)
     dass_batch: int = 512  # DASS tuples per minibatch
@@ -106,6 +106,7 @@ HPARAM_FIELDS = (
     "rl_weight",
     "dass_weight",
     "reward_scale",
+    "learn_std",
 )
 MIN_DASS_CAPACITY = 2**16  # guide buffers of up to this many tuples all have one shape
 
@@ -125,6 +126,7 @@ class HParams:
     rl_weight: jax.Array
     dass_weight: jax.Array
     reward_scale: jax.Array
+    learn_std: jax.Array  # 1: the log std follows its gradient, 0: it stays where it started
 
     @staticmethod
     def of(cfg: PPOConfig, **overrides) -> HParams:
@@ -133,8 +135,9 @@ class HParams:
 
 
 def program_config(cfg: PPOConfig) -> PPOConfig:
-    """cfg with the traced hyperparameters zeroed: what shapes the compiled iteration."""
-    return dataclasses.replace(cfg, **{name: 0.0 for name in HPARAM_FIELDS})
+    """cfg with the traced hyperparameters and the initial log std (a value of the train state)
+    zeroed: what shapes the compiled iteration."""
+    return dataclasses.replace(cfg, log_std=0.0, **{name: 0.0 for name in HPARAM_FIELDS})
 
 
 @struct.dataclass
@@ -377,8 +380,7 @@ def make_train_iteration(cfg: PPOConfig):
         idx = jax.random.randint(key, (cfg.dass_batch,), 0, dass.count)
         dass_mb = DassData(dass.obs[idx], dass.action[idx], dass.count)
         (g_actor, g_critic), metrics = grad_fn(hp, (actor, log_std), critic, normalizer, mb, dass_mb)
-        if not cfg.learn_std:
-            g_actor = (g_actor[0], jp.zeros_like(g_actor[1]))
+        g_actor = (g_actor[0], hp.learn_std * g_actor[1])  # a zero gradient leaves Adam's step at 0
         upd, actor_opt = actor_tx.update(g_actor, actor_opt, (actor, log_std))
         actor, log_std = optax.apply_updates((actor, log_std), upd)
         upd, critic_opt = critic_tx.update(g_critic, critic_opt, critic)

@@ -1,9 +1,12 @@
 """A sweep of PPO settings trained side by side in one program (dass_mjx.population): every
-combination of --seeds, --actor-lr and --speed-weight is a member; then each member's deterministic
-policy is evaluated (all members in one stacked rollout) against the time-to-walk goal.
+combination of --seeds, --actor-lr, --learn-std, --log-std and --speed-weight is a member; then
+each member's deterministic policy is evaluated (all members in one stacked rollout) against the
+time-to-walk goal.
 
     python -m experiments.sweep --expert forward --preset gpu-small --seeds 7 8 \
         --actor-lr 2e-4 6e-4 --speed-weight 0 0.25 --iterations 60 --out results/sweep
+    python -m experiments.sweep --preset gpu-small --seeds 31 32 33 34 \
+        --learn-std False True --log-std -2 -1   # the paper's fixed action std against a learned one
 
 --speed-weight w trains on (1 - w) x the expert's reward + w x the speed term (the backward
 expert's is 0.25). --eval-at 20 40 60 also evaluates every member at those iterations, so the
@@ -39,6 +42,8 @@ class Args:
     seeds: tuple[int, ...] = (0,)
     actor_lr: tuple[float, ...] = ()  # () : the preset's
     speed_weight: tuple[float, ...] = ()  # () : the expert's own reward
+    log_std: tuple[float, ...] = ()  # initial log std of the action noise; () : the preset's (-2)
+    learn_std: tuple[bool, ...] = ()  # train the log std (True) or keep it (False); () : the preset's
     iterations: int | None = None  # None: the preset's
     num_envs: int | None = None  # per member; None: the preset's
     eval_envs: int | None = None  # episodes per member; None: the preset's
@@ -47,9 +52,11 @@ class Args:
 
 def members_of(args: Args, base_reward) -> list[population.Member]:
     lrs = [(("actor_lr", lr),) for lr in args.actor_lr] or [()]
+    learn = [(("learn_std", float(on)),) for on in args.learn_std] or [()]
     specs = [(("reward", rewards.with_speed_term(base_reward, w)),) for w in args.speed_weight] or [()]
     return [
-        population.Member(seed=s, hparams=lr, env=r) for s, lr, r in itertools.product(args.seeds, lrs, specs)
+        population.Member(seed=s, hparams=lr + on, env=r, log_std=std)
+        for s, lr, on, std, r in itertools.product(args.seeds, lrs, learn, args.log_std or [None], specs)
     ]
 
 
@@ -69,6 +76,7 @@ def check_args(args: Args) -> None:
         raise SystemExit(f"--eval-at {late}: after the last iteration ({args.iterations})")
     for lr in args.actor_lr:
         cli_checks.require_positive("--actor-lr", lr)
+    cli_checks.require_finite("--log-std", *args.log_std)
     for w in args.speed_weight:
         cli_checks.require_range("--speed-weight", (0.0, w))
         if w > 1.0:
@@ -179,7 +187,7 @@ def main(args: Args) -> dict:
             cfg,
             seed=m.seed,
             env=dataclasses.replace(cfg.env, **dict(m.env)),
-            ppo=dataclasses.replace(cfg.ppo, **dict(m.hparams)),
+            ppo=m.ppo_config(cfg.ppo),
         )
         path = provenance.save_trained_policy(
             args.out / f"member-{i}.npz", policies[i], member_cfg, history, command, extra={"sweep_member": i}

@@ -22,6 +22,8 @@ MEMBERS = (
         hparams=(("actor_lr", 1e-3), ("gamma", 0.95)),
         env=(("reward", (("tracking", 0.5), ("stable_pelvis", 0.5))), ("min_reward", 0.2)),
     ),
+    # a learned action std from another start than the paper's fixed exp(-2)
+    population.Member(seed=2, hparams=(("learn_std", 1.0),), log_std=-1.0),
 )
 
 
@@ -31,7 +33,7 @@ def _alone(m: population.Member, iterations: int):
     mesh = train.make_mesh(None)
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     params = train.put(env_lib.program_params(env_lib.make_params(env_cfg)), replicated)
-    ts = train.shard_train_state(ppo.init(CFG.ppo, params, jax.random.PRNGKey(m.seed)), mesh)
+    ts = train.shard_train_state(ppo.init(m.ppo_config(CFG.ppo), params, jax.random.PRNGKey(m.seed)), mesh)
     step = train.jitted_iteration(CFG.ppo, mesh)
     dass = train.put(ppo.DassData.empty(), replicated)
     for it in range(iterations):
@@ -58,6 +60,10 @@ def test_each_member_equals_its_own_run_and_the_sweep_compiles_once():
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
         assert histories[i][-1]["iteration"] == 2 and not histories[i][-1]["diverged"]
         np.testing.assert_allclose(histories[i][-1]["loss"], float(metrics["loss"]), rtol=1e-4, atol=1e-5)
+    # a fixed std stays where it started, a learned one moves
+    np.testing.assert_array_equal(np.asarray(population.member(ts, 0).log_std), np.full(10, -2.0, np.float32))
+    learned = np.asarray(population.member(ts, 2).log_std)
+    assert np.all(np.abs(learned + 1.0) > 0) and np.all(np.abs(learned + 1.0) < 0.1)
     # the members differ: their actors are not the same network
     assert not np.allclose(
         jax.tree.leaves(population.member(ts, 0).actor)[0], jax.tree.leaves(population.member(ts, 1).actor)[0]
@@ -71,6 +77,8 @@ def test_each_member_equals_its_own_run_and_the_sweep_compiles_once():
         ((population.Member(hparams=(("num_envs", 8),)),), "'num_envs' is not a traced hyperparameter"),
         ((population.Member(hparams=(("actor_lr", float("nan")),)),), "actor_lr = nan is not finite"),
         ((population.Member(env=(("gaits", ("backward",)),)),), "'gaits' shapes the program"),
+        ((population.Member(hparams=(("learn_std", 0.5),)),), "learn_std = 0.5 must be 0 or 1"),
+        ((population.Member(log_std=float("inf")),), "log_std = inf is not finite"),
     ],
 )
 def test_a_bad_population_is_named_before_compiling(members, named):
@@ -88,6 +96,7 @@ def test_a_bad_population_is_named_before_compiling(members, named):
         ({"speed_weight": (float("nan"),)}, "--speed-weight must be finite"),
         ({"eval_at": (0,)}, "--eval-at must be > 0"),
         ({"eval_at": (5,), "iterations": 3}, "after the last iteration"),
+        ({"log_std": (float("nan"),)}, "--log-std must be finite"),
     ],
 )
 def test_the_sweep_refuses_bad_flags_before_compiling(changes, named):
@@ -110,6 +119,15 @@ def test_a_sweep_member_mixes_the_speed_term_into_its_reward():
         (8, 2e-4),
         (8, 6e-4),
     ]
+    members = sweep.members_of(sweep.Args(seeds=(7,), learn_std=(False, True), log_std=(-2.0, -1.0)), ())
+    assert [(dict(m.hparams)["learn_std"], m.log_std) for m in members] == [
+        (0.0, -2.0),
+        (0.0, -1.0),
+        (1.0, -2.0),
+        (1.0, -1.0),
+    ]
+    assert members[3].label() == "seed=7 learn_std=1.0 log_std=-1.0"
+    assert members[3].ppo_config(ppo.PPOConfig()).log_std == -1.0
 
 
 def test_a_sweep_evaluates_its_members_when_asked_and_says_when_the_goal_was_met(tmp_path, monkeypatch):
