@@ -212,10 +212,14 @@ def action_std_of(policy: networks.Policy, cfg: CollectConfig) -> np.ndarray:
 def collection_tasks(env_params: env_lib.EnvParams, cfg: CollectConfig) -> env_lib.Task:
     """Per-robot tasks (robots grouped by speed): each speed's robots split evenly across cfg.conditions,
     in their order; without conditions every robot has the env config's settings."""
-    robot_speed = jp.repeat(jp.asarray(cfg.speeds, jp.float32), cfg.envs_per_speed)
-    conditions = cfg.conditions or ("no_noise",)  # no_noise: the env config's own settings
-    per_condition = cfg.envs_per_speed // len(conditions)
-    which = jp.tile(jp.repeat(jp.arange(len(conditions)), per_condition), len(cfg.speeds))
+    return _tasks(env_params, cfg.speeds, cfg.envs_per_speed, cfg.conditions)
+
+
+def _tasks(env_params, speeds, envs_per_speed: int, conditions: tuple[str, ...]) -> env_lib.Task:
+    robot_speed = jp.repeat(jp.asarray(speeds, jp.float32), envs_per_speed)
+    conditions = conditions or ("no_noise",)  # no_noise: the env config's own settings
+    per_condition = envs_per_speed // len(conditions)
+    which = jp.tile(jp.repeat(jp.arange(len(conditions)), per_condition), len(speeds))
     tasks = [eval_lib.condition_tasks(env_params, c, robot_speed) for c in conditions]
     return jax.tree.map(lambda *xs: jp.stack(xs)[which, jp.arange(which.shape[0])], *tasks)
 
@@ -229,79 +233,147 @@ def collect(
 ) -> Dataset:
     """Exactly cfg.tuples_per_speed tuples for each speed of cfg.speeds (in the order of the grid).
 
+    Speed i of the grid draws its randomness from cfg.seed + i alone, so its tuples are those a
+    collection of that speed alone with that seed gives (episode ids aside).
     With survived_only, a speed whose rollout kept too few tuples (its robots fell under the
     exploration noise) is rolled out again with fresh keys, by the same compiled program, and the
-    surviving tuples of all rollouts are pooled: up to max_rollouts rollouts in all. Raises
+    surviving tuples of its rollouts are pooled: up to max_rollouts rollouts in all. Raises
     CollectionError when even those kept fewer tuples than asked.
     """
     cfg.validate(env_params)
+    std = action_std_of(policy, cfg)
+    rows = _collect_rows(
+        env_params, policy, cfg.speeds, np.tile(std, (len(cfg.speeds), 1)), cfg, max_rollouts
+    )
+    meta = _meta(env_params, cfg, source, std, [kept for _, kept, _ in rows], max(r for _, _, r in rows))
+    flat = {k: np.concatenate([row[k] for row, _, _ in rows]) for k in rows[0][0]}
+    return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
+
+
+def collect_each(
+    env_params: env_lib.EnvParams,
+    policies: networks.Policy | Sequence[networks.Policy],
+    cfg: CollectConfig,
+    source: dict | None = None,
+    max_rollouts: int = 1,
+    pad_to: int = 1,
+) -> list[Dataset]:
+    """One dataset per speed of cfg.speeds, speed i's that of collect(env_params, policies[i], cfg
+    with speeds (s_i,) and seed cfg.seed + i), from one rollout of every speed side by side.
+
+    policies: one per speed (stacked: networks.stack_policies), or one for all. The rollout's cost
+    on a GPU hardly depends on its robots, so a grid costs about what one speed does; pad_to
+    pads the grid (repeating its last speed) so that grids of up to pad_to speeds share a program."""
+    cfg.validate(env_params)
+    speeds = list(cfg.speeds)
+    shared = isinstance(policies, networks.Policy)
+    per_speed = [policies] * len(speeds) if shared else list(policies)
+    if len(per_speed) != len(speeds):
+        raise CollectionError(f"{len(per_speed)} policies for the {len(speeds)} speeds {speeds}")
+    stds = np.stack([action_std_of(p, cfg) for p in per_speed])
+    pad = max(int(pad_to), len(speeds)) - len(speeds)
+    speeds_padded, stds_padded = speeds + speeds[-1:] * pad, np.concatenate([stds, stds[-1:].repeat(pad, 0)])
+    if shared or len(speeds_padded) == 1:
+        policy = per_speed[0]
+    else:
+        policy = networks.stack_policies(per_speed + per_speed[-1:] * pad)
+    rows = _collect_rows(env_params, policy, speeds_padded, stds_padded, cfg, max_rollouts, len(speeds))
+    robots = len(speeds_padded) * cfg.envs_per_speed
+    out = []
+    for i, (s, (row, kept, rollouts)) in enumerate(zip(speeds, rows)):
+        alone = dataclasses.replace(cfg, speeds=(s,), seed=cfg.seed + i)
+        row = {**row, "episode": _as_alone(row["episode"], i, robots, cfg.envs_per_speed, cfg.steps)}
+        meta = _meta(env_params, alone, source, stds[i], [kept], rollouts)
+        out.append(make_dataset([meta], **row, source=np.zeros(len(row["obs"]), np.int32)))
+    return out
+
+
+def _collect_rows(env_params, policy, speeds, stds, cfg: CollectConfig, max_rollouts: int, real=None):
+    """Per speed of the first `real` of `speeds` (all by default): (its n tuples as arrays, how many
+    it kept, over how many rollouts). Speed i's keys come from cfg.seed + i; every rollout runs all
+    speeds, and a speed pools only the rollouts it needed."""
     if max_rollouts < 1:
         raise CollectionError(f"max_rollouts must be >= 1, got {max_rollouts}")
-    std = action_std_of(policy, cfg)
-    tasks = collection_tasks(env_params, cfg)
-    n, robots = cfg.tuples_per_speed, len(cfg.speeds) * cfg.envs_per_speed
-    rollouts, kept, key = [], np.zeros(len(cfg.speeds), np.int64), jax.random.PRNGKey(cfg.seed)
+    real = len(speeds) if real is None else real
+    n, envs, steps = cfg.tuples_per_speed, cfg.envs_per_speed, cfg.steps
+    robots = len(speeds) * envs
+    tasks = _tasks(env_params, speeds, envs, cfg.conditions)
+    keys = jp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(len(speeds))])
+    rollouts, kept = [], np.zeros((0, real), np.int64)
     # Without survived_only every state is kept, and validate() ensured one rollout visits n.
-    while len(rollouts) < max_rollouts and (not rollouts or (kept < n).any()):
+    while len(rollouts) < max_rollouts and (not rollouts or (kept.sum(0) < n).any()):
+        r = len(rollouts)
         out = jax.device_get(
             _collect(
                 env_lib.program_params(env_params),  # one compiled collection for every reward
                 policy,
                 tasks,
-                jp.asarray(std),
+                jp.asarray(stds, jp.float32),
                 jp.bool_(cfg.survived_only),
-                jax.random.fold_in(key, len(rollouts)) if rollouts else key,  # the first: as before pooling
-                cfg.envs_per_speed,
-                cfg.steps,
+                keys if r == 0 else jax.vmap(jax.random.fold_in, (0, None))(keys, r),
+                envs,
+                steps,
                 n,
             )
         )
-        kept += np.asarray(out.pop("kept_per_speed"))
+        kept = np.vstack([kept, np.asarray(out.pop("kept_per_speed"))[:real]])
         # Episode ids stay unique across rollouts: a robot ends at most `steps` episodes per rollout.
-        out["episode"] = out["episode"] + len(rollouts) * robots * (cfg.steps + 1)
+        out["episode"] = out["episode"] + r * robots * (steps + 1)
         rollouts.append(out)
-    short = {float(s): int(k) for s, k in zip(cfg.speeds, kept) if k < n}
+    total = kept.cumsum(0)
+    short = {float(s): int(t) for s, t in zip(speeds, total[-1]) if t < n}
     if short:
         raise CollectionError(
             f"too few kept tuples at speeds {short} (kept count each, over {len(rollouts)} rollout(s)) for "
             f"tuples_per_speed {n}: raise envs_per_speed, steps or max_rollouts, or set survived_only=False"
         )
-    out = rollouts[0] if len(rollouts) == 1 else _pool_survivors(rollouts, n, cfg.seed)
+    rows = []
+    for i in range(real):
+        used = int(np.argmax(total[:, i] >= n)) + 1
+        parts = [{k: v[i] for k, v in ro.items()} for ro in rollouts[:used]]
+        row = parts[0] if used == 1 else _pool_survivors(parts, n, cfg.seed + i)
+        rows.append((row, int(total[used - 1, i]), used))
+    return rows
+
+
+def _as_alone(episode, i: int, robots: int, envs: int, steps: int):
+    """Episode ids of speed i of a grid of `robots` robots, as a collection of that speed alone
+    (envs robots) names them: rollout, episodes the robot ended before, robot within its speed."""
+    rollout, rest = np.divmod(episode, robots * (steps + 1))
+    done, robot = np.divmod(rest, robots)
+    return rollout * envs * (steps + 1) + done * envs + (robot - i * envs)
+
+
+def _meta(env_params, cfg: CollectConfig, source, std, kept, rollouts) -> dict:
     meta = {
         **(source or {}),
         "obs_layout": OBS_LAYOUT,
         "obs_size": cm.OBS_SIZE,
         "mode": cfg.mode,
-        "action_std": std.tolist(),
+        "action_std": np.asarray(std).tolist(),
         "speeds": list(cfg.speeds),
         "tuples_per_speed": cfg.tuples_per_speed,
         "envs_per_speed": cfg.envs_per_speed,
         "steps": cfg.steps,
         "survived_only": cfg.survived_only,
         "seed": cfg.seed,
-        "kept_per_speed": kept.tolist(),
-        "rollouts": len(rollouts),
+        "kept_per_speed": list(kept),
+        "rollouts": rollouts,
         "env": dataclasses.asdict(env_params.cfg),
         # Only when set: the headers of unperturbed collections stay as they were.
         **({"conditions": list(cfg.conditions)} if cfg.conditions else {}),
     }
-    meta = json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
-    flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in out.items()}
-    return make_dataset([meta], **flat, source=np.zeros(len(flat["obs"]), np.int32))
+    return json.loads(json.dumps(meta))  # plain JSON values, as a loaded file has them
 
 
 def _pool_survivors(rollouts: list[dict], n: int, seed: int) -> dict:
-    """n tuples per speed drawn uniformly from the surviving ones the rollouts returned (each returns
-    all it kept up to n per speed), in (rollout, robot, step) order. Arrays: (speeds, n, ...) each.
-    Only survived_only collections need more than one rollout."""
-    joined = {k: np.concatenate([r[k] for r in rollouts], axis=1) for k in rollouts[0]}
-    keep = ~joined["episode_fell"]
+    """One speed's n tuples drawn uniformly from the surviving ones its rollouts returned (each
+    returns all it kept up to n), in (rollout, robot, step) order. Only survived_only collections
+    need more than one rollout."""
+    joined = {k: np.concatenate([r[k] for r in rollouts]) for k in rollouts[0]}
     rng = np.random.default_rng([seed, len(rollouts)])
-    index = np.stack([np.sort(rng.choice(np.flatnonzero(row), n, replace=False)) for row in keep])
-    return {
-        k: np.take_along_axis(v, index.reshape(index.shape + (1,) * (v.ndim - 2)), axis=1)
-        for k, v in joined.items()
-    }
+    index = np.sort(rng.choice(np.flatnonzero(~joined["episode_fell"]), n, replace=False))
+    return {k: v[index] for k, v in joined.items()}
 
 
 def _speed_set_axes(env_params: env_lib.EnvParams):
@@ -312,33 +384,37 @@ def _speed_set_axes(env_params: env_lib.EnvParams):
 
 @functools.partial(jax.jit, static_argnums=(6, 7, 8))
 def _collect(
-    env_params, policy, tasks, action_std, survived_only, key, envs_per_speed, steps, tuples_per_speed
+    env_params, policy, tasks, action_std, survived_only, keys, envs_per_speed, steps, tuples_per_speed
 ):
-    rollout = _rollout(env_params, policy, tasks, action_std, key, steps)
+    rollout = _rollout(env_params, policy, tasks, action_std, keys, envs_per_speed, steps)
     fell = _episode_fell(rollout.pop("done"), rollout.pop("fell"))
     keep = ~fell | ~survived_only  # traced, so both settings share one compile
     rollout["episode_fell"] = fell
-    num_speeds = tasks.speed.shape[0] // envs_per_speed
-    return _select_per_speed(
-        rollout, keep, jax.random.fold_in(key, 1), num_speeds, envs_per_speed, tuples_per_speed
-    )
+    select_keys = jax.vmap(jax.random.fold_in, (0, None))(keys, 1)
+    return _select_per_speed(rollout, keep, select_keys, keys.shape[0], envs_per_speed, tuples_per_speed)
 
 
-def _rollout(env_params, policy, tasks, action_std, key, steps):
-    """(steps, robots) records of the noisy expert in auto-resetting envs, one task per robot (tasks
-    are traced: perturbed and unperturbed collections share one compile)."""
+def _rollout(env_params, policy, tasks, action_std, keys, envs_per_speed, steps):
+    """(steps, robots) records of the noisy policy (a stack: one per speed) in auto-resetting envs,
+    one task per robot (tasks are traced: perturbed and unperturbed collections share one compile).
+    keys: one per speed; action_std: (speeds, action size)."""
     robot_speed = tasks.speed
     robots = robot_speed.shape[0]
     per_robot = env_params.replace(speed_set=robot_speed[:, None], speed_count=jp.ones(robots, jp.int32))
     axes = _speed_set_axes(env_params)
-    k_reset, k_noise = jax.random.split(key)
+    split = jax.vmap(jax.random.split, (0, None))
+    k_reset, k_noise = jp.swapaxes(split(keys, 2), 0, 1)
+    reset_keys = split(k_reset, envs_per_speed).reshape((robots,) + keys.shape[1:])
+    noise_keys = jp.swapaxes(split(k_noise, steps), 0, 1)  # (steps, speeds, key)
+    std = jp.repeat(action_std, envs_per_speed, axis=0)
     reset = jax.vmap(env_lib.reset, in_axes=(axes, 0, 0))
-    state = reset(per_robot, jax.random.split(k_reset, robots), tasks)
+    state = reset(per_robot, reset_keys, tasks)
     env_step = jax.vmap(env_lib.step_autoreset, in_axes=(axes, 0, 0))
+    normal = jax.vmap(lambda k: jax.random.normal(k, (envs_per_speed, ACTION_SIZE)))
 
     def one(state, k):
-        mean = policy.mean_action(state.obs)
-        nxt = env_step(per_robot, state, mean + action_std * jax.random.normal(k, mean.shape))
+        mean = networks.grouped_mean_action(policy, state.obs)
+        nxt = env_step(per_robot, state, mean + std * normal(k).reshape(mean.shape))
         # episodes_done counts this robot's finished episodes: (robot, count) names the episode.
         record = dict(
             obs=state.obs,
@@ -352,7 +428,7 @@ def _rollout(env_params, policy, tasks, action_std, key, steps):
         )
         return nxt, record
 
-    _, records = jax.lax.scan(one, state, jax.random.split(k_noise, steps))
+    _, records = jax.lax.scan(one, state, noise_keys)
     return records
 
 
@@ -369,8 +445,9 @@ def _episode_fell(done, fell):
     return out
 
 
-def _select_per_speed(records, keep, key, num_speeds, envs_per_speed, n):
-    """n kept tuples per speed, drawn uniformly without replacement, in (robot, step) order."""
+def _select_per_speed(records, keep, keys, num_speeds, envs_per_speed, n):
+    """n kept tuples per speed (speed i drawing with keys[i]), uniformly without replacement, in
+    (robot, step) order."""
     steps = keep.shape[0]
 
     def by_speed(x):  # (steps, robots, ...) -> (speeds, envs_per_speed * steps, ...), robot-major
@@ -378,7 +455,8 @@ def _select_per_speed(records, keep, key, num_speeds, envs_per_speed, n):
         return x.reshape((num_speeds, envs_per_speed * steps) + x.shape[2:])
 
     keep = by_speed(keep)
-    score = jp.where(keep, jax.random.uniform(key, keep.shape), 2.0)  # dropped tuples sort last
+    uniform = jax.vmap(lambda k: jax.random.uniform(k, keep.shape[1:]))(keys)
+    score = jp.where(keep, uniform, 2.0)  # dropped tuples sort last
     index = jp.sort(jp.argsort(score, axis=-1)[:, :n], axis=-1)
     take = lambda x: jp.take_along_axis(by_speed(x), index.reshape(index.shape + (1,) * (x.ndim - 2)), axis=1)  # noqa: E731
     out = {k: take(v) for k, v in records.items()}
@@ -437,14 +515,18 @@ def relabel(
     unless cfg.action_std says otherwise, under cfg.conditions), labelled with the guide's mean
     action. Its sources say whose states, whose labels, and the round."""
     visited = collect(env_params, learner, cfg, max_rollouts=max_rollouts)
-    marks = {
+    return relabelled(visited, guide, relabel_marks(cfg, round_index, states_of, labels_of))
+
+
+def relabel_marks(cfg: CollectConfig, round_index: int, states_of: dict | str, labels_of: dict | str) -> dict:
+    """What a relabelled set's sources add: whose states (visited how), whose labels, which round."""
+    return {
         "mode": "relabelled",
         "visit_mode": cfg.mode,
         "states_of": states_of,
         "labels_of": labels_of,
         "round": int(round_index),
     }
-    return relabelled(visited, guide, marks)
 
 
 def relabelled(states: Dataset, guide: networks.Policy, marks: dict) -> Dataset:

@@ -221,40 +221,78 @@ def collect_grid(
     action_std: float | None = None,
     source: dict | None = None,
 ) -> dass.Dataset:
-    """`keep` DASS tuples per speed, one dass.collect call per speed (one compiled program).
+    """`keep` DASS tuples per speed; speed i's are those of a collection of that speed alone with
+    seed + i. Up to SPEEDS_PER_CALL speeds roll out side by side in one call (one compiled program).
 
     policies: speed -> padded policy (several experts may cover one grid, e.g. in place at 0 m/s)."""
     if keep > c.per_call:
         raise ValueError(f"{keep} tuples per speed asked, the collection gives {c.per_call}")
     sets = []
-    for i, s in enumerate(speeds):
-        cfg = dass.CollectConfig(
-            speeds=(float(s),),
-            tuples_per_speed=c.per_call,
-            envs_per_speed=c.envs_per_speed,
-            steps=c.steps,
-            action_std=action_std,
-            survived_only=c.survived_only,
-            seed=seed + i,
+    for start, chunk in _chunks(speeds):
+        cfg = _grid_config(c, chunk, seed + start, survived_only=c.survived_only, action_std=action_std)
+        each = dass.collect_each(
+            env_params, [policies(s) for s in chunk], cfg, source, MAX_ROLLOUTS, _pad_to(speeds)
         )
-        data = dass.collect(env_params, policies(float(s)), cfg, source, max_rollouts=MAX_ROLLOUTS)
-        sets.append(dass.subset(data, keep, seed + i))
+        sets += [dass.subset(d, keep, seed + start + k) for k, d in enumerate(each)]
     return dass.union(sets)
+
+
+# A collection's cost on a GPU is its horizon, hardly its robots (100 control steps: 256 robots
+# 3.0 s on an H100, 1024 robots 3.9 s and 4096 robots 6.4 s on an H200; benchmarks/results/dass-*),
+# so a grid's speeds roll out together, this many per call (a grid of more speeds is padded to a
+# multiple of it: every grid but a single speed shares one program).
+SPEEDS_PER_CALL = 8
+
+
+def _chunks(speeds) -> list[tuple[int, tuple[float, ...]]]:
+    speeds = tuple(float(s) for s in speeds)
+    return [(i, speeds[i : i + SPEEDS_PER_CALL]) for i in range(0, len(speeds), SPEEDS_PER_CALL)]
+
+
+def _pad_to(speeds) -> int:
+    return 1 if len(speeds) == 1 else SPEEDS_PER_CALL
+
+
+def _grid_config(c: Collection, speeds, seed: int, **kw) -> dass.CollectConfig:
+    return dass.CollectConfig(
+        speeds=tuple(speeds),
+        tuples_per_speed=c.per_call,
+        envs_per_speed=c.envs_per_speed,
+        steps=c.steps,
+        seed=seed,
+        **kw,
+    )
 
 
 def episodes_at(env_params, policy, speeds, batch: int, steps: int, seed: int = 0) -> dict:
     """evaluate.run_episodes at the given speeds in fixed batches of `batch` robots (one program)."""
+    return episodes_at_many(env_params, [policy], speeds, batch, steps, seed)[0]
+
+
+def episodes_at_many(env_params, policies, speeds, batch: int, steps: int, seed: int = 0) -> list[dict]:
+    """episodes_at of each policy, the policies side by side in one run per batch (a stack): each
+    meets the same robots, so its episodes are those episodes_at gives it alone."""
+    groups = len(policies)
+    stacked = policies[0] if groups == 1 else networks.stack_policies(list(policies))
     speeds = np.asarray(speeds, np.float32)
     padded = np.resize(speeds, -(-len(speeds) // batch) * batch)
     parts = []
     for i in range(0, len(padded), batch):
-        tasks = eval_lib.condition_tasks(env_params, "no_noise", jp.asarray(padded[i : i + batch]))
-        parts.append(
-            eval_lib.run_episodes(env_params, policy, jax.random.PRNGKey(seed + i), batch, steps, tasks)
+        tasks = eval_lib.condition_tasks(
+            env_params, "no_noise", jp.asarray(np.tile(padded[i : i + batch], groups))
         )
-    joined = {k: np.concatenate([p[k] for p in parts], axis=1 if k == "foot_height" else 0) for k in parts[0]}
-    n = len(speeds)
-    return {k: (v[:, :n] if k == "foot_height" else v[:n]) for k, v in joined.items()}
+        ep = eval_lib.run_episodes(
+            env_params, stacked, jax.random.PRNGKey(seed + i), batch * groups, steps, tasks
+        )
+        parts.append(eval_lib.split_groups(ep, groups))
+    n, out = len(speeds), []
+    for g in range(groups):
+        mine = [part[g] for part in parts]
+        joined = {
+            k: np.concatenate([m[k] for m in mine], axis=1 if k == "foot_height" else 0) for k in mine[0]
+        }
+        out.append({k: (v[:, :n] if k == "foot_height" else v[:n]) for k, v in joined.items()})
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,10 +324,26 @@ def gait_measures(ep: dict) -> dict:
 
 
 def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: int = 0) -> dict:
-    r = eval_lib.robustness(
-        env_params, policy, jax.random.PRNGKey(7000 + seed), episodes, speeds=speeds, steps=steps
+    return robustness_rows(env_params, [policy], episodes, steps, [speeds], seed)[0]
+
+
+def robustness_rows(
+    env_params, policies, episodes: int, steps: int, speeds_each, seed: int = 0
+) -> list[dict]:
+    """robustness_row of each policy at its own speeds, all in one batched run (each row is the
+    one robustness_row gives that policy alone)."""
+    results = eval_lib.robustness_many(
+        env_params,
+        list(policies),
+        jax.random.PRNGKey(7000 + seed),
+        episodes,
+        steps=steps,
+        speeds_each=speeds_each,
     )
-    return {name: {"mean": v["mean"], "std": v["std"], "fall_rate": v["fall_rate"]} for name, v in r.items()}
+    return [
+        {name: {"mean": v["mean"], "std": v["std"], "fall_rate": v["fall_rate"]} for name, v in r.items()}
+        for r in results
+    ]
 
 
 def nearest_distance(states: np.ndarray, to: np.ndarray, chunk: int = 1024) -> np.ndarray:
@@ -402,23 +456,16 @@ def relabel_grid(
     states_of: str,
     conditions: tuple[str, ...] = (),
 ) -> dass.Dataset:
-    """One round: `keep` of the learner's states per speed, labelled by that speed's guide (one
-    dass.relabel per speed at the collection's shape, so guide collection and rounds share a program)."""
-    c, sets = r.collection, []
-    for i, s in enumerate(speeds):
-        cfg = dass.CollectConfig(
-            speeds=(float(s),),
-            tuples_per_speed=c.per_call,
-            envs_per_speed=c.envs_per_speed,
-            steps=c.steps,
-            survived_only=False,
-            conditions=conditions,
-            seed=seed + i,
-        )
-        data = dass.relabel(
-            r.env_params, learner, r.guides(float(s)), cfg, round_index, states_of, r.names(float(s))
-        )
-        sets.append(dass.subset(data, keep, seed + i))
+    """One round: `keep` of the learner's states per speed, labelled by that speed's guide (the
+    learner's states at every speed of the grid from one rollout, as collect_grid's)."""
+    sets = []
+    for start, chunk in _chunks(speeds):
+        cfg = _grid_config(r.collection, chunk, seed + start, survived_only=False, conditions=conditions)
+        visited = dass.collect_each(r.env_params, learner, cfg, pad_to=_pad_to(speeds))
+        for k, (s, states) in enumerate(zip(chunk, visited)):
+            marks = dass.relabel_marks(cfg, round_index, states_of, r.names(s))
+            data = dass.relabelled(states, r.guides(s), marks)
+            sets.append(dass.subset(data, keep, seed + start + k))
     return dass.union(sets)
 
 

@@ -178,18 +178,25 @@ def robustness_many(
     seeds: int = 1,
     speeds=None,
     steps: int = 400,
+    speeds_each=None,
 ) -> list[dict]:
     """robustness() of several policies (of one depth, any widths) in one batched run; each policy
-    meets the same robots, so its result is the one robustness() gives it alone."""
+    meets the same robots, so its result is the one robustness() gives it alone. speeds_each: one
+    speed set per policy, in place of `speeds` for all."""
     names = list(ROBUSTNESS_CONDITIONS)
     seed_keys = jax.random.split(key, seeds + 1)
     k_run = seed_keys[0]
-    speed_batches = [_robustness_speeds(env_params, k, episodes, speeds) for k in seed_keys[1:]]
-    tasks = [condition_tasks(env_params, name, jp.concatenate(speed_batches)) for name in names]
-    tasks = jax.tree.map(lambda *xs: jp.concatenate(xs), *tasks)
+    speed_sets = [speeds] * len(policies) if speeds_each is None else list(speeds_each)
+    if len(speed_sets) != len(policies):
+        raise ValueError(f"{len(speed_sets)} speed sets for {len(policies)} policies")
+
+    def tasks_at(speeds):  # every condition for each seed's batch of episodes at these speeds
+        batches = jp.concatenate([_robustness_speeds(env_params, k, episodes, speeds) for k in seed_keys[1:]])
+        return [condition_tasks(env_params, name, batches) for name in names]
+
+    tasks = jax.tree.map(lambda *xs: jp.concatenate(xs), *[t for s in speed_sets for t in tasks_at(s)])
     per_policy = episodes * seeds * len(names)
     stacked = policies[0] if len(policies) == 1 else networks.stack_policies(policies)
-    tasks = jax.tree.map(lambda x: jp.concatenate([x] * len(policies)), tasks)
     ep = run_episodes(env_params, stacked, k_run, per_policy * len(policies), steps=steps, tasks=tasks)
     results = []
     for group in split_groups(ep, len(policies)):

@@ -7,9 +7,11 @@ stepping where fine-tuning forgets?); speed tracking of C, D, D_sparse and the s
 F over the grid; states of the deterministic expert, B, D and E at 0 m/s (Figs. 5 and 6).
 
 Each measure is kept in OUT/measures/ under a key of the policy file and the evaluation settings
-(Measures.key), so it stays valid whatever else in the run changes. The report (longer than one
-device call at the gpu preset) stops after the measure in which its sitting's time budget ran out
-and the next sitting goes on from there; --measure-finished fills the store ahead, on whichever
+(Measures.key), so it stays valid whatever else in the run changes. The policies missing a measure
+are measured side by side, one stacked run for all of them: on an H100 a physics step of 1024
+robots takes 2.3 ms against 2.0 ms for 256 (benchmarks/results/physics-*, dass-*), and each policy
+meets the robots it would meet alone. The report stops after
+the measures in which its sitting's time budget ran out and the next sitting goes on from there; --measure-finished fills the store ahead, on whichever
 machine is free, as each policy's stage finishes, and writes their report into
 OUT/report-finished.
 """
@@ -34,6 +36,7 @@ from dass_mjx.stages import measures_of
 if TYPE_CHECKING:
     from dass_mjx.pipeline import Pipeline
 
+KINDS = ("robustness", "stepping", "tracking", "apex", "states")  # the measures, in the order taken
 MEASURES = "measures"  # the folder of the run that keeps each policy's measures
 INTERIM = "report-finished"  # the folder of the run where --measure-finished reports the finished policies
 ANGVEL = cm.OBS_SLICES["pelvis_ang_vel"]  # of the observation: the pelvis angular velocity (figure)
@@ -69,56 +72,78 @@ class Measures:
     def kept(self, kind: str, ref: str, suffix: str, compute: Callable, save: Callable, load: Callable):
         """One measure of one policy: computed and saved unless kept, then read back from its file
         (so every sitting sees the same values). A sitting whose budget is spent ends after it."""
-        path = self.path(kind, ref, suffix)
-        if not path.is_file():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            value, partial = compute(), path.with_suffix(".tmp" + suffix)
-            save(partial, value)  # a sitting killed mid-write leaves no measure under the final name
-            partial.rename(path)
-            self.run.log(f"[measures] {path.name} ({provenance.device_description()})")
-            self.run.stop_if_spent(f"time budget reached after the measure {path.name}")
-        return load(path)
-
-    def measured(self, kind: str, ref: str, measure: Callable[[], dict]) -> dict:
-        """A JSON measure, stored with the device that measured it."""
-
-        def save(path, v):
-            path.write_text(
-                json.dumps({"device": provenance.device_description(), "value": v}, default=_plain)
+        if not self.path(kind, ref, suffix).is_file():
+            self.store(kind, ref, suffix, compute(), save)
+            self.run.stop_if_spent(
+                f"time budget reached after the measure {self.path(kind, ref, suffix).name}"
             )
+        return load(self.path(kind, ref, suffix))
 
-        kept = self.kept(kind, ref, ".json", measure, save, lambda path: json.loads(path.read_text()))
+    def store(self, kind: str, ref: str, suffix: str, value, save: Callable) -> None:
+        path = self.path(kind, ref, suffix)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(".tmp" + suffix)
+        save(partial, value)  # a sitting killed mid-write leaves no measure under the final name
+        partial.rename(path)
+        self.run.log(f"[measures] {path.name} ({provenance.device_description()})")
+
+    @staticmethod
+    def save_json(path: Path, value) -> None:
+        path.write_text(
+            json.dumps({"device": provenance.device_description(), "value": value}, default=_plain)
+        )
+
+    def load_json(self, path: Path):
+        """A JSON measure's value; the device that measured it joins the report's devices."""
+        kept = json.loads(path.read_text())
         self.devices.add(kept["device"])
         return kept["value"]
 
+    def measured(self, kind: str, refs, measure: Callable[[list[str]], list]) -> dict:
+        """{ref: value} of a JSON measure: those not kept yet measured now by one call of measure
+        (all of them side by side, one batched run), each stored with the device that measured it."""
+        missing = [r for r in refs if not self.path(kind, r, ".json").is_file()]
+        if missing:
+            for r, v in zip(missing, measure(missing), strict=True):
+                self.store(kind, r, ".json", v, self.save_json)
+            self.run.stop_if_spent(f"time budget reached after the {kind} measures of {missing}")
+        return {r: self.load_json(self.path(kind, r, ".json")) for r in refs}
+
     def of(self, refs) -> dict:
         """{kind: {ref: value}}: the report's measures of each policy in refs (those not kept yet
-        are measured now)."""
+        are measured now, each kind's policies side by side in one batched run)."""
         run, p = self.run, self.run.p
         batch = 4 * p.eval_episodes  # robustness runs 4 conditions x episodes robots: one program for all
         grid = np.repeat(np.asarray(run.grid, np.float32), p.eval_episodes)
-        at = lambda r, speeds: design.episodes_at(run.probe, run.padded(r), speeds, batch, p.eval_steps)  # noqa: E731
-        gait = lambda r, speeds: design.gait_measures(at(r, speeds))  # noqa: E731
-        deterministic = lambda r: run.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
-        by_kind = {
-            "robustness": lambda r: self.measured(
-                "robustness",
-                r,
-                lambda: design.robustness_row(
-                    run.probe, run.padded(r), p.eval_episodes, p.eval_steps, run.speeds_of(r)
-                ),
+        padded = lambda rs: [run.padded(r) for r in rs]  # noqa: E731
+        at = lambda rs, speeds: design.episodes_at_many(run.probe, padded(rs), speeds, batch, p.eval_steps)  # noqa: E731
+        wanted = {kind: [r for r in refs if kind in measures_of(r)] for kind in KINDS}
+        # Tracking and the apex are read from the same episodes over the grid: one run for both.
+        unkept = lambda kind: [r for r in wanted[kind] if not self.path(kind, r, ".json").is_file()]  # noqa: E731
+        on_grid = list(dict.fromkeys(unkept("tracking") + unkept("apex")))
+        grid_runs = {}
+
+        def over_grid(rs):
+            if not grid_runs:
+                grid_runs.update(zip(on_grid, at(on_grid, grid)))
+            return [grid_runs[r] for r in rs]
+
+        measure = {
+            "robustness": lambda rs: design.robustness_rows(
+                run.probe, padded(rs), p.eval_episodes, p.eval_steps, [run.speeds_of(r) for r in rs]
             ),
-            "stepping": lambda r: self.measured("stepping", r, lambda: gait(r, np.zeros(batch))),
-            "tracking": lambda r: self.measured("tracking", r, lambda: eval_lib.per_speed(at(r, grid))),
-            "apex": lambda r: self.measured("apex", r, lambda: gait(r, grid))["foot_lift_per_cycle_m"],
-            "states": lambda r: self.kept(
-                "states", r, ".npz", lambda: deterministic(r), dass.save_dataset, dass.load_dataset
-            ),
+            "stepping": lambda rs: [design.gait_measures(e) for e in at(rs, np.zeros(batch))],
+            "tracking": lambda rs: [eval_lib.per_speed(e) for e in over_grid(rs)],
+            "apex": lambda rs: [design.gait_measures(e)["foot_lift_per_cycle_m"] for e in over_grid(rs)],
         }
-        m = {kind: {} for kind in by_kind}
-        for r in refs:
-            for kind in measures_of(r):
-                m[kind][r] = by_kind[kind](r)
+        m = {kind: self.measured(kind, wanted[kind], measure[kind]) for kind in measure}
+        deterministic = lambda r: run.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731
+        m["states"] = {
+            r: self.kept(
+                "states", r, ".npz", lambda r=r: deterministic(r), dass.save_dataset, dass.load_dataset
+            )
+            for r in wanted["states"]
+        }
         return m
 
 

@@ -14,7 +14,7 @@ import pytest
 from npz_edit import rewrite
 
 import cassie_model as cm
-from dass_mjx import dass, networks, supervised
+from dass_mjx import dass, design, networks, supervised
 from dass_mjx import env as E
 from dass_mjx import evaluate as ev
 
@@ -134,11 +134,33 @@ def test_too_few_survivors_are_pooled_over_more_rollouts(params, policy):
         dass.collect(params, policy, shaky, max_rollouts=0)
 
 
+def test_speeds_rolled_out_side_by_side_give_each_speed_its_own_collection(params, policy):
+    # One policy per speed (a stack), the grid padded to 3 speeds: speed i's tuples are those of a
+    # collection of that speed alone with seed + i, so batching the grid changes no dataset.
+    other = policy.replace(actor=jax.tree.map(lambda w: -0.5 * w, policy.actor))
+    each = dass.collect_each(params, [policy, other], COLLECT, {"expert": "e"}, pad_to=3)
+    assert len(each) == len(SPEEDS)
+    for i, (speed, p) in enumerate(zip(SPEEDS, (policy, other))):
+        alone = dass.collect(
+            params, p, dataclasses.replace(COLLECT, speeds=(speed,), seed=COLLECT.seed + i), {"expert": "e"}
+        )
+        assert each[i].sources == alone.sources and each[i].sources[0]["seed"] == COLLECT.seed + i
+        for name in ("speed", "phase", "step", "episode", "episode_fell"):
+            np.testing.assert_array_equal(getattr(each[i], name), getattr(alone, name))
+        np.testing.assert_allclose(each[i].obs, alone.obs, atol=1e-4)
+        np.testing.assert_allclose(each[i].action, alone.action, atol=1e-4)
+        np.testing.assert_allclose(supervised.predict(p, each[i].obs), each[i].action, atol=1e-5)
+    assert not np.allclose(each[0].action, each[1].action, atol=1e-3)  # each speed acted with its own policy
+    with pytest.raises(dass.CollectionError, match="1 policies for the 2 speeds"):
+        dass.collect_each(params, [policy], COLLECT)
+
+
 def test_selection_takes_n_kept_tuples_per_speed_in_robot_step_order():
     steps, speeds, envs = 5, 2, 3
     ids = jp.arange(steps * speeds * envs).reshape(steps, speeds * envs)  # (step, robot)
     keep = (ids % 3) != 0
-    out = dass._select_per_speed({"id": ids}, keep, jax.random.PRNGKey(0), speeds, envs, 4)
+    keys = jax.random.split(jax.random.PRNGKey(0), speeds)
+    out = dass._select_per_speed({"id": ids}, keep, keys, speeds, envs, 4)
     chosen, kept = np.asarray(out["id"]), np.asarray(ids)[np.asarray(keep)]
     assert chosen.shape == (speeds, 4) and np.isin(chosen, kept).all()
     robots = chosen % (speeds * envs)
@@ -371,6 +393,26 @@ def test_stacked_policies_meet_the_same_robots_as_each_alone(tmp_path, params, p
             assert both[name]["fall_rate"] == alone[name]["fall_rate"]
     # different policies do differ on those robots (the stack is not one policy twice)
     assert together[0]["no_noise"]["seed_means"] != together[1]["no_noise"]["seed_means"]
+    # each at its own speeds (the report's robustness rows of every policy in one run)
+    own = dict(episodes=1, seeds=2, steps=4)
+    each = ev.robustness_many(params, [policy, narrow], key, speeds_each=[(0.4,), (0.2,)], **own)
+    alone = ev.robustness(params, narrow, key, speeds=(0.2,), **own)
+    for name in ev.ROBUSTNESS_CONDITIONS:
+        np.testing.assert_allclose(
+            each[1][name]["seed_means"], alone[name]["seed_means"], rtol=1e-4, atol=1e-5
+        )
+    assert (
+        each[0] == together[0] and each[1]["no_noise"]["seed_means"] != together[1]["no_noise"]["seed_means"]
+    )
+    # episodes over a speed list, both policies side by side in each batch (the report's grid runs)
+    speeds = [0.4, 0.2, 0.4]
+    both = design.episodes_at_many(params, [policy, narrow], speeds, batch=8, steps=4)
+    for p, got in zip((policy, narrow), both):
+        want = design.episodes_at(params, p, speeds, batch=8, steps=4)
+        assert set(got) == set(want) and got["foot_height"].shape == (4, 3, 2)
+        np.testing.assert_array_equal(got["speed_command"], np.float32(speeds))
+        for k in ("cumulative_reward", "mean_speed", "foot_height"):
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="depths"):
         networks.stack_policies(
             [policy, networks.Policy(actor, policy.normalizer, policy.log_std, (8, 8, 8))]

@@ -283,29 +283,38 @@ def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_on
     (tmp_path / "A" / "policy.npz").write_bytes(b"policy one")
     calls = []
 
-    def measure():
-        calls.append(1)
-        return {"mean": np.float32(0.25 * len(calls)), "per_speed": {0.4: np.arange(2)}}
+    def measure(refs):  # every policy not kept yet, in one call (one batched run)
+        calls.append(list(refs))
+        return [{"mean": np.float32(0.25 * len(calls)), "per_speed": {0.4: np.arange(2)}} for _ in refs]
 
     pipe.deadline = time.perf_counter() - 1.0  # spent
-    with pytest.raises(pipeline.SittingOver, match="after the measure robustness-A-"):
-        pipe.measures.measured("robustness", "A", measure)
+    with pytest.raises(pipeline.SittingOver, match=r"after the robustness measures of \['A'\]"):
+        pipe.measures.measured("robustness", ["A"], measure)
     pipe.deadline = None  # the next sitting
-    got = pipe.measures.measured("robustness", "A", measure)
-    assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and len(calls) == 1  # kept, not measured again
+    got = pipe.measures.measured("robustness", ["A"], measure)["A"]
+    assert got == {"mean": 0.25, "per_speed": {"0.4": [0, 1]}} and calls == [
+        ["A"]
+    ]  # kept, not measured again
     stored = json.loads(next((tmp_path / "measures").glob("robustness-A-*.json")).read_text())
     assert (
         stored["value"] == got
         and stored["device"].startswith("CPU")
         and pipe.measures.devices == {stored["device"]}
     )
-    assert pipe.measures.measured("stepping", "A", measure) == {
+    assert pipe.measures.measured("stepping", ["A"], measure)["A"] == {
         "mean": 0.5,
         "per_speed": {"0.4": [0, 1]},
     }  # another kind
-    (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again
-    assert pipe.measures.measured("robustness", "A", measure)["mean"] == 0.75 and len(calls) == 3
-    assert len(list((tmp_path / "measures").glob("*.json"))) == 3 and not list(
+    (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again, B new: both in one call
+    (tmp_path / "B").mkdir()
+    (tmp_path / "B" / "policy.npz").write_bytes(b"policy B")
+    both = pipe.measures.measured("robustness", ["A", "B"], measure)
+    assert calls[-1] == ["A", "B"] and both["A"]["mean"] == both["B"]["mean"] == 0.75
+    (tmp_path / "B" / "policy.npz").write_bytes(b"policy B, again")  # only B is measured again
+    assert pipe.measures.measured("robustness", ["A", "B"], measure)["A"]["mean"] == 0.75 and calls[-1] == [
+        "B"
+    ]
+    assert len(list((tmp_path / "measures").glob("*.json"))) == 5 and not list(
         (tmp_path / "measures").glob("*.tmp*")
     )
 
@@ -335,9 +344,8 @@ def test_measure_keeps_each_measure_of_a_policy_and_reads_them_back_without_simu
     def no_simulation(*_, **__):
         raise AssertionError("a kept measure was simulated again")
 
-    monkeypatch.setattr(design, "robustness_row", no_simulation)
-    monkeypatch.setattr(design, "episodes_at", no_simulation)
-    monkeypatch.setattr(design, "collect_grid", no_simulation)
+    for name in ("robustness_rows", "episodes_at_many", "collect_grid"):
+        monkeypatch.setattr(design, name, no_simulation)
     again = pipe.measures.of(["expert:in_place"])
     assert again["robustness"] == first["robustness"] and again["stepping"] == first["stepping"]
     assert np.array_equal(again["states"]["expert:in_place"].obs, states.obs)
@@ -557,8 +565,13 @@ def _stub_episodes(probe, policy, speeds, batch, steps, seed=0):
     }
 
 
-def _stub_robustness(probe, policy, episodes, steps, speeds, seed=0):
-    return {c: {"mean": 0.9 * steps, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+def _stub_episodes_many(probe, policies, speeds, batch, steps, seed=0):
+    return [_stub_episodes(probe, p, speeds, batch, steps, seed) for p in policies]
+
+
+def _stub_robustness(probe, policies, episodes, steps, speeds_each, seed=0):
+    row = {c: {"mean": 0.9 * steps, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+    return [row for _ in policies]
 
 
 def _no_simulation(*_, **__):
@@ -568,8 +581,8 @@ def _no_simulation(*_, **__):
 NO_SIMULATION = [
     (design, "collect_grid"),
     (design, "design_iteration"),
-    (design, "episodes_at"),
-    (design, "robustness_row"),
+    (design, "episodes_at_many"),
+    (design, "robustness_rows"),
     (supervised, "train_on_dataset"),
 ]
 
@@ -584,8 +597,8 @@ def tiny_run(tmp_path_factory) -> Path:
         for name, stub in (
             ("collect_grid", _stub_collect),
             ("design_iteration", _stub_design_iteration),
-            ("episodes_at", _stub_episodes),
-            ("robustness_row", _stub_robustness),
+            ("episodes_at_many", _stub_episodes_many),
+            ("robustness_rows", _stub_robustness),
         ):
             mp.setattr(design, name, stub)
         summary = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None).run()
