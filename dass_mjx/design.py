@@ -222,7 +222,7 @@ def collect_grid(
     source: dict | None = None,
 ) -> dass.Dataset:
     """`keep` DASS tuples per speed; speed i's are those of a collection of that speed alone with
-    seed + i. Up to SPEEDS_PER_CALL speeds roll out side by side in one call (one compiled program).
+    seed + i. On an accelerator up to SPEEDS_PER_CALL speeds roll out side by side in one call.
 
     policies: speed -> padded policy (several experts may cover one grid, e.g. in place at 0 m/s)."""
     if keep > c.per_call:
@@ -239,18 +239,30 @@ def collect_grid(
 
 # A collection's cost on a GPU is its horizon, hardly its robots (100 control steps: 256 robots
 # 3.0 s on an H100, 1024 robots 3.9 s and 4096 robots 6.4 s on an H200; benchmarks/results/dass-*),
-# so a grid's speeds roll out together, this many per call (a grid of more speeds is padded to a
-# multiple of it: every grid but a single speed shares one program).
+# so there a grid's speeds roll out together, this many per call, a grid of more speeds padded to
+# a multiple of it (every grid but a single speed then shares one program). A CPU pays for every
+# robot: side by side runs about as long there (1.2x faster and 0.94x in one run on 2 cores:
+# benchmarks/results/side-by-side-cpu.json) and adds a program to compile, so there each speed
+# has its call. Neither changes a tuple.
 SPEEDS_PER_CALL = 8
 
 
+def side_by_side() -> bool:
+    """Whether collections and evaluations of several speeds or policies share one run here."""
+    return jax.default_backend() != "cpu"
+
+
+def speeds_per_call() -> int:
+    return SPEEDS_PER_CALL if side_by_side() else 1
+
+
 def _chunks(speeds) -> list[tuple[int, tuple[float, ...]]]:
-    speeds = tuple(float(s) for s in speeds)
-    return [(i, speeds[i : i + SPEEDS_PER_CALL]) for i in range(0, len(speeds), SPEEDS_PER_CALL)]
+    speeds, n = tuple(float(s) for s in speeds), speeds_per_call()
+    return [(i, speeds[i : i + n]) for i in range(0, len(speeds), n)]
 
 
 def _pad_to(speeds) -> int:
-    return 1 if len(speeds) == 1 else SPEEDS_PER_CALL
+    return 1 if len(speeds) == 1 else speeds_per_call()
 
 
 def _grid_config(c: Collection, speeds, seed: int, **kw) -> dass.CollectConfig:
@@ -269,9 +281,13 @@ def episodes_at(env_params, policy, speeds, batch: int, steps: int, seed: int = 
     return episodes_at_many(env_params, [policy], speeds, batch, steps, seed)[0]
 
 
-def episodes_at_many(env_params, policies, speeds, batch: int, steps: int, seed: int = 0) -> list[dict]:
-    """episodes_at of each policy, the policies side by side in one run per batch (a stack): each
-    meets the same robots, so its episodes are those episodes_at gives it alone."""
+def episodes_at_many(
+    env_params, policies, speeds, batch: int, steps: int, seed: int = 0, stacked: bool | None = None
+) -> list[dict]:
+    """episodes_at of each policy; stacked (default: side_by_side()), the policies side by side in
+    one run per batch: each meets the same robots, so its episodes are those it gets alone."""
+    if len(policies) > 1 and not (side_by_side() if stacked is None else stacked):
+        return [episodes_at_many(env_params, [q], speeds, batch, steps, seed)[0] for q in policies]
     groups = len(policies)
     stacked = policies[0] if groups == 1 else networks.stack_policies(list(policies))
     speeds = np.asarray(speeds, np.float32)
@@ -330,8 +346,13 @@ def robustness_row(env_params, policy, episodes: int, steps: int, speeds, seed: 
 def robustness_rows(
     env_params, policies, episodes: int, steps: int, speeds_each, seed: int = 0
 ) -> list[dict]:
-    """robustness_row of each policy at its own speeds, all in one batched run (each row is the
-    one robustness_row gives that policy alone)."""
+    """robustness_row of each policy at its own speeds, where side_by_side() all in one batched run
+    (each row is the one robustness_row gives that policy alone)."""
+    if len(policies) > 1 and not side_by_side():
+        return [
+            robustness_rows(env_params, [q], episodes, steps, [s], seed)[0]
+            for q, s in zip(policies, speeds_each)
+        ]
     results = eval_lib.robustness_many(
         env_params,
         list(policies),

@@ -406,7 +406,7 @@ def test_stacked_policies_meet_the_same_robots_as_each_alone(tmp_path, params, p
     )
     # episodes over a speed list, both policies side by side in each batch (the report's grid runs)
     speeds = [0.4, 0.2, 0.4]
-    both = design.episodes_at_many(params, [policy, narrow], speeds, batch=8, steps=4)
+    both = design.episodes_at_many(params, [policy, narrow], speeds, batch=8, steps=4, stacked=True)
     for p, got in zip((policy, narrow), both):
         want = design.episodes_at(params, p, speeds, batch=8, steps=4)
         assert set(got) == set(want) and got["foot_height"].shape == (4, 3, 2)
