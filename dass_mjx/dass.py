@@ -2,6 +2,7 @@
 
     data = collect(env_params, expert, CollectConfig(speeds=(0.0,), tuples_per_speed=600), source=...)
     save_dataset("in_place.npz", data); data = load_dataset("in_place.npz")
+    sets = collect_each(env_params, [backward, forward], cfg)  # a dataset per speed, side by side
     both = union([forward, backward])            # distillation = union, provenance kept per tuple
     train, val = split(both, num_validation=300, seed=0)
     dass = to_dass_data(train)                   # what ppo's fused PPO+DASS update consumes

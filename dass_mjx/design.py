@@ -8,7 +8,8 @@
   fine-tuning baseline, the previous policy continued on the new reward without DASS.
 - Shared shapes: every policy is evaluated and collected from in one env (`probe_env`) and
   zero-padded to one hidden size (`networks.pad_policy`, exact for ReLU MLPs), so one compiled rollout
-  program serves every policy of every size. MJX programs take minutes to compile on a CPU.
+  program serves every policy of every size. MJX programs take minutes to compile on a CPU. On an
+  accelerator the speeds of a grid and the policies of a report run side by side (`side_by_side`).
 - Measures and figures: stepping (foot lift per gait cycle), pelvis angular velocity, phase
   portraits, foot apex, speed tracking.
 
