@@ -11,7 +11,9 @@ phase fills it, the warm phase runs the same stages again into a new folder. Sta
 the in-place expert, not part of B's design iteration) is copied from the shipped run
 (docs/pipeline-<preset>/A) where there is one, else run and timed apart. Per phase: process start
 to B done, each stage's wall time (its stage.json), and the PPO run's compile, training and
-evaluation totals (its metrics.jsonl); the guide's collection is B_rl's wall time less its PPO run.
+evaluation totals (its metrics.jsonl); the guide's collection is B_rl's wall time less its PPO run,
+of which guide_set_s the guide set itself; and each program's trace, lowering and compile (or
+cache load) seconds (common.CompileLog), which say where a warm start's host time goes.
 Writes benchmarks/results/design-iteration-<device>.json. Where one process may not run both
 phases (a device call limit), run them as two sittings on one kept cache:
 
@@ -89,12 +91,29 @@ def ppo_totals(run_dir: Path) -> dict:
     return {k: last.get(k) for k in ("iteration", "compile_s", "train_s", "eval_s_total", "wall_s")}
 
 
+def timing_guides(pipeline, seconds: dict) -> None:
+    """Pipeline.stage_guide timed per stage folder: the guide's collection (or load) and its save."""
+    original = pipeline.Pipeline.stage_guide
+
+    def timed(stage_dir, make_guide):
+        start = time.perf_counter()
+        guide = original(stage_dir, make_guide)
+        seconds[Path(stage_dir).name] = time.perf_counter() - start
+        return guide
+
+    pipeline.Pipeline.stage_guide = staticmethod(timed)
+
+
 def phase(args) -> dict:
+    from benchmarks import common
     from experiments import setup_jax
 
+    programs = common.compile_log()  # every program's trace, lowering and compile (or cache load)
     setup_jax()
     from dass_mjx import pipeline
 
+    guide_s: dict = {}
+    timing_guides(pipeline, guide_s)
     preset, out = preset_of(args), args.out
     shipped = Path(__file__).resolve().parent.parent / "docs" / f"pipeline-{base_preset(preset)}" / "A"
     if shipped.is_dir():  # found done by the pipeline if its config still matches, else run again
@@ -118,6 +137,8 @@ def phase(args) -> dict:
         "design_iteration_s": iteration_s,
         "parts": {
             "guide_collection_s": stages["B_rl"]["wall_s"] - ppo["wall_s"],
+            # of which the guide set itself (collected and saved); the rest is the stage's own work
+            "guide_set_s": guide_s.get("B_rl"),
             "ppo_s": ppo["wall_s"],
             # env construction, the initial state and its compile, before the first iteration
             "ppo_setup_s": ppo["wall_s"] - ppo["compile_s"] - ppo["train_s"] - ppo["eval_s_total"],
@@ -127,6 +148,7 @@ def phase(args) -> dict:
             "ppo_iterations": ppo["iteration"],
             "compression_s": stages["B"]["wall_s"],
         },
+        "programs": programs.summary(),
     }
 
 

@@ -384,7 +384,10 @@ def test_design_iteration_times_a_cold_and_a_warm_guided_iteration(tmp_path, mon
         assert not stages["B_rl"]["skipped"] and not stages["B"]["skipped"]
         assert parts["ppo_iterations"] == PRESETS["cpu-smoke"].iterations
         assert 0 < parts["ppo_s"] < stages["B_rl"]["wall_s"] and parts["guide_collection_s"] > 0
-        assert parts["ppo_setup_s"] > 0
+        assert parts["ppo_setup_s"] > 0 and 0 < parts["guide_set_s"] < parts["guide_collection_s"]
+        assert r["programs"] and all(
+            p["trace_s"] >= 0 and p["compile_s"] >= 0 for p in r["programs"].values()
+        )
         assert r["design_iteration_s"] == pytest.approx(stages["B_rl"]["wall_s"] + stages["B"]["wall_s"])
         assert r["since_process_start_s"] > r["design_iteration_s"]
     assert warm["parts"]["ppo_compile_s"] < cold["parts"]["ppo_compile_s"]

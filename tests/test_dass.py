@@ -134,22 +134,35 @@ def test_too_few_survivors_are_pooled_over_more_rollouts(params, policy):
         dass.collect(params, policy, shaky, max_rollouts=0)
 
 
-def test_speeds_rolled_out_side_by_side_give_each_speed_its_own_collection(params, policy):
-    # One policy per speed (a stack), the grid padded to 3 speeds: speed i's tuples are those of a
-    # collection of that speed alone with seed + i, so batching the grid changes no dataset.
+def test_a_speeds_tuples_depend_on_its_seed_alone_so_speeds_can_roll_out_side_by_side(params, policy):
+    """Speed i of a grid draws from seed + i only: the same speed at another place in a grid of
+    other speeds, with the seed that gives it the same key, has the same tuples. So a grid rolled
+    out side by side, one policy per speed (a stack, padded to 3 speeds), gives each speed what its
+    own policy's collection gives it (one new program: the stack; the grids share the fixtures')."""
+    grid = dass.collect(params, policy, COLLECT)
+    moved = dass.collect(
+        params, policy, dataclasses.replace(COLLECT, speeds=SPEEDS[::-1], seed=COLLECT.seed + 1)
+    )
+    at = lambda d, s: d.take(np.flatnonzero(np.isclose(d.speed, s)))  # noqa: E731
+    np.testing.assert_array_equal(at(moved, SPEEDS[1]).obs, at(grid, SPEEDS[1]).obs)
+    assert not np.array_equal(at(moved, SPEEDS[0]).obs, at(grid, SPEEDS[0]).obs)  # its key moved
+
     other = policy.replace(actor=jax.tree.map(lambda w: -0.5 * w, policy.actor))
     each = dass.collect_each(params, [policy, other], COLLECT, {"expert": "e"}, pad_to=3)
     assert len(each) == len(SPEEDS)
     for i, (speed, p) in enumerate(zip(SPEEDS, (policy, other))):
-        alone = dass.collect(
-            params, p, dataclasses.replace(COLLECT, speeds=(speed,), seed=COLLECT.seed + i), {"expert": "e"}
-        )
-        assert each[i].sources == alone.sources and each[i].sources[0]["seed"] == COLLECT.seed + i
-        for name in ("speed", "phase", "step", "episode", "episode_fell"):
-            np.testing.assert_array_equal(getattr(each[i], name), getattr(alone, name))
-        np.testing.assert_allclose(each[i].obs, alone.obs, atol=1e-4)
-        np.testing.assert_allclose(each[i].action, alone.action, atol=1e-4)
+        own = at(dass.collect(params, p, COLLECT), speed)
+        meta = each[i].sources[0]
+        assert meta["seed"] == COLLECT.seed + i and meta["speeds"] == [speed] and meta["expert"] == "e"
+        assert meta["kept_per_speed"] == [COLLECT.envs_per_speed * COLLECT.steps] and meta["rollouts"] == 1
+        for name in ("speed", "phase", "step", "episode_fell"):
+            np.testing.assert_array_equal(getattr(each[i], name), getattr(own, name))
+        np.testing.assert_allclose(each[i].obs, own.obs, atol=1e-4)
+        np.testing.assert_allclose(each[i].action, own.action, atol=1e-4)
         np.testing.assert_allclose(supervised.predict(p, each[i].obs), each[i].action, atol=1e-5)
+        # episode ids as a collection of this speed alone names them: unique, within its robots
+        assert len(set(zip(each[i].episode.tolist(), each[i].step.tolist()))) == len(each[i])
+        assert each[i].episode.max() < COLLECT.envs_per_speed * (COLLECT.steps + 1)
     assert not np.allclose(each[0].action, each[1].action, atol=1e-3)  # each speed acted with its own policy
     with pytest.raises(dass.CollectionError, match="1 policies for the 2 speeds"):
         dass.collect_each(params, [policy], COLLECT)
