@@ -290,7 +290,7 @@ def episodes_at_many(
     if len(policies) > 1 and not (side_by_side() if stacked is None else stacked):
         return [episodes_at_many(env_params, [q], speeds, batch, steps, seed)[0] for q in policies]
     groups = len(policies)
-    stacked = policies[0] if groups == 1 else networks.stack_policies(list(policies))
+    policy = policies[0] if groups == 1 else networks.stack_policies(list(policies))
     speeds = np.asarray(speeds, np.float32)
     padded = np.resize(speeds, -(-len(speeds) // batch) * batch)
     parts = []
@@ -299,7 +299,7 @@ def episodes_at_many(
             env_params, "no_noise", jp.asarray(np.tile(padded[i : i + batch], groups))
         )
         ep = eval_lib.run_episodes(
-            env_params, stacked, jax.random.PRNGKey(seed + i), batch * groups, steps, tasks
+            env_params, policy, jax.random.PRNGKey(seed + i), batch * groups, steps, tasks
         )
         parts.append(eval_lib.split_groups(ep, groups))
     n, out = len(speeds), []

@@ -236,7 +236,8 @@ class Pipeline:
     @staticmethod
     def stage_guide(stage_dir: Path, make_guide: Callable[[], dass.Dataset]) -> dass.Dataset:
         """The guide set of a design iteration, kept in its stage folder: a resumed sitting trains on
-        the tuples the stage started with and skips their collection. A guide.npz there is this config's: run_stage clears the folder of any other."""
+        the tuples the stage started with and skips their collection. A guide.npz there is this
+        config's: run_stage clears the folder of any other."""
         path = stage_dir / "guide.npz"
         if path.is_file():
             return dass.load_dataset(path)

@@ -72,17 +72,15 @@ class Measures:
     def kept(self, kind: str, ref: str, suffix: str, compute: Callable, save: Callable, load: Callable):
         """One measure of one policy: computed and saved unless kept, then read back from its file
         (so every sitting sees the same values). A sitting whose budget is spent ends after it."""
-        if not self.path(kind, ref, suffix).is_file():
-            self.store(kind, ref, suffix, compute(), save)
-            self.run.stop_if_spent(
-                f"time budget reached after the measure {self.path(kind, ref, suffix).name}"
-            )
-        return load(self.path(kind, ref, suffix))
-
-    def store(self, kind: str, ref: str, suffix: str, value, save: Callable) -> None:
         path = self.path(kind, ref, suffix)
+        if not path.is_file():
+            self.store(path, compute(), save)
+            self.run.stop_if_spent(f"time budget reached after the measure {path.name}")
+        return load(path)
+
+    def store(self, path: Path, value, save: Callable) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".tmp" + suffix)
+        partial = path.with_suffix(".tmp" + path.suffix)
         save(partial, value)  # a sitting killed mid-write leaves no measure under the final name
         partial.rename(path)
         self.run.log(f"[measures] {path.name} ({provenance.device_description()})")
@@ -99,15 +97,19 @@ class Measures:
         self.devices.add(kept["device"])
         return kept["value"]
 
+    def missing(self, kind: str, refs) -> list[str]:
+        """The refs whose JSON measure KIND is not kept yet."""
+        return [r for r in refs if not self.path(kind, r).is_file()]
+
     def measured(self, kind: str, refs, measure: Callable[[list[str]], list]) -> dict:
         """{ref: value} of a JSON measure: those not kept yet measured now by one call of measure
         (all of them side by side, one batched run), each stored with the device that measured it."""
-        missing = [r for r in refs if not self.path(kind, r, ".json").is_file()]
+        missing = self.missing(kind, refs)
         if missing:
             for r, v in zip(missing, measure(missing), strict=True):
-                self.store(kind, r, ".json", v, self.save_json)
+                self.store(self.path(kind, r), v, self.save_json)
             self.run.stop_if_spent(f"time budget reached after the {kind} measures of {missing}")
-        return {r: self.load_json(self.path(kind, r, ".json")) for r in refs}
+        return {r: self.load_json(self.path(kind, r)) for r in refs}
 
     def of(self, refs) -> dict:
         """{kind: {ref: value}}: the report's measures of each policy in refs (those not kept yet
@@ -119,8 +121,9 @@ class Measures:
         at = lambda rs, speeds: design.episodes_at_many(run.probe, padded(rs), speeds, batch, p.eval_steps)  # noqa: E731
         wanted = {kind: [r for r in refs if kind in measures_of(r)] for kind in KINDS}
         # Tracking and the apex are read from the same episodes over the grid: one run for both.
-        unkept = lambda kind: [r for r in wanted[kind] if not self.path(kind, r, ".json").is_file()]  # noqa: E731
-        on_grid = list(dict.fromkeys(unkept("tracking") + unkept("apex")))
+        on_grid = list(
+            dict.fromkeys(self.missing("tracking", wanted["tracking"]) + self.missing("apex", wanted["apex"]))
+        )
         grid_runs = {}
 
         def over_grid(rs):
