@@ -36,7 +36,7 @@ from dass_mjx.stages import measures_of
 if TYPE_CHECKING:
     from dass_mjx.pipeline import Pipeline
 
-KINDS = ("robustness", "stepping", "tracking", "apex", "states")  # the measures, in the order taken
+KINDS = ("stepping", "tracking", "apex", "robustness", "states")  # the measures, in the order taken
 MEASURES = "measures"  # the folder of the run that keeps each policy's measures
 INTERIM = "report-finished"  # the folder of the run where --measure-finished reports the finished policies
 ANGVEL = cm.OBS_SLICES["pelvis_ang_vel"]  # of the observation: the pelvis angular velocity (figure)
@@ -103,12 +103,15 @@ class Measures:
 
     def measured(self, kind: str, refs, measure: Callable[[list[str]], list]) -> dict:
         """{ref: value} of a JSON measure: those not kept yet measured now by one call of measure
-        (all of them side by side, one batched run), each stored with the device that measured it."""
+        (all of them side by side, one batched run), each stored with the device that measured it.
+        Where runs are not side by side (the CPU), one call per policy, each stored before the
+        next starts: a run stopped an hour in keeps what it measured."""
         missing = self.missing(kind, refs)
-        if missing:
-            for r, v in zip(missing, measure(missing), strict=True):
-                self.store(self.path(kind, r), v, self.save_json)
-            self.run.stop_if_spent(f"time budget reached after the {kind} measures of {missing}")
+        for chunk in [missing] if design.side_by_side() else [[r] for r in missing]:
+            if chunk:
+                for r, v in zip(chunk, measure(chunk), strict=True):
+                    self.store(self.path(kind, r), v, self.save_json)
+                self.run.stop_if_spent(f"time budget reached after the {kind} measures of {chunk}")
         return {r: self.load_json(self.path(kind, r)) for r in refs}
 
     def of(self, refs) -> dict:
@@ -126,18 +129,19 @@ class Measures:
         )
         grid_runs = {}
 
-        def over_grid(rs):
-            if not grid_runs:
-                grid_runs.update(zip(on_grid, at(on_grid, grid)))
+        def over_grid(rs):  # side by side, every policy on_grid in the first run
+            todo = [r for r in (on_grid if design.side_by_side() else rs) if r not in grid_runs]
+            if todo:
+                grid_runs.update(zip(todo, at(todo, grid)))
             return [grid_runs[r] for r in rs]
 
-        measure = {
-            "robustness": lambda rs: design.robustness_rows(
-                run.probe, padded(rs), p.eval_episodes, p.eval_steps, [run.speeds_of(r) for r in rs]
-            ),
+        measure = {  # robustness, the longest, last: a sitting its budget stops has the others
             "stepping": lambda rs: [design.gait_measures(e) for e in at(rs, np.zeros(batch))],
             "tracking": lambda rs: [eval_lib.per_speed(e) for e in over_grid(rs)],
             "apex": lambda rs: [design.gait_measures(e)["foot_lift_per_cycle_m"] for e in over_grid(rs)],
+            "robustness": lambda rs: design.robustness_rows(
+                run.probe, padded(rs), p.eval_episodes, p.eval_steps, [run.speeds_of(r) for r in rs]
+            ),
         }
         m = {kind: self.measured(kind, wanted[kind], measure[kind]) for kind in measure}
         deterministic = lambda r: run.collect(lambda s: r, (0.0,), p.collection.per_call, 99, action_std=0.0)  # noqa: E731

@@ -23,6 +23,10 @@ TABLE1 = "docs/table1/results.json"
 FIGURE4 = "docs/table1/figure4.json"
 DISTILL = "docs/distill/results.json"
 PIPELINE = "docs/pipeline-gpu/report/results.json"
+# The gpu-relabel variant (one relabelling round in each iteration a tracking policy guides); its
+# E_rl, E and F are still to run, so its figures come from the report of its finished policies.
+RELABEL = "docs/pipeline-gpu-relabel/report-finished/results.json"
+RELABELLING = "one DAgger-style relabelling round halfway through each guided iteration (gpu-relabel)"
 ACCEL = "docs/pipeline-gpu/accel.json"  # experiments.stage_report --measures accel, over E's range
 CONDITIONS = ("no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N")
 PERTURBED = CONDITIONS[1:]
@@ -217,19 +221,17 @@ def _mean_falls(src: Sources, row: str) -> float:
     return sum(src.table1(row, f"{c}/fall_rate") for c in CONDITIONS) / len(CONDITIONS)
 
 
-def _stepping(stage: str) -> Callable[[Sources], dict[str, float]]:
+def _stepping(stage: str, report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
         out = {
-            "expert_lift_m": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "foot_lift_per_cycle_m"),
-            "expert_angvel": src.get(PIPELINE, "stepping_0ms", "expert:in_place", "pelvis_angvel"),
-            f"{stage}_lift_m": src.get(PIPELINE, "stepping_0ms", stage, "foot_lift_per_cycle_m"),
-            f"{stage}_angvel": src.get(PIPELINE, "stepping_0ms", stage, "pelvis_angvel"),
+            "expert_lift_m": src.get(report, "stepping_0ms", "expert:in_place", "foot_lift_per_cycle_m"),
+            "expert_angvel": src.get(report, "stepping_0ms", "expert:in_place", "pelvis_angvel"),
+            f"{stage}_lift_m": src.get(report, "stepping_0ms", stage, "foot_lift_per_cycle_m"),
+            f"{stage}_angvel": src.get(report, "stepping_0ms", stage, "pelvis_angvel"),
         }
         for c in CONDITIONS:
-            out[f"expert_falls_{COND[c]}"] = src.get(
-                PIPELINE, "robustness", "expert:in_place", c, "fall_rate"
-            )
-            out[f"{stage}_falls_{COND[c]}"] = src.get(PIPELINE, "robustness", stage, c, "fall_rate")
+            out[f"expert_falls_{COND[c]}"] = src.get(report, "robustness", "expert:in_place", c, "fall_rate")
+            out[f"{stage}_falls_{COND[c]}"] = src.get(report, "robustness", stage, c, "fall_rate")
         return out
 
     return figures
@@ -245,12 +247,12 @@ def _speed_key(speed: str) -> str:
     return speed.replace("-", "m").replace(".", "_")
 
 
-def _speed_range(stage: str) -> Callable[[Sources], dict[str, float]]:
+def _speed_range(stage: str, report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
         out = {}
         for v in RANGE_SPEEDS:
-            out[f"speed_{_speed_key(v)}"] = src.get(PIPELINE, "speed_tracking", stage, v, "speed")
-            out[f"falls_{_speed_key(v)}"] = src.get(PIPELINE, "speed_tracking", stage, v, "fall_rate")
+            out[f"speed_{_speed_key(v)}"] = src.get(report, "speed_tracking", stage, v, "speed")
+            out[f"falls_{_speed_key(v)}"] = src.get(report, "speed_tracking", stage, v, "fall_rate")
         return out
 
     return figures
@@ -262,17 +264,18 @@ SPEED_RANGE_THRESHOLD = " and ".join(
 )
 
 
-def _grid_error(src: Sources, stage: str) -> float:
-    grid = src.read(PIPELINE)["speed_tracking"][stage]
+def _grid_error(src: Sources, stage: str, report: str) -> float:
+    grid = src.read(report).get("speed_tracking", {}).get(stage)
+    if not grid:
+        raise NotMeasured(f"{report}: no speed_tracking/{stage}")
     return sum(abs(float(r["speed"]) - float(v)) for v, r in grid.items()) / len(grid)
 
 
-def _dense_and_sparse(src: Sources) -> dict[str, float]:
-    return {
-        "C_speed_error": _grid_error(src, "C"),
-        "D_speed_error": _grid_error(src, "D"),
-        "D_sparse_speed_error": _grid_error(src, "D_sparse"),
-    }
+def _dense_and_sparse(report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
+    def figures(src: Sources) -> dict[str, float]:
+        return {f"{s}_speed_error": _grid_error(src, s, report) for s in ("C", "D", "D_sparse")}
+
+    return figures
 
 
 def _distilled(src: Sources) -> dict[str, float]:
@@ -475,7 +478,57 @@ CLAIMS: tuple[Claim, ...] = (
         "D_sparse: similar capabilities, less responsive to commanded changes in speed",
         "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
         (PIPELINE,),
-        _dense_and_sparse,
+        _dense_and_sparse(),
+        note="speed error: mean |speed - command| over C's grid",
+    ),
+    # The same design targets with relabelling; the paper's method is the rows above.
+    Claim(
+        "B-dass-steps-smoother-relabelled",
+        "B_rl keeps stepping in place with a steadier pelvis when its guide grows by one round of "
+        "relabelling (its own states, labelled by the in-place expert)",
+        "not in the paper; its Fig. 5: stepping kept, pelvis angular velocity markedly lower",
+        _b_target("B_rl"),
+        (RELABEL,),
+        _stepping("B_rl", RELABEL),
+        mechanism=RELABELLING,
+        note="the target of B-dass-steps-smoother",
+    ),
+    Claim(
+        "B-compressed-steps-smoother-relabelled",
+        "The relabelled B_rl compressed into (16, 16) by 600 DASS tuples (policy B) keeps that",
+        "not in the paper; its policy B: steps in place with a markedly smoother motion",
+        _b_target("B"),
+        (RELABEL,),
+        _stepping("B", RELABEL),
+        mechanism=RELABELLING,
+    ),
+    Claim(
+        "C-speed-range-relabelled",
+        "C walks from -0.4 to 1.2 m/s on command when C_mid, C_back and C_fast each relabel once",
+        "not in the paper; its C: -0.4 to 1.2 m/s",
+        SPEED_RANGE_THRESHOLD,
+        (RELABEL,),
+        _speed_range("C", RELABEL),
+        mechanism=RELABELLING,
+        note="the target of C-speed-range",
+    ),
+    Claim(
+        "D-speed-range-relabelled",
+        "D, compressed from the relabelled run's C, keeps the range",
+        "not in the paper; its D: 0.8 m/s on the physical robot",
+        SPEED_RANGE_THRESHOLD,
+        (RELABEL,),
+        _speed_range("D", RELABEL),
+        mechanism=RELABELLING,
+    ),
+    Claim(
+        "D-vs-D_sparse-relabelled",
+        "D compresses the relabelled run's C without losing its speed tracking; D_sparse is less responsive",
+        "not in the paper; its D_sparse: similar capabilities, less responsive",
+        "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
+        (RELABEL,),
+        _dense_and_sparse(RELABEL),
+        mechanism=RELABELLING,
         note="speed error: mean |speed - command| over C's grid",
     ),
     Claim(

@@ -4,6 +4,7 @@
         --reward stable_pelvis:1.0 --speed-range 0 0 --out runs/B --preset gpu
     python -m experiments.iterate ... --dataset guide.npz        # tuples from a file instead
     python -m experiments.iterate ... --no-dass                  # the fine-tuning baseline
+    python -m experiments.iterate ... --relabel-rounds 3         # DAgger-style rounds in the run
 
 The loss of every minibatch is rl_weight * PPO + w * mean ||mu(s_D) - a_D||^2 (w = --dass-weight,
 default 10, the paper's). The paper balances 3000 DASS tuples against 3000 on-policy samples per
@@ -15,6 +16,11 @@ from the fixed DASS set), so both counts are equal per update, as in the paper; 
 --no-dass continues training the previous policy (its actor, action std and observation
 normalizer; the critic starts fresh) on the new reward without DASS: the paper's fine-tuning
 baseline, which tends to forget the previous motion.
+
+--relabel-rounds K (beyond the paper, which has none) splits the run into K + 1 parts; after each
+but the last the learner walks with its action noise (under the four robustness conditions with
+--relabel-perturbed), the previous policy labels the states it visits with its mean action, and
+those tuples join the guide (--relabel-tuples per speed and round).
 
 Reward terms (dass_mjx.rewards.TERMS): tracking, stable_pelvis, velocity, speed, joint_accel,
 foot_clearance, foot_lift, zero; give each as NAME:WEIGHT. --min-reward ends an episode when the
@@ -51,6 +57,9 @@ class Args:
     iterations: int | None = None
     num_envs: int | None = None  # default: the preset's; more envs mean bigger on-policy minibatches
     seed: int = 0
+    relabel_rounds: int = 0  # DAgger-style rounds in the run (0: the paper's method)
+    relabel_tuples: int | None = None  # per speed and round; default: the preset's guide_per_speed
+    relabel_perturbed: bool = False  # the learner walks under the four robustness conditions
 
 
 def parse_reward(spec: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
@@ -91,7 +100,11 @@ def check_args(args: Args) -> None:
     cli_checks.require_positive("--grid-step", args.grid_step)
     cli_checks.require_range("--speed-range", args.speed_range)
     cli_checks.require_non_negative("--dass-weight", args.dass_weight)
+    cli_checks.require_non_negative("--relabel-rounds", args.relabel_rounds)
+    if args.relabel_rounds and args.no_dass:
+        raise SystemExit("--relabel-rounds needs a DASS-guided iteration, not --no-dass")
     for flag, value in (
+        ("--relabel-tuples", args.relabel_tuples),
         ("--tuples-per-speed", args.tuples_per_speed),
         ("--iterations", args.iterations),
         ("--num-envs", args.num_envs),
@@ -113,6 +126,11 @@ def main(args: Args) -> dict:
         min_reward=args.min_reward,
         dass_weight=0.0 if args.no_dass else args.dass_weight,
         fine_tune=args.no_dass,
+        relabelling=dass.Relabelling(
+            rounds=args.relabel_rounds,
+            tuples_per_speed=args.relabel_tuples or preset.guide_per_speed,
+            perturbed=args.relabel_perturbed,
+        ),
     )
     it.env_config().validate()  # bad reward names or speeds fail before anything compiles
     ppo_cfg = (
@@ -133,8 +151,25 @@ def main(args: Args) -> dict:
         seed=args.seed,
     )
     command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
+    relabeller = None
+    if args.relabel_rounds:  # the previous policy labels every round, at every speed
+        padded = networks.pad_policy(previous, preset.pad_hidden)
+        relabeller = design.Relabeller(
+            design.probe_env(max(preset.collection.steps, preset.eval_steps)),
+            guides=lambda s: padded,
+            names=lambda s: str(args.previous),
+            collection=preset.collection,
+        )
     _, history = design.design_iteration(
-        it, base, args.out / "run", previous, guide, args.out / "policy.npz", command, progress=True
+        it,
+        base,
+        args.out / "run",
+        previous,
+        guide,
+        args.out / "policy.npz",
+        command,
+        progress=True,
+        relabeller=relabeller,
     )
     summary = {
         "iteration": it.spec(),

@@ -283,6 +283,9 @@ def test_stage_report_and_guide_gap_refuse_to_overwrite_their_inputs(tmp_path, m
         (dict(iterations=0), r"--iterations must be > 0, got 0"),
         (dict(speed_range=(float("nan"), float("nan"))), r"--speed-range must be finite"),
         (dict(dass_weight=-1.0), r"--dass-weight must be >= 0"),
+        (dict(relabel_rounds=-1), r"--relabel-rounds must be >= 0"),
+        (dict(relabel_tuples=0), r"--relabel-tuples must be > 0, got 0"),
+        (dict(relabel_rounds=1, no_dass=True), r"--relabel-rounds needs a DASS-guided iteration"),
     ],
 )
 def test_iterate_refuses_bad_flags_before_loading_anything(tmp_path, change, match):

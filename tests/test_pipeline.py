@@ -272,7 +272,9 @@ def test_time_budget_ends_a_sitting_mid_stage_and_the_next_sitting_continues(tmp
     assert record["summary"]["first"]["reward"] == logged[0]["reward"]
 
 
-def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_one_it_finished(tmp_path):
+def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_one_it_finished(
+    tmp_path, monkeypatch
+):
     """The report (longer than one device call at the gpu preset) keeps each measure as it
     finishes; a sitting whose budget is spent stops after that measure, and the next reads it
     back. A measure belongs to its policy file: a changed policy is measured again."""
@@ -305,16 +307,27 @@ def test_measures_are_kept_per_policy_file_and_a_spent_budget_stops_after_the_on
         "mean": 0.5,
         "per_speed": {"0.4": [0, 1]},
     }  # another kind
-    (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again, B new: both in one call
+    (tmp_path / "A" / "policy.npz").write_bytes(b"policy two")  # A trained again, B new
     (tmp_path / "B").mkdir()
     (tmp_path / "B" / "policy.npz").write_bytes(b"policy B")
+
+    def fails_at_b(refs):
+        if "B" in refs:
+            raise RuntimeError("stopped while measuring B")
+        return measure(refs)
+
+    with pytest.raises(RuntimeError):  # one at a time here (the CPU): A is kept before B is measured
+        pipe.measures.measured("robustness", ["A", "B"], fails_at_b)
+    assert calls[-1] == ["A"] and pipe.measures.missing("robustness", ["A", "B"]) == ["B"]
+    (tmp_path / "A" / "policy.npz").write_bytes(b"policy three")
+    monkeypatch.setattr(design, "side_by_side", lambda: True)  # an accelerator: both in one call
     both = pipe.measures.measured("robustness", ["A", "B"], measure)
-    assert calls[-1] == ["A", "B"] and both["A"]["mean"] == both["B"]["mean"] == 0.75
+    assert calls[-1] == ["A", "B"] and both["A"]["mean"] == both["B"]["mean"] == 1.0
     (tmp_path / "B" / "policy.npz").write_bytes(b"policy B, again")  # only B is measured again
-    assert pipe.measures.measured("robustness", ["A", "B"], measure)["A"]["mean"] == 0.75 and calls[-1] == [
+    assert pipe.measures.measured("robustness", ["A", "B"], measure)["A"]["mean"] == 1.0 and calls[-1] == [
         "B"
     ]
-    assert len(list((tmp_path / "measures").glob("*.json"))) == 5 and not list(
+    assert len(list((tmp_path / "measures").glob("*.json"))) == 6 and not list(
         (tmp_path / "measures").glob("*.tmp*")
     )
 
@@ -985,6 +998,34 @@ def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
     with pytest.raises((ppo.ConfigError, SystemExit), match=named):
         iterate.main(args)
     assert not (tmp_path / "it").exists()  # nothing collected or trained
+
+
+def test_iterate_relabels_in_its_run_with_the_previous_policys_labels(tmp_path):
+    """--relabel-rounds 1: halfway through, the learner's states labelled by --previous join the
+    guide, recorded with their round; the run ends with the grown guide."""
+    from experiments import iterate
+
+    previous = REPO / pipeline.EXPERTS["in_place"]
+    args = iterate.Args(
+        previous=previous,
+        out=tmp_path / "it",
+        preset="cpu-smoke",
+        iterations=2,
+        num_envs=16,
+        tuples_per_speed=30,
+        relabel_rounds=1,
+        relabel_tuples=20,
+        seed=3,
+    )
+    summary = iterate.main(args)
+    assert summary["dass_tuples"] == 30 and summary["final"]["iteration"] == 2
+    round_1 = dass.load_dataset(tmp_path / "it" / "run" / "relabel" / "round-1.npz")
+    assert len(round_1) == 20
+    expert = networks.load_policy(previous)[0]
+    np.testing.assert_allclose(
+        round_1.action, np.asarray(expert.mean_action(jp.asarray(round_1.obs))), atol=1e-5
+    )
+    assert all(src["round"] == 1 and src["labels_of"] == str(previous) for src in round_1.sources)
 
 
 def test_main_job_answers_help_and_refuses_arguments_before_running(capsys):
