@@ -160,13 +160,15 @@ class Pipeline:
             return self.iterate(d, it, None, stage.inputs[0], stage.seed)
         return self.iterate(d, it, lambda: self.guide_set(stage), None, stage.seed, self.sources(stage))
 
-    def measure_finished(self) -> list[str]:
+    def measure_finished(self, measure: bool = True) -> list[str]:
         """The measures of every report policy whose stage has finished (no training), and their
         report in OUT/report-finished (what the report stage will write, less what the unfinished
-        policies would add)."""
+        policies would add). measure=False: the report of the measures already kept (a policy
+        measured in part has the rows it has)."""
         refs = [r for r in stages.REPORT_POLICIES if is_finished(self.out, r, self.experts)]
         missing = [r for r in stages.REPORT_POLICIES if r not in refs]
-        report.write(self, self.out / report.INTERIM, self.measures.of(refs), missing)
+        m = self.measures.of(refs) if measure else self.measures.kept_of(refs)
+        report.write(self, self.out / report.INTERIM, m, missing)
         return refs
 
     # -- building blocks

@@ -114,6 +114,19 @@ class Measures:
                 self.run.stop_if_spent(f"time budget reached after the {kind} measures of {chunk}")
         return {r: self.load_json(self.path(kind, r)) for r in refs}
 
+    def kept_of(self, refs) -> dict:
+        """{kind: {ref: value}} of the measures of refs already kept; nothing is measured."""
+        kept = lambda kind, suffix=".json": [  # noqa: E731
+            r for r in refs if kind in measures_of(r) and self.path(kind, r, suffix).is_file()
+        ]
+        m = {
+            kind: {r: self.load_json(self.path(kind, r)) for r in kept(kind)}
+            for kind in KINDS
+            if kind != "states"
+        }
+        m["states"] = {r: dass.load_dataset(self.path("states", r, ".npz")) for r in kept("states", ".npz")}
+        return m
+
     def of(self, refs) -> dict:
         """{kind: {ref: value}}: the report's measures of each policy in refs (those not kept yet
         are measured now, each kind's policies side by side in one batched run)."""

@@ -66,12 +66,15 @@ class Args:
     )
     stop_after: Literal[STAGE_NAMES] | None = None  # end this sitting once this stage is done (or found done)
     measure_finished: bool = False  # only measure (and report) the finished policies (no training), then stop
+    report_kept: bool = False  # with --measure-finished: report the measures already kept, measuring none
     # Run again the stages of --out made with another config (preset, input files): their folders are
     # moved aside (NAME.replaced-K), never deleted. Without it such a stage stops the run, named.
     rerun_changed: bool = False
 
 
 def main(args: Args) -> dict:
+    if args.report_kept and not args.measure_finished:
+        raise SystemExit("--report-kept reports without measuring: it goes with --measure-finished")
     setup_jax()
     check_preset(require_preset("--preset", args.preset, PRESETS))
     if args.preset in TOO_SMALL_TO_WALK:
@@ -97,9 +100,10 @@ def main(args: Args) -> dict:
             rerun_changed=args.rerun_changed,
         )
         if args.measure_finished:
-            refs = run.measure_finished()
+            refs = run.measure_finished(measure=not args.report_kept)
+            done = "reported the kept measures of" if args.report_kept else "measured"
             print(
-                f"measured {len(refs)} finished policies into {args.out / MEASURES}: {' '.join(refs)}; "
+                f"{done} {len(refs)} finished policies in {args.out / MEASURES}: {' '.join(refs)}; "
                 f"their report: {args.out / INTERIM}/summary.md"
             )
             return {"measured": refs}

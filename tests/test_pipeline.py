@@ -408,6 +408,24 @@ def test_measure_finished_measures_the_report_policies_whose_stage_finished(tmp_
     ]  # an expert with no shipped file is not a finished policy
 
 
+def test_the_report_of_kept_measures_measures_nothing_and_shows_what_is_kept(tmp_path, monkeypatch):
+    for name in ("A", "B_rl"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "stage.json").write_text("{}")
+        (tmp_path / name / "policy.npz").write_bytes(name.encode())
+    row = {c: {"mean": 300.0, "std": 1.0, "fall_rate": 0.0} for c in eval_lib.ROBUSTNESS_CONDITIONS}
+    pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts={}, log=lambda *_: None)
+    pipe.measures.store(pipe.measures.path("robustness", "B_rl"), row, pipe.measures.save_json)
+    monkeypatch.setattr(report.Measures, "of", lambda self, refs: pytest.fail("measured"))
+    assert pipe.measure_finished(measure=False) == ["A", "B_rl"]
+    results = json.loads((tmp_path / report.INTERIM / "results.json").read_text())
+    assert results["robustness"] == {"B_rl": row} and results["stepping_0ms"] == {}
+    from experiments import pipeline as cli
+
+    with pytest.raises(SystemExit, match="--report-kept .* --measure-finished"):
+        cli.main(cli.Args(out=tmp_path, report_kept=True))
+
+
 def test_the_report_of_every_policy_draws_each_figure_and_section(tmp_path):
     """The report stage's write-up from given measures: every section and figure, the values in them."""
     pipe = pipeline.Pipeline("cpu-smoke", tmp_path, experts=pipeline.EXPERTS, log=lambda *_: None)
