@@ -14,7 +14,9 @@ import pytest
 from dass_mjx import provenance
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-MAX_BYTES = 4_000_000  # docs/ holds compact results only: run outputs go to results/ (ignored)
+# docs/ holds compact results only (run outputs go to results/, ignored): its largest files are the
+# final policies of the two gpu-scale design runs (docs/pipeline-gpu, docs/pipeline-gpu-relabel)
+MAX_BYTES = 7_000_000
 
 
 def test_the_manifest_lists_every_shipped_file_with_its_checksum():

@@ -885,6 +885,23 @@ def test_the_shipped_gpu_run_is_finished_at_the_gpu_preset(tmp_path, monkeypatch
     assert all(s["skipped"] for s in summary["stages"].values())
 
 
+def test_the_shipped_relabel_run_is_finished_through_d_sparse_at_its_variant(tmp_path, monkeypatch):
+    """docs/pipeline-gpu-relabel holds the stages gpu-relabel changed; laid over docs/pipeline-gpu,
+    as its command runs, every stage it has finished is up to date at the variant's configs."""
+    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "relabel")
+    relabelled = REPO / "docs" / "pipeline-gpu-relabel"
+    shutil.copytree(relabelled, out, dirs_exist_ok=True)
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    run = pipeline.Pipeline("gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
+    with pytest.raises(pipeline.StoppedAfter):
+        run.run()
+    finished = stages.STAGE_NAMES[: stages.STAGE_NAMES.index("D_sparse") + 1]
+    assert list(run.records) == list(finished) and all(r["skipped"] for r in run.records.values())
+    changed = {"B_rl", "B", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse"}
+    assert {d.name for d in relabelled.iterdir() if (d / design.STAGE_FILE).is_file()} == changed
+
+
 def _run_in_progress(tiny_run, tmp_path) -> Path:
     """A run with B_rl finished (the tiny run's) and C_mid pending."""
     shutil.copytree(tiny_run / "B_rl", tmp_path / "run" / "B_rl")
