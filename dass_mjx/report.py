@@ -97,9 +97,9 @@ class Measures:
         self.devices.add(kept["device"])
         return kept["value"]
 
-    def missing(self, kind: str, refs) -> list[str]:
-        """The refs whose JSON measure KIND is not kept yet."""
-        return [r for r in refs if not self.path(kind, r).is_file()]
+    def missing(self, kind: str, refs, suffix: str = ".json") -> list[str]:
+        """The refs whose measure KIND is not kept yet."""
+        return [r for r in refs if not self.path(kind, r, suffix).is_file()]
 
     def measured(self, kind: str, refs, measure: Callable[[list[str]], list]) -> dict:
         """{ref: value} of a JSON measure: those not kept yet measured now by one call of measure
@@ -116,16 +116,15 @@ class Measures:
 
     def kept_of(self, refs) -> dict:
         """{kind: {ref: value}} of the measures of refs already kept; nothing is measured."""
-        kept = lambda kind, suffix=".json": [  # noqa: E731
-            r for r in refs if kind in measures_of(r) and self.path(kind, r, suffix).is_file()
-        ]
-        m = {
-            kind: {r: self.load_json(self.path(kind, r)) for r in kept(kind)}
-            for kind in KINDS
-            if kind != "states"
+        wanted = _wanted(refs)
+
+        def kept(kind, suffix=".json", load=self.load_json):
+            absent = self.missing(kind, wanted[kind], suffix)
+            return {r: load(self.path(kind, r, suffix)) for r in wanted[kind] if r not in absent}
+
+        return {
+            kind: kept(kind) if kind != "states" else kept(kind, ".npz", dass.load_dataset) for kind in KINDS
         }
-        m["states"] = {r: dass.load_dataset(self.path("states", r, ".npz")) for r in kept("states", ".npz")}
-        return m
 
     def of(self, refs) -> dict:
         """{kind: {ref: value}}: the report's measures of each policy in refs (those not kept yet
@@ -135,7 +134,7 @@ class Measures:
         grid = np.repeat(np.asarray(run.grid, np.float32), p.eval_episodes)
         padded = lambda rs: [run.padded(r) for r in rs]  # noqa: E731
         at = lambda rs, speeds: design.episodes_at_many(run.probe, padded(rs), speeds, batch, p.eval_steps)  # noqa: E731
-        wanted = {kind: [r for r in refs if kind in measures_of(r)] for kind in KINDS}
+        wanted = _wanted(refs)
         # Tracking and the apex are read from the same episodes over the grid: one run for both.
         on_grid = list(
             dict.fromkeys(self.missing("tracking", wanted["tracking"]) + self.missing("apex", wanted["apex"]))
@@ -165,6 +164,11 @@ class Measures:
             for r in wanted["states"]
         }
         return m
+
+
+def _wanted(refs) -> dict[str, list[str]]:
+    """{kind: the refs the report measures that way}."""
+    return {kind: [r for r in refs if kind in measures_of(r)] for kind in KINDS}
 
 
 def write(run: Pipeline, d: Path, m: dict, missing=()) -> dict:

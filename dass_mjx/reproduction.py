@@ -271,6 +271,9 @@ def _grid_error(src: Sources, stage: str, report: str) -> float:
     return sum(abs(float(r["speed"]) - float(v)) for v, r in grid.items()) / len(grid)
 
 
+DENSE_VS_SPARSE_THRESHOLD = "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error"
+
+
 def _dense_and_sparse(report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
     def figures(src: Sources) -> dict[str, float]:
         return {f"{s}_speed_error": _grid_error(src, s, report) for s in ("C", "D", "D_sparse")}
@@ -476,7 +479,7 @@ CLAIMS: tuple[Claim, ...] = (
         "D compresses C without losing its speed tracking; D_sparse (0.4 m/s increments) "
         "is similar but less responsive",
         "D_sparse: similar capabilities, less responsive to commanded changes in speed",
-        "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
+        DENSE_VS_SPARSE_THRESHOLD,
         (PIPELINE,),
         _dense_and_sparse(),
         note="speed error: mean |speed - command| over C's grid",
@@ -525,7 +528,7 @@ CLAIMS: tuple[Claim, ...] = (
         "D-vs-D_sparse-relabelled",
         "D compresses the relabelled run's C without losing its speed tracking; D_sparse is less responsive",
         "not in the paper; its D_sparse: similar capabilities, less responsive",
-        "D_speed_error <= C_speed_error + 0.05 and D_sparse_speed_error >= D_speed_error",
+        DENSE_VS_SPARSE_THRESHOLD,
         (RELABEL,),
         _dense_and_sparse(RELABEL),
         mechanism=RELABELLING,

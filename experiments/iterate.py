@@ -31,6 +31,7 @@ penalties).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -73,7 +74,8 @@ def parse_reward(spec: tuple[str, ...]) -> tuple[tuple[str, float], ...]:
     return tuple(terms)
 
 
-def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -> dass.Dataset:
+def guide_dataset(args: Args, padded: networks.Policy, header: dict, preset, probe) -> dass.Dataset:
+    """The guide: --dataset's tuples, or the previous policy's (padded) collected in probe()."""
     if args.dataset is not None:
         return dass.load_dataset(args.dataset)
     lo, hi = args.speed_range
@@ -81,10 +83,9 @@ def guide_dataset(args: Args, previous: networks.Policy, header: dict, preset) -
     keep = preset.guide_per_speed if args.tuples_per_speed is None else args.tuples_per_speed
     # The preset's collection shape (shared with the pipeline's compiled program) unless more is asked.
     c = dataclasses.replace(preset.collection, per_call=max(keep, preset.collection.per_call))
-    probe = design.probe_env(max(c.steps, preset.eval_steps))
     return design.collect_grid(
-        probe,
-        lambda s: networks.pad_policy(previous, preset.pad_hidden),
+        probe(),
+        lambda s: padded,
         speeds,
         keep,
         c,
@@ -128,7 +129,7 @@ def main(args: Args) -> dict:
         fine_tune=args.no_dass,
         relabelling=dass.Relabelling(
             rounds=args.relabel_rounds,
-            tuples_per_speed=args.relabel_tuples or preset.guide_per_speed,
+            tuples_per_speed=preset.guide_per_speed if args.relabel_tuples is None else args.relabel_tuples,
             perturbed=args.relabel_perturbed,
         ),
     )
@@ -139,7 +140,11 @@ def main(args: Args) -> dict:
         else dataclasses.replace(preset.ppo, num_envs=args.num_envs).validate()
     )
     previous, header = networks.load_policy(args.previous)
-    guide = None if args.no_dass else guide_dataset(args, previous, header, preset)
+    # where the guide is collected and the relabelling rounds walk (every gait, no low-reward cut);
+    # built once, and only if one of them needs it
+    probe = functools.cache(lambda: design.probe_env(max(preset.collection.steps, preset.eval_steps)))
+    padded = networks.pad_policy(previous, preset.pad_hidden)
+    guide = None if args.no_dass else guide_dataset(args, padded, header, preset, probe)
     if guide is not None:
         dass.save_dataset(args.out / "guide.npz", guide)
     iterations = preset.iterations if args.iterations is None else args.iterations
@@ -153,9 +158,8 @@ def main(args: Args) -> dict:
     command = " ".join(["python -m experiments.iterate", *sys.argv[1:]])
     relabeller = None
     if args.relabel_rounds:  # the previous policy labels every round, at every speed
-        padded = networks.pad_policy(previous, preset.pad_hidden)
         relabeller = design.Relabeller(
-            design.probe_env(max(preset.collection.steps, preset.eval_steps)),
+            probe(),
             guides=lambda s: padded,
             names=lambda s: str(args.previous),
             collection=preset.collection,
