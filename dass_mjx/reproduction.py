@@ -23,11 +23,19 @@ TABLE1 = "docs/table1/results.json"
 FIGURE4 = "docs/table1/figure4.json"
 DISTILL = "docs/distill/results.json"
 PIPELINE = "docs/pipeline-gpu/report/results.json"
-# The gpu-relabel variant (one relabelling round in each iteration a tracking policy guides); its
-# E_rl, E and F are still to run, so its figures come from the report of its finished policies.
-RELABEL = "docs/pipeline-gpu-relabel/report-finished/results.json"
+# The gpu-relabel variant: one relabelling round in each iteration a tracking policy guides, and
+# F's guide weight falling from 10 to 1.
+RELABEL = "docs/pipeline-gpu-relabel/report/results.json"
 RELABELLING = "one DAgger-style relabelling round halfway through each guided iteration (gpu-relabel)"
+WEIGHT_SCHEDULE = "F's guide weight falling from 10 to 1 over its run, in the gpu-relabel run"
+# B_rl with three rounds in its run (experiments.iterate --relabel-rounds 3), measured by
+# experiments.stage_report beside the expert
+RELABEL_B3 = "docs/pipeline-gpu-relabel/checks/B_rl-r3/measures.json"
+RELABELLING_B3 = (
+    "three DAgger-style relabelling rounds in B_rl's run (experiments.iterate --relabel-rounds 3)"
+)
 ACCEL = "docs/pipeline-gpu/accel.json"  # experiments.stage_report --measures accel, over E's range
+ACCEL_RELABEL = "docs/pipeline-gpu-relabel/accel.json"
 CONDITIONS = ("no_noise", "action_noise_0.1", "pelvis_mass_+20%", "push_50N")
 PERTURBED = CONDITIONS[1:]
 COND = {"no_noise": "no_noise", "action_noise_0.1": "noise", "pelvis_mass_+20%": "mass", "push_50N": "push"}
@@ -237,6 +245,22 @@ def _stepping(stage: str, report: str = PIPELINE) -> Callable[[Sources], dict[st
     return figures
 
 
+def _stepping_check(stage: str, key: str, path: str) -> Callable[[Sources], dict[str, float]]:
+    """The B figures of a policy measured apart (experiments.stage_report --json-out) beside the
+    in-place expert: `key` is its name there."""
+
+    def figures(src: Sources) -> dict[str, float]:
+        out = {}
+        for who, name in (("expert", "expert:in_place"), (stage, key)):
+            out[f"{who}_lift_m"] = src.get(path, "stages", name, "gait", "foot_lift_per_cycle_m")
+            out[f"{who}_angvel"] = src.get(path, "stages", name, "gait", "pelvis_angvel")
+            for c in CONDITIONS:
+                out[f"{who}_falls_{COND[c]}"] = src.get(path, "stages", name, "robustness", c, "fall_rate")
+        return out
+
+    return figures
+
+
 def _b_target(stage: str) -> str:
     return f"{stage}_lift_m >= expert_lift_m and {stage}_angvel <= 0.85 * expert_angvel and " + " and ".join(
         f"{stage}_falls_{c} <= expert_falls_{c} + 0.05" for c in COND.values()
@@ -298,30 +322,48 @@ def _distill_threshold(src: Sources) -> str:
     )
 
 
-def _apex(src: Sources) -> dict[str, float]:
-    out = {
-        "E_apex_m": src.get(PIPELINE, "foot_apex_m", "E"),
-        "F_apex_m": src.get(PIPELINE, "foot_apex_m", "F"),
-    }
-    for stage in ("E", "F"):
-        out[f"{stage}_falls"] = max(
-            src.get(PIPELINE, "robustness", stage, c, "fall_rate") for c in CONDITIONS
-        )
-    return out
+def _apex(report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
+    def figures(src: Sources) -> dict[str, float]:
+        out = {f"{stage}_apex_m": src.get(report, "foot_apex_m", stage) for stage in ("E", "F")}
+        for stage in ("E", "F"):
+            out[f"{stage}_falls"] = max(
+                src.get(report, "robustness", stage, c, "fall_rate") for c in CONDITIONS
+            )
+        return out
+
+    return figures
 
 
-def _accel_over_speeds(src: Sources) -> dict[str, float]:
-    speeds = sorted(src.read(ACCEL)["stages"]["E"]["motor_accel_rms"], key=float)
-    return {
-        f"{stage}_accel_{_speed_key(v)}": src.get(ACCEL, "stages", stage, "motor_accel_rms", v)
-        for v in speeds
-        for stage in ("D", "E")
-    }
+def _accel_at_0(report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
+    def figures(src: Sources) -> dict[str, float]:
+        return {f"{stage}_accel": src.get(report, "motor_accel_rms_0ms", stage) for stage in ("D", "E")}
+
+    return figures
 
 
-def _accel_threshold(src: Sources) -> str:
-    speeds = sorted(src.read(ACCEL)["stages"]["E"]["motor_accel_rms"], key=float)
-    return " and ".join(f"E_accel_{k} <= 0.85 * D_accel_{k}" for k in map(_speed_key, speeds))
+def _accel_over_speeds(path: str = ACCEL) -> Callable[[Sources], dict[str, float]]:
+    def figures(src: Sources) -> dict[str, float]:
+        return {
+            f"{stage}_accel_{_speed_key(v)}": src.get(path, "stages", stage, "motor_accel_rms", v)
+            for v in _accel_speeds(src, path)
+            for stage in ("D", "E")
+        }
+
+    return figures
+
+
+def _accel_speeds(src: Sources, path: str) -> list[str]:
+    return sorted(src.read(path).get("stages", {}).get("E", {}).get("motor_accel_rms", {}), key=float)
+
+
+def _accel_threshold(path: str = ACCEL) -> Callable[[Sources], str]:
+    def threshold(src: Sources) -> str:
+        speeds = _accel_speeds(src, path)
+        if not speeds:
+            raise NotMeasured(f"{path}: no stages/E/motor_accel_rms")
+        return " and ".join(f"E_accel_{k} <= 0.85 * D_accel_{k}" for k in map(_speed_key, speeds))
+
+    return threshold
 
 
 def _figure4(src: Sources) -> dict[str, float]:
@@ -535,24 +577,32 @@ CLAIMS: tuple[Claim, ...] = (
         note="speed error: mean |speed - command| over C's grid",
     ),
     Claim(
+        "B-dass-steps-smoother-relabelled-3-rounds",
+        "B_rl keeps stepping in place with a steadier pelvis when three rounds of relabelling in "
+        "its run (at iterations 25, 50 and 75) grow its guide",
+        "not in the paper; its Fig. 5: stepping kept, pelvis angular velocity markedly lower",
+        _b_target("B_rl"),
+        (RELABEL_B3,),
+        _stepping_check("B_rl", "B_rl=results/B_rl-r3/policy.npz", RELABEL_B3),
+        mechanism=RELABELLING_B3,
+        note="the target of B-dass-steps-smoother; a run apart from the pipeline, not yet compressed into B",
+    ),
+    Claim(
         "E-softer",
         "Optimizing for low joint accelerations (E) gives softer motion than D",
         "Fig. 6: smaller joint accelerations, softer and quieter contact",
         "E_accel <= 0.85 * D_accel",
         (PIPELINE,),
-        lambda src: {
-            "D_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "D"),
-            "E_accel": src.get(PIPELINE, "motor_accel_rms_0ms", "E"),
-        },
+        _accel_at_0(),
         note="RMS motor acceleration at 0 m/s",
     ),
     Claim(
         "E-softer-over-its-range",
         "E's lower joint accelerations hold over its speed range, not at 0 m/s alone",
         "Fig. 6 (shown stepping in place); E is one policy for -0.4 to 1.2 m/s",
-        _accel_threshold,
+        _accel_threshold(),
         (ACCEL,),
-        _accel_over_speeds,
+        _accel_over_speeds(),
         note="RMS motor acceleration of the deterministic policy at each speed, the 0 m/s test at every one",
     ),
     Claim(
@@ -561,8 +611,39 @@ CLAIMS: tuple[Claim, ...] = (
         "F: feet lifted up to 20 cm (from 10 cm), good walking kept",
         "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05",
         (PIPELINE,),
-        _apex,
+        _apex(),
         note="swing apex; falls: the worst robustness condition",
+    ),
+    # E and F of the gpu-relabel run (their guides descend from its relabelled C)
+    Claim(
+        "E-softer-relabelled",
+        "E of the relabelled run has softer motion than its D",
+        "Fig. 6: smaller joint accelerations, softer and quieter contact",
+        "E_accel <= 0.85 * D_accel",
+        (RELABEL,),
+        _accel_at_0(RELABEL),
+        mechanism=RELABELLING,
+        note="RMS motor acceleration at 0 m/s",
+    ),
+    Claim(
+        "E-softer-over-its-range-relabelled",
+        "E of the relabelled run keeps its lower joint accelerations over its speed range",
+        "Fig. 6 (shown stepping in place); E is one policy for -0.4 to 1.2 m/s",
+        _accel_threshold(ACCEL_RELABEL),
+        (ACCEL_RELABEL,),
+        _accel_over_speeds(ACCEL_RELABEL),
+        mechanism=RELABELLING,
+        note="RMS motor acceleration of the deterministic policy at each speed",
+    ),
+    Claim(
+        "F-higher-feet-weight-schedule",
+        "With its guide weight falling from 10 to 1 over its run, F lifts the feet to about 20 cm",
+        "not in the paper (w = 10 throughout); its F: feet lifted up to 20 cm, good walking kept",
+        "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05",
+        (RELABEL,),
+        _apex(RELABEL),
+        mechanism=WEIGHT_SCHEDULE,
+        note="the target of F-higher-feet; swing apex; falls: the worst robustness condition",
     ),
 )
 

@@ -885,20 +885,21 @@ def test_the_shipped_gpu_run_is_finished_at_the_gpu_preset(tmp_path, monkeypatch
     assert all(s["skipped"] for s in summary["stages"].values())
 
 
-def test_the_shipped_relabel_run_is_finished_through_d_sparse_at_its_variant(tmp_path, monkeypatch):
-    """docs/pipeline-gpu-relabel holds the stages gpu-relabel changed; laid over docs/pipeline-gpu,
-    as its command runs, every stage it has finished is up to date at the variant's configs."""
+def test_the_shipped_relabel_run_is_finished_at_its_variant(tmp_path, monkeypatch):
+    """docs/pipeline-gpu-relabel holds the stages gpu-relabel changed and its report; laid over
+    docs/pipeline-gpu, as its command runs, every stage is up to date at the variant's configs."""
     out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "relabel")
     relabelled = REPO / "docs" / "pipeline-gpu-relabel"
     shutil.copytree(relabelled, out, dirs_exist_ok=True)
     for module, name in NO_SIMULATION:
         monkeypatch.setattr(module, name, _no_simulation)
-    run = pipeline.Pipeline("gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
-    with pytest.raises(pipeline.StoppedAfter):
-        run.run()
-    finished = stages.STAGE_NAMES[: stages.STAGE_NAMES.index("D_sparse") + 1]
-    assert list(run.records) == list(finished) and all(r["skipped"] for r in run.records.values())
-    changed = {"B_rl", "B", "C_mid", "C_back", "C_fast", "C", "D", "D_sparse"}
+    summary = pipeline.Pipeline(
+        "gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
+    ).run()
+    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
+    assert all(s["skipped"] for s in summary["stages"].values())
+    unchanged = {"A", "B_finetune"}
+    changed = set(stages.STAGE_NAMES) - unchanged
     assert {d.name for d in relabelled.iterdir() if (d / design.STAGE_FILE).is_file()} == changed
 
 
@@ -1172,6 +1173,23 @@ def test_relabel_variant_changes_only_its_stages(tiny_run, tmp_path, monkeypatch
     with pytest.raises(pipeline.SittingOver, match="before stage B_rl"):
         variant.run()
     assert list(variant.records) == ["A"] and variant.records["A"]["skipped"]
+
+
+def test_relabel_b3_variant_differs_from_gpu_relabel_in_b_rls_rounds_only():
+    """gpu-relabel-b3, pointed at a copy of the gpu-relabel run, reruns B_rl (and B, its only
+    dependent) with three rounds; every other stage keeps gpu-relabel's config."""
+    for s in stages.STAGES:
+        if s.iteration is None:
+            continue
+        b3, one = stages.iteration_of(s, "gpu-relabel-b3"), stages.iteration_of(s, "gpu-relabel")
+        assert (b3 == one) is (s.name != "B_rl"), s.name
+    b3 = stages.iteration_of(stages.STAGE["B_rl"], "gpu-relabel-b3")
+    assert b3.relabelling.rounds == 3 and b3.relabelling.tuples_per_speed == 3000
+    assert dataclasses.replace(
+        b3, relabelling=stages.iteration_of(stages.STAGE["B_rl"], "gpu-relabel").relabelling
+    ) == (stages.iteration_of(stages.STAGE["B_rl"], "gpu-relabel"))
+    assert [s.name for s in stages.STAGES if "B_rl" in s.inputs] == ["B", "report"]
+    assert PRESETS["gpu-relabel-b3"] == PRESETS["gpu"]
 
 
 def test_newton2_variant_changes_the_training_physics_only():

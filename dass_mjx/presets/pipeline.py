@@ -104,22 +104,32 @@ PRESETS = {
 # The stages that run PPO (dass_mjx.stages holds them; a test checks the two agree).
 GUIDED_AND_FINE_TUNED = ("B_rl", "B_finetune", "C_mid", "C_back", "C_fast", "E_rl", "F")
 
+_RELABEL_CHANGES = {
+    **{
+        name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
+        for name in ("B_rl", "C_mid", "C_back", "C_fast")
+    },
+    "F": {"dass_weight_final": 1.0},
+}
+
 # Variants of a preset that change some design iterations beyond the paper's method. Their other
 # stages keep the configs of the preset's own run, so pointed at a copy of it (--out), a variant
 # reruns only the stages it changes and what depends on them.
 VARIANTS = {
     # One DAgger-style round halfway through each iteration guided by a tracking expert (B_rl
     # stood on states 2.5x farther from its guide than the expert's own; one round outside the
-    # pipeline made it step again: docs/pipeline-gpu/gpu-checks/B_rl-r1), and F's guide weight
+    # pipeline made it step again: B_rl-r1 in docs/pipeline-gpu/README.md), and F's guide weight
     # falling from the paper's 10 to 1 (at w = 1 F lifted its feet to 12 cm, at 10 to 4.7 cm).
-    "gpu-relabel": (
+    "gpu-relabel": ("gpu", _RELABEL_CHANGES),
+    # gpu-relabel with three rounds in B_rl (at iterations 25, 50 and 75): one round halfway left it
+    # standing (0.25 cm foot lift), three rounds in experiments.iterate made it step (3.3 cm,
+    # docs/pipeline-gpu-relabel/checks/B_rl-r3). Pointed at a copy of the gpu-relabel run, it
+    # reruns B_rl and B only.
+    "gpu-relabel-b3": (
         "gpu",
         {
-            **{
-                name: {"relabelling": dass.Relabelling(rounds=1, tuples_per_speed=3000)}
-                for name in ("B_rl", "C_mid", "C_back", "C_fast")
-            },
-            "F": {"dass_weight_final": 1.0},
+            **_RELABEL_CHANGES,
+            "B_rl": {"relabelling": dass.Relabelling(rounds=3, tuples_per_speed=3000)},
         },
     ),
     # The paper's method on cheaper training physics: Newton 2 instead of the model's 4 (1.36x env
