@@ -181,7 +181,8 @@ class Claim:
     sources: tuple[str, ...]
     figures: Callable[[Sources], dict[str, float]]
     mechanism: str = "paper"
-    note: str = ""  # what was tried where it does not hold, or what the figures mean
+    note: str = ""  # what the figures mean
+    tried: tuple[str, ...] = ()  # the ids of the rows that try this claim's target beyond the paper
 
 
 def _row(src: Sources, prefix: str, row: str) -> dict[str, float]:
@@ -383,6 +384,11 @@ CLAIMS: tuple[Claim, ...] = (
         (TABLE1,),
         _expert_and("600 samples", "s600"),
         note="the issue's target: >= 90 % of the expert's cumulative reward and at most 10 % falls in every condition",
+        tried=(
+            "table1-600-relabelled",
+            "table1-600-relabelled-perturbed",
+            "table1-relabelling-beats-more-tuples",
+        ),
     ),
     Claim(
         "table1-600-relabelled",
@@ -489,7 +495,9 @@ CLAIMS: tuple[Claim, ...] = (
         (PIPELINE,),
         _stepping("B_rl"),
         note="the issue's target: foot lift >= the expert's, pelvis angular velocity <= 0.85 x, "
-        "falls <= the expert's + 5 points in every condition",
+        "falls <= the expert's + 5 points in every condition; one round after a whole run, then trained "
+        "again (B_rl-r1, outside the pipeline): docs/pipeline-gpu/README.md",
+        tried=("B-dass-steps-smoother-relabelled", "B-dass-steps-smoother-relabelled-3-rounds"),
     ),
     Claim(
         "B-compressed-steps-smoother",
@@ -498,6 +506,7 @@ CLAIMS: tuple[Claim, ...] = (
         _b_target("B"),
         (PIPELINE,),
         _stepping("B"),
+        tried=("B-compressed-steps-smoother-relabelled",),
     ),
     Claim(
         "C-speed-range",
@@ -507,6 +516,7 @@ CLAIMS: tuple[Claim, ...] = (
         (PIPELINE,),
         _speed_range("C"),
         note="mean speed within 0.1 m/s or 20 % of the command at each speed, at most 5 % falls",
+        tried=("C-speed-range-relabelled",),
     ),
     Claim(
         "D-speed-range",
@@ -515,6 +525,7 @@ CLAIMS: tuple[Claim, ...] = (
         SPEED_RANGE_THRESHOLD,
         (PIPELINE,),
         _speed_range("D"),
+        tried=("D-speed-range-relabelled",),
     ),
     Claim(
         "D-vs-D_sparse",
@@ -525,6 +536,7 @@ CLAIMS: tuple[Claim, ...] = (
         (PIPELINE,),
         _dense_and_sparse(),
         note="speed error: mean |speed - command| over C's grid",
+        tried=("D-vs-D_sparse-relabelled",),
     ),
     # The same design targets with relabelling; the paper's method is the rows above.
     Claim(
@@ -604,6 +616,7 @@ CLAIMS: tuple[Claim, ...] = (
         (ACCEL,),
         _accel_over_speeds(),
         note="RMS motor acceleration of the deterministic policy at each speed, the 0 m/s test at every one",
+        tried=("E-softer-over-its-range-relabelled",),
     ),
     Claim(
         "F-higher-feet",
@@ -612,7 +625,9 @@ CLAIMS: tuple[Claim, ...] = (
         "F_apex_m >= 0.15 and F_falls <= E_falls + 0.05",
         (PIPELINE,),
         _apex(),
-        note="swing apex; falls: the worst robustness condition",
+        note="swing apex; falls: the worst robustness condition; F at w = 1 throughout, a run outside "
+        "the pipeline: docs/pipeline-gpu/README.md",
+        tried=("F-higher-feet-weight-schedule",),
     ),
     # E and F of the gpu-relabel run (their guides descend from its relabelled C)
     Claim(
@@ -673,6 +688,7 @@ def entry(claim: Claim, src: Sources) -> dict:
         "mechanism": claim.mechanism,
         "source": list(claim.sources),
         "note": claim.note,
+        "tried": list(claim.tried),
     }
 
 
@@ -696,6 +712,7 @@ def build(root: Path = ROOT, claims: tuple[Claim, ...] = CLAIMS) -> dict:
                     "mechanism": claim.mechanism,
                     "source": list(claim.sources),
                     "note": f"not measured: {err}",
+                    "tried": list(claim.tried),
                 }
             )
     return {"schema_version": SCHEMA_VERSION, "claims": rows}
@@ -717,6 +734,7 @@ def markdown(table: dict) -> str:
         "|---|---|---|---|---|---|",
     ]
     verdict = {True: "yes", False: "**no**", None: "not measured"}
+    holds = {r["id"]: r["holds"] for r in rows}
     for r in rows:
         lines.append(
             f"| {r['id']} | {r['claim']} | {r['paper']} | {verdict[r['holds']]} | {r['mechanism']} | "
@@ -732,6 +750,10 @@ def markdown(table: dict) -> str:
         ]
         if r["note"]:
             lines.append(f"- note: {r['note']}")
+        if r["tried"]:
+            lines.append(
+                "- tried beyond the paper: " + ", ".join(f"{t} ({verdict[holds[t]]})" for t in r["tried"])
+            )
         lines.append("")
     return "\n".join(lines)
 

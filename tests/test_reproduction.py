@@ -110,3 +110,19 @@ def test_figure4_spread_measures_distance_from_the_limit_cycle():
     around = dass_figure.spread_around_cycle(_knee_dataset(0.1))
     assert on_cycle["angle_std_rad"] < 1e-6 and on_cycle["velocity_std_rad_s"] < 1e-6
     assert abs(around["angle_std_rad"] - 0.1) < 0.02 and around["tuples"] == 560
+
+
+def test_the_rows_that_try_a_target_beyond_the_paper_are_claims_of_the_table():
+    ids = [c.id for c in rep.CLAIMS]
+    assert len(set(ids)) == len(ids)
+    tried = {t: c.id for c in rep.CLAIMS for t in c.tried}
+    assert tried and set(tried) <= set(ids) and all(t != c for t, c in tried.items())
+    assert all(rep.CLAIMS[ids.index(t)].mechanism != "paper" for t in tried)
+    table = json.loads((rep.ROOT / "docs/reproduction.json").read_text())
+    page = rep.markdown(table)
+    row = {r["id"]: r for r in table["claims"]}["B-dass-steps-smoother"]
+    verdict = {True: "yes", False: "**no**", None: "not measured"}
+    holds = {r["id"]: r["holds"] for r in table["claims"]}
+    assert (
+        "- tried beyond the paper: " + ", ".join(f"{t} ({verdict[holds[t]]})" for t in row["tried"]) in page
+    )
