@@ -369,6 +369,7 @@ def test_compile_flags_quick_runs_the_default_first_and_records_a_refused_varian
     assert json.loads((tmp_path / "compile-flags-smoke-cpu.json").read_text())["runs"] == record["runs"]
 
 
+@pytest.mark.slow  # two fresh processes, each compiling its MJX programs (about 7 min in CI)
 def test_design_iteration_times_a_cold_and_a_warm_guided_iteration(tmp_path, monkeypatch):
     """The cpu-smoke preset's B_rl and B, each phase a fresh process on one cache: both run the
     stages (none found done), the parts add up to the stage's time, and the warm phase's PPO run
