@@ -230,33 +230,27 @@ def _mean_falls(src: Sources, row: str) -> float:
     return sum(src.table1(row, f"{c}/fall_rate") for c in CONDITIONS) / len(CONDITIONS)
 
 
-def _stepping(stage: str, report: str = PIPELINE) -> Callable[[Sources], dict[str, float]]:
-    def figures(src: Sources) -> dict[str, float]:
-        out = {
-            "expert_lift_m": src.get(report, "stepping_0ms", "expert:in_place", "foot_lift_per_cycle_m"),
-            "expert_angvel": src.get(report, "stepping_0ms", "expert:in_place", "pelvis_angvel"),
-            f"{stage}_lift_m": src.get(report, "stepping_0ms", stage, "foot_lift_per_cycle_m"),
-            f"{stage}_angvel": src.get(report, "stepping_0ms", stage, "pelvis_angvel"),
-        }
-        for c in CONDITIONS:
-            out[f"expert_falls_{COND[c]}"] = src.get(report, "robustness", "expert:in_place", c, "fall_rate")
-            out[f"{stage}_falls_{COND[c]}"] = src.get(report, "robustness", stage, c, "fall_rate")
-        return out
-
-    return figures
+# Where a B measure's figures sit: in a pipeline report (results.json), or in the file
+# experiments.stage_report --json-out writes for policies measured apart.
+_REPORT = (lambda name: ("stepping_0ms", name), lambda name: ("robustness", name))
+_STAGE_REPORT = (lambda name: ("stages", name, "gait"), lambda name: ("stages", name, "robustness"))
 
 
-def _stepping_check(stage: str, key: str, path: str) -> Callable[[Sources], dict[str, float]]:
-    """The B figures of a policy measured apart (experiments.stage_report --json-out) beside the
-    in-place expert: `key` is its name there."""
+def _stepping(
+    stage: str, report: str = PIPELINE, key: str | None = None, layout=_REPORT
+) -> Callable[[Sources], dict[str, float]]:
+    """The B figures of STAGE (named KEY in REPORT, default STAGE) beside the in-place expert's."""
+    gait, robustness = layout
+    named = (("expert", "expert:in_place"), (stage, key or stage))
 
     def figures(src: Sources) -> dict[str, float]:
         out = {}
-        for who, name in (("expert", "expert:in_place"), (stage, key)):
-            out[f"{who}_lift_m"] = src.get(path, "stages", name, "gait", "foot_lift_per_cycle_m")
-            out[f"{who}_angvel"] = src.get(path, "stages", name, "gait", "pelvis_angvel")
-            for c in CONDITIONS:
-                out[f"{who}_falls_{COND[c]}"] = src.get(path, "stages", name, "robustness", c, "fall_rate")
+        for who, name in named:
+            out[f"{who}_lift_m"] = src.get(report, *gait(name), "foot_lift_per_cycle_m")
+            out[f"{who}_angvel"] = src.get(report, *gait(name), "pelvis_angvel")
+        for c in CONDITIONS:
+            for who, name in named:
+                out[f"{who}_falls_{COND[c]}"] = src.get(report, *robustness(name), c, "fall_rate")
         return out
 
     return figures
@@ -595,7 +589,7 @@ CLAIMS: tuple[Claim, ...] = (
         "not in the paper; its Fig. 5: stepping kept, pelvis angular velocity markedly lower",
         _b_target("B_rl"),
         (RELABEL_B3,),
-        _stepping_check("B_rl", "B_rl=results/B_rl-r3/policy.npz", RELABEL_B3),
+        _stepping("B_rl", RELABEL_B3, "B_rl=results/B_rl-r3/policy.npz", _STAGE_REPORT),
         mechanism=RELABELLING_B3,
         note="the target of B-dass-steps-smoother; a run apart from the pipeline, not yet compressed into B",
     ),

@@ -725,18 +725,22 @@ def test_tiny_run_is_one_consistent_chain(tiny_run):
     assert (tiny_run / "report" / "summary.md").read_text().startswith("# Design process A to F (cpu-smoke)")
 
 
+def _assert_every_stage_is_done(monkeypatch, preset: str, out: Path) -> None:
+    """The run in OUT, run again at PRESET, skips every stage: the time budget is spent at once, so
+    a stage that would rerun stops the test instead, and nothing is simulated or fitted."""
+    for module, name in NO_SIMULATION:
+        monkeypatch.setattr(module, name, _no_simulation)
+    summary = pipeline.Pipeline(preset, out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
+    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
+    assert all(s["skipped"] for s in summary["stages"].values())
+
+
 def test_tiny_run_copied_without_datasets_resumes_as_done(tiny_run, tmp_path, monkeypatch):
     """Copied as a run is shipped (no datasets, logs, checkpoints or state sets), the run is
     complete: the same command skips every stage (the time budget is spent at once, so a stage
     that would rerun stops the test instead, and nothing is simulated or fitted)."""
     out = _shipped_copy(tiny_run, tmp_path / "copy")
-    for module, name in NO_SIMULATION:
-        monkeypatch.setattr(module, name, _no_simulation)
-    summary = pipeline.Pipeline(
-        "cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
-    ).run()
-    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
-    assert all(s["skipped"] for s in summary["stages"].values())
+    _assert_every_stage_is_done(monkeypatch, "cpu-smoke", out)
     # --stop-after ends a sitting at a stage boundary, finished or found finished, whatever its budget.
     run = pipeline.Pipeline("cpu-smoke", out, SHIPPED_EXPERTS, log=lambda m: None, stop_after="D_sparse")
     with pytest.raises(pipeline.StoppedAfter, match="after stage D_sparse"):
@@ -878,11 +882,7 @@ def test_a_run_recorded_with_the_whole_preset_is_upgraded_and_stays_done(tiny_ru
 def test_the_shipped_gpu_run_is_finished_at_the_gpu_preset(tmp_path, monkeypatch):
     """docs/pipeline-gpu, run again at its preset, skips every stage (nothing simulated or fitted)."""
     out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "gpu")
-    for module, name in NO_SIMULATION:
-        monkeypatch.setattr(module, name, _no_simulation)
-    summary = pipeline.Pipeline("gpu", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9).run()
-    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
-    assert all(s["skipped"] for s in summary["stages"].values())
+    _assert_every_stage_is_done(monkeypatch, "gpu", out)
 
 
 def test_the_shipped_relabel_run_is_finished_at_its_variant(tmp_path, monkeypatch):
@@ -891,13 +891,7 @@ def test_the_shipped_relabel_run_is_finished_at_its_variant(tmp_path, monkeypatc
     out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "relabel")
     relabelled = REPO / "docs" / "pipeline-gpu-relabel"
     shutil.copytree(relabelled, out, dirs_exist_ok=True)
-    for module, name in NO_SIMULATION:
-        monkeypatch.setattr(module, name, _no_simulation)
-    summary = pipeline.Pipeline(
-        "gpu-relabel", out, SHIPPED_EXPERTS, log=lambda m: None, time_budget_s=1e-9
-    ).run()
-    assert list(summary["stages"]) == list(stages.STAGE_NAMES)
-    assert all(s["skipped"] for s in summary["stages"].values())
+    _assert_every_stage_is_done(monkeypatch, "gpu-relabel", out)
     unchanged = {"A", "B_finetune"}
     changed = set(stages.STAGE_NAMES) - unchanged
     assert {d.name for d in relabelled.iterdir() if (d / design.STAGE_FILE).is_file()} == changed
