@@ -28,10 +28,13 @@ PIPELINE = "docs/pipeline-gpu/report/results.json"
 RELABEL = "docs/pipeline-gpu-relabel/report/results.json"
 RELABELLING = "one DAgger-style relabelling round halfway through each guided iteration (gpu-relabel)"
 WEIGHT_SCHEDULE = "F's guide weight falling from 10 to 1 over its run, in the gpu-relabel run"
-# B_rl with three rounds in its run (experiments.iterate --relabel-rounds 3), measured by
+# gpu-relabel with three rounds in B_rl's run (at iterations 25, 50 and 75), and the same design
+# iteration run apart from the pipeline (experiments.iterate --relabel-rounds 3), measured by
 # experiments.stage_report beside the expert
-RELABEL_B3 = "docs/pipeline-gpu-relabel/checks/B_rl-r3/measures.json"
-RELABELLING_B3 = (
+RELABEL_B3 = "docs/pipeline-gpu-relabel-b3/report/results.json"
+RELABELLING_B3 = "three DAgger-style relabelling rounds in B_rl's run (gpu-relabel-b3)"
+APART_B3 = "docs/pipeline-gpu-relabel/checks/B_rl-r3/measures.json"
+RELABELLING_APART_B3 = (
     "three DAgger-style relabelling rounds in B_rl's run (experiments.iterate --relabel-rounds 3)"
 )
 ACCEL = "docs/pipeline-gpu/accel.json"  # experiments.stage_report --measures accel, over E's range
@@ -491,7 +494,11 @@ CLAIMS: tuple[Claim, ...] = (
         note="the issue's target: foot lift >= the expert's, pelvis angular velocity <= 0.85 x, "
         "falls <= the expert's + 5 points in every condition; one round after a whole run, then trained "
         "again (B_rl-r1, outside the pipeline): docs/pipeline-gpu/README.md",
-        tried=("B-dass-steps-smoother-relabelled", "B-dass-steps-smoother-relabelled-3-rounds"),
+        tried=(
+            "B-dass-steps-smoother-relabelled",
+            "B-dass-steps-smoother-relabelled-3-rounds",
+            "B-dass-steps-smoother-relabelled-3-rounds-apart",
+        ),
     ),
     Claim(
         "B-compressed-steps-smoother",
@@ -500,7 +507,7 @@ CLAIMS: tuple[Claim, ...] = (
         _b_target("B"),
         (PIPELINE,),
         _stepping("B"),
-        tried=("B-compressed-steps-smoother-relabelled",),
+        tried=("B-compressed-steps-smoother-relabelled", "B-compressed-steps-smoother-relabelled-3-rounds"),
     ),
     Claim(
         "C-speed-range",
@@ -589,9 +596,31 @@ CLAIMS: tuple[Claim, ...] = (
         "not in the paper; its Fig. 5: stepping kept, pelvis angular velocity markedly lower",
         _b_target("B_rl"),
         (RELABEL_B3,),
-        _stepping("B_rl", RELABEL_B3, "B_rl=results/B_rl-r3/policy.npz", _STAGE_REPORT),
+        _stepping("B_rl", RELABEL_B3),
         mechanism=RELABELLING_B3,
-        note="the target of B-dass-steps-smoother; a run apart from the pipeline, not yet compressed into B",
+        note="the target of B-dass-steps-smoother",
+    ),
+    Claim(
+        "B-dass-steps-smoother-relabelled-3-rounds-apart",
+        "B_rl with three relabelling rounds keeps that in a second run of the same design "
+        "iteration, apart from the pipeline (experiments.iterate)",
+        "not in the paper; its Fig. 5: stepping kept, pelvis angular velocity markedly lower",
+        _b_target("B_rl"),
+        (APART_B3,),
+        _stepping("B_rl", APART_B3, "B_rl=results/B_rl-r3/policy.npz", _STAGE_REPORT),
+        mechanism=RELABELLING_APART_B3,
+        note="same seed, its own guide collection and GPU run: a second sample of the same design "
+        "iteration; its (16, 16) student by Table I's cpu recipe: docs/pipeline-gpu-relabel/checks/B_rl-r3/compressed",
+    ),
+    Claim(
+        "B-compressed-steps-smoother-relabelled-3-rounds",
+        "The three-round B_rl compressed into (16, 16) by 600 DASS tuples (policy B) keeps that",
+        "not in the paper; its policy B: steps in place with a markedly smoother motion",
+        _b_target("B"),
+        (RELABEL_B3,),
+        _stepping("B", RELABEL_B3),
+        mechanism=RELABELLING_B3,
+        note="the target of B-compressed-steps-smoother",
     ),
     Claim(
         "E-softer",

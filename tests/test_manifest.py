@@ -15,9 +15,9 @@ from dass_mjx import provenance
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 # docs/ holds compact results only (run outputs go to results/, ignored): its largest files are the
-# final policies of the two gpu-scale design runs (docs/pipeline-gpu, docs/pipeline-gpu-relabel, 0.3
-# to 0.4 MB each for the (256, 256) ones)
-MAX_BYTES = 8_000_000
+# final policies of the gpu-scale design runs (docs/pipeline-gpu and the stages its variants
+# changed, 0.37 MB for each (256, 256) one)
+MAX_BYTES = 9_000_000
 
 
 def test_the_manifest_lists_every_shipped_file_with_its_checksum():

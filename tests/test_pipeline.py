@@ -897,6 +897,23 @@ def test_the_shipped_relabel_run_is_finished_at_its_variant(tmp_path, monkeypatc
     assert {d.name for d in relabelled.iterdir() if (d / design.STAGE_FILE).is_file()} == changed
 
 
+def test_the_shipped_three_round_run_is_finished_at_its_variant(tmp_path, monkeypatch):
+    """docs/pipeline-gpu-relabel-b3 holds B_rl (three rounds), B and the report; laid over the gpu
+    and gpu-relabel runs, as its command runs, every stage is up to date at gpu-relabel-b3."""
+    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "b3")
+    shutil.copytree(REPO / "docs" / "pipeline-gpu-relabel", out, dirs_exist_ok=True)
+    three_rounds = REPO / "docs" / "pipeline-gpu-relabel-b3"
+    shutil.copytree(three_rounds, out, dirs_exist_ok=True)
+    _assert_every_stage_is_done(monkeypatch, "gpu-relabel-b3", out)
+    assert {d.name for d in three_rounds.iterdir() if (d / design.STAGE_FILE).is_file()} == {
+        "B_rl",
+        "B",
+        "report",
+    }
+    record = design.read_record(out / "B_rl" / design.STAGE_FILE)
+    assert record["config"]["stage"]["iteration"]["relabelling"]["rounds"] == 3
+
+
 def _run_in_progress(tiny_run, tmp_path) -> Path:
     """A run with B_rl finished (the tiny run's) and C_mid pending."""
     shutil.copytree(tiny_run / "B_rl", tmp_path / "run" / "B_rl")
