@@ -78,7 +78,7 @@ def device_info() -> dict:
     """What ran the benchmark: jax backend and device kind, CPU, core count, package versions."""
     import jax
 
-    from dass_mjx import train
+    from dass_mjx import program_store, train
 
     devices = jax.devices()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -97,6 +97,7 @@ def device_info() -> dict:
         "git_commit": _git_commit(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "overlap_compiles": train.overlap_compiles(),  # the iteration compiled beside the reset
+        "program_store": program_store.enabled(),  # traced programs read from disk, not traced
         # Set: compile times may be persistent-cache hits rather than compiles.
         "compilation_cache": jax.config.jax_compilation_cache_dir
         or os.environ.get("JAX_COMPILATION_CACHE_DIR"),

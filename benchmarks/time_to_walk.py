@@ -179,7 +179,7 @@ def run_seed(args) -> dict:
     from T_PROCESS plus the wall time of the seed's earlier sittings."""
     from benchmarks import common
     from dass_mjx import evaluate as eval_lib
-    from dass_mjx import provenance, train
+    from dass_mjx import program_store, provenance, train
 
     imports_s = time.perf_counter() - T_PROCESS
     compiles = common.compile_log()
@@ -271,6 +271,7 @@ def run_seed(args) -> dict:
         "evaluations": evals,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),  # compile options change compile and step times
         "overlap_compiles": train.overlap_compiles(),
+        "program_store": program_store.enabled(),
         "peak_memory": common.peak_memory(),
     }
 

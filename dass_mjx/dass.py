@@ -33,7 +33,6 @@ the same fused update.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 from collections.abc import Sequence
@@ -46,7 +45,7 @@ import numpy as np
 import cassie_model as cm
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
-from dass_mjx import networks, npzfile
+from dass_mjx import networks, npzfile, program_store
 
 DATASET_SCHEMA = "dass-mjx-dataset/1"
 # The meaning of the observation numbers: env.observe, in the blocks of cassie_model.policy_layout
@@ -383,7 +382,7 @@ def _speed_set_axes(env_params: env_lib.EnvParams):
     return jax.tree.map(lambda _: None, env_params).replace(speed_set=0, speed_count=0)
 
 
-@functools.partial(jax.jit, static_argnums=(6, 7, 8))
+@program_store.jit(static_argnums=(6, 7, 8))
 def _collect(
     env_params, policy, tasks, action_std, survived_only, keys, envs_per_speed, steps, tuples_per_speed
 ):

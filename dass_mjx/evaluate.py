@@ -10,7 +10,7 @@ import jax.numpy as jp
 import numpy as np
 
 from dass_mjx import env as env_lib
-from dass_mjx import networks
+from dass_mjx import networks, program_store
 from dass_mjx.networks import Policy
 
 
@@ -40,7 +40,7 @@ def run_episodes(
     )
 
 
-@functools.partial(jax.jit, static_argnums=(3, 4))
+@program_store.jit(static_argnums=(3, 4))
 def _run(env_params, policy, key, num_envs, steps, tasks, action_std):
     k_reset, k_act = jax.random.split(key)
     groups = networks.policy_groups(policy)

@@ -25,7 +25,7 @@ from flax import struct
 
 import cassie_model as cm
 from dass_mjx import env as env_lib
-from dass_mjx import networks
+from dass_mjx import networks, program_store
 from dass_mjx.errors import ConfigError
 
 
@@ -215,7 +215,24 @@ def init(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
     return strong_types(ts)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+def init_shapes(cfg: PPOConfig, env_params: env_lib.EnvParams, key) -> TrainState:
+    """init's result as shapes and dtypes, without running it: from the stored programs of its
+    parts where the store has them (program_store: a warm start traces nothing here), else
+    traced, and those traces serve the real call."""
+    k_actor, k_critic, k_env, k_next = jax.eval_shape(lambda k: tuple(jax.random.split(k, 4)), key)
+    env_keys = jax.eval_shape(lambda k: jax.random.split(k, cfg.num_envs), k_env)
+    scalar = jax.ShapeDtypeStruct((), jp.int32)
+    ts = TrainState(
+        **_init_learner.eval_shape(program_config(cfg), cfg.log_std, k_actor, k_critic),
+        env_state=_reset_batch.eval_shape(env_params, env_keys),
+        rng=k_next,
+        iteration=scalar,
+        env_steps=scalar,
+    )
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), ts)
+
+
+@program_store.jit(static_argnums=(0,))
 def _init_learner(cfg: PPOConfig, log_std, k_actor, k_critic) -> dict:
     """Networks, log std, optimizer states and normalizer in one program: run op by op, they were
     dozens of small compiles in every process (about 3 s of a warm start on a 2-core CPU)."""
@@ -246,7 +263,7 @@ def _is_weak(x) -> bool:
     return bool(getattr(getattr(x, "aval", None), "weak_type", False))
 
 
-@jax.jit
+@program_store.jit
 def _reset_batch(env_params, keys):
     return jax.vmap(env_lib.reset, in_axes=(None, 0))(env_params, keys)
 

@@ -29,7 +29,7 @@ import jax.numpy as jp
 import numpy as np
 import optax
 
-from dass_mjx import dass, networks
+from dass_mjx import dass, networks, program_store
 from dass_mjx.errors import ConfigError
 
 
@@ -77,7 +77,7 @@ def regression_loss(hidden, actor, normalizer, obs, action):
     return jp.mean(jp.sum((mean - action) ** 2, axis=-1))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+@program_store.jit(static_argnums=(0, 1, 2, 3))
 def _chunk(hidden, learning_rate, batch_size, steps, actor, opt_state, normalizer, obs, action, key):
     """`steps` Adam iterations on minibatches drawn with replacement; then the full training loss."""
     tx = optax.adam(learning_rate)

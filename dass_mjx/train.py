@@ -24,7 +24,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from dass_mjx import distributed, networks, ppo, provenance
+from dass_mjx import distributed, networks, ppo, program_store, provenance
 from dass_mjx import env as env_lib
 from dass_mjx import evaluate as eval_lib
 
@@ -170,9 +170,10 @@ def _train_state_shardings(mesh: Mesh) -> ppo.TrainState:
 
 @functools.lru_cache(maxsize=8)
 def _jitted_iteration(cfg: ppo.PPOConfig, mesh: Mesh):
-    return jax.jit(
+    return program_store.StoredJit(
         ppo.make_train_iteration(cfg),
         donate_argnums=(2,),
+        closure=repr(cfg),
         out_shardings=(_train_state_shardings(mesh), NamedSharding(mesh, P())),
     )
 
@@ -236,8 +237,8 @@ def _signature(args) -> tuple:
 
 def _train_state_shapes(cfg: ppo.PPOConfig, env_params, key, mesh: Mesh) -> ppo.TrainState:
     """ppo.init's result as shapes with the shardings shard_train_state gives it, without running
-    it (its traces are kept for the real call)."""
-    shapes = jax.eval_shape(functools.partial(ppo.init, cfg), env_params, key)
+    it (ppo.init_shapes)."""
+    shapes = ppo.init_shapes(cfg, env_params, key)
     shardings = _train_state_shardings(mesh)
 
     def placed(field):
