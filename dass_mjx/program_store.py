@@ -29,6 +29,7 @@ import functools
 import hashlib
 import importlib.metadata
 import io
+import os
 import pickle
 import warnings
 import weakref
@@ -60,8 +61,6 @@ class ProgramStoreError(ValueError):
 
 def enabled() -> bool:
     """Whether programs are stored and loaded in this process (see the module docstring)."""
-    import os
-
     value = os.environ.get(ENV, "")
     if value not in ("", "0", "1"):
         raise ValueError(f"{ENV} must be 0 or 1 (or unset), not {value!r}")
