@@ -206,11 +206,11 @@ def last_tagged(lines, tag: str) -> dict | None:
     return json.loads(tagged[-1][len(tag) :]) if tagged else None
 
 
-def run_phase(module: str, args: list[str], cache: Path, tag: str) -> dict:
-    """`python -m MODULE ARGS` in a fresh process on the persistent compilation cache CACHE: the
-    JSON it printed after TAG on its last such line. A process that fails or prints none raises
-    RuntimeError with the end of its output."""
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache)}
+def run_phase(module: str, args: list[str], cache: Path, tag: str, env_extra: dict | None = None) -> dict:
+    """`python -m MODULE ARGS` in a fresh process on the persistent compilation cache CACHE (and
+    ENV_EXTRA in its environment): the JSON it printed after TAG on its last such line. A process
+    that fails or prints none raises RuntimeError with the end of its output."""
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), **(env_extra or {})}
     proc = subprocess.run([sys.executable, "-m", module, *args], env=env, stdout=subprocess.PIPE, text=True)
     result = last_tagged(proc.stdout.splitlines(), tag)
     if proc.returncode or result is None:

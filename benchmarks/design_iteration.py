@@ -19,6 +19,11 @@ phases (a device call limit), run them as two sittings on one kept cache:
 
     python -m benchmarks.design_iteration --phases cold --cache /tmp/di-cache
     python -m benchmarks.design_iteration --phases warm --cache /tmp/di-cache   # merges the cold row
+
+Phases `cold-unstored` and `warm-unstored` (not run by default) are the same two with the traced
+programs neither stored nor read (DASS_MJX_PROGRAM_STORE=0): the same card's baseline for what
+dass_mjx.program_store saves (`--phases cold warm cold-unstored warm-unstored`, in that order,
+or in sittings on the kept cache). Each cold phase starts from an emptied cache.
 """
 
 from __future__ import annotations
@@ -35,7 +40,13 @@ from pathlib import Path  # noqa: E402
 
 TAG = "DESIGN_ITERATION "
 STAGES = ("A", "B_rl", "B")  # the pipeline's order up to B; B_rl and B are the design iteration
-PHASES = ("cold", "warm")
+PHASES = ("cold", "warm", "cold-unstored", "warm-unstored")
+DEFAULT_PHASES = ("cold", "warm")
+COLD = ("cold", "cold-unstored")  # each starts from an empty cache
+# The same two phases with the traced programs neither stored nor read (dass_mjx.program_store):
+# the same card's baseline for what they save. A cold phase of its own fills the cache with the
+# programs as jax.jit lowers them, which the stored ones are not.
+UNSTORED = {phase: {"DASS_MJX_PROGRAM_STORE": "0"} for phase in ("cold-unstored", "warm-unstored")}
 TARGET_WARM_S = 180.0  # the time-to-walk issue's target for one guided design iteration
 GPU_PRESETS = ("gpu", "gpu-newton2")  # the gpu preset and its variants that change only the physics
 
@@ -55,7 +66,7 @@ def parse_args(argv=None):
         "--phases",
         nargs="+",
         choices=PHASES,
-        default=list(PHASES),
+        default=list(DEFAULT_PHASES),
         help="run only these; with --cache, `--phases cold` then `--phases warm` split the run in two "
         "sittings (a device call limit), the second merging into the first's result file",
     )
@@ -68,7 +79,9 @@ def parse_args(argv=None):
     parser.add_argument("--phase", choices=PHASES, help=argparse.SUPPRESS)  # one phase's process
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if "cold" not in args.phases and not (args.cache and args.cache.is_dir() and any(args.cache.iterdir())):
+    if not set(COLD) & set(args.phases) and not (
+        args.cache and args.cache.is_dir() and any(args.cache.iterdir())
+    ):
         parser.error("a warm phase alone needs --cache: the folder an earlier cold phase filled")
     return args
 
@@ -110,7 +123,7 @@ def phase(args) -> dict:
 
     programs = common.compile_log()  # every program's trace, lowering and compile (or cache load)
     setup_jax()
-    from dass_mjx import pipeline
+    from dass_mjx import pipeline, program_store
 
     guide_s: dict = {}
     timing_guides(pipeline, guide_s)
@@ -149,6 +162,7 @@ def phase(args) -> dict:
             "compression_s": stages["B"]["wall_s"],
         },
         "programs": programs.summary(),
+        "program_store": program_store.enabled(),
     }
 
 
@@ -158,7 +172,7 @@ def run_phase(args, name: str, cache: Path, out: Path) -> dict:
     extra = ["--phase", name, "--out", str(out), "--preset", args.preset] + (
         ["--quick"] if args.quick else []
     )
-    return common.run_phase("benchmarks.design_iteration", extra, cache, TAG)
+    return common.run_phase("benchmarks.design_iteration", extra, cache, TAG, UNSTORED.get(name, {}))
 
 
 def main(argv=None) -> dict:
@@ -174,7 +188,7 @@ def main(argv=None) -> dict:
     config = {"preset": preset_of(args), "stages": list(STAGES)}
     path = common.result_path(name)
     # an earlier sitting's phases of the same config (--phases), unless this one runs them again
-    earlier = json.loads(path.read_text()) if path.exists() and args.phases != list(PHASES) else {}
+    earlier = json.loads(path.read_text()) if path.exists() and args.phases != list(DEFAULT_PHASES) else {}
     result = (
         {k: v for k, v in earlier.get("results", {}).items() if k in PHASES}
         if earlier.get("config") == config
@@ -183,16 +197,19 @@ def main(argv=None) -> dict:
     work = Path(tempfile.mkdtemp(prefix="design-iteration-"))
     try:
         cache = args.cache or work / "jax-cache"
-        if "cold" in args.phases:
-            shutil.rmtree(cache, ignore_errors=True)
-        cache.mkdir(parents=True, exist_ok=True)
-        result.update({phase: run_phase(args, phase, cache, work / phase) for phase in args.phases})
+        for each in args.phases:
+            if each in COLD:
+                shutil.rmtree(cache, ignore_errors=True)
+            cache.mkdir(parents=True, exist_ok=True)
+            result[each] = run_phase(args, each, cache, work / each)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     warm = result["warm"]["design_iteration_s"] if "warm" in result else None
     result["summary"] = {
         "cold_design_iteration_s": result["cold"]["design_iteration_s"] if "cold" in result else None,
         "warm_design_iteration_s": warm,
+        "cold_unstored_design_iteration_s": result.get("cold-unstored", {}).get("design_iteration_s"),
+        "warm_unstored_design_iteration_s": result.get("warm-unstored", {}).get("design_iteration_s"),
         "target_warm_s": TARGET_WARM_S,
         # the target is the gpu preset's
         "met": None if args.quick or warm is None else warm <= TARGET_WARM_S,

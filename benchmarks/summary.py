@@ -339,7 +339,7 @@ def solver_fidelity(rec: dict) -> list[str]:
 
 
 def design_iteration(rec: dict) -> list[str]:
-    """Per phase (cold, warm) of one guided design iteration: its parts in seconds."""
+    """Per phase (cold, warm, warm-unstored where run) of one guided design iteration: its parts in seconds."""
     keys = (
         "guide_collection_s",
         "ppo_setup_s",
@@ -658,6 +658,11 @@ def _design_iteration_figure(rec: dict) -> str | None:
         f"(target {res['summary']['target_warm_s']:.0f} s); warm: PPO training {warm['parts']['ppo_train_s']:.0f} s "
         f"({warm['parts']['ppo_iterations']} iterations), guide collection {warm['parts']['guide_collection_s']:.0f} s, "
         f"compression {warm['parts']['compression_s']:.0f} s"
+        + (
+            f"; warm without stored programs {res['warm-unstored']['design_iteration_s']:.0f} s"
+            if "warm-unstored" in res
+            else ""
+        )
     )
 
 

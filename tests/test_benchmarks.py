@@ -369,18 +369,27 @@ def test_compile_flags_quick_runs_the_default_first_and_records_a_refused_varian
     assert json.loads((tmp_path / "compile-flags-smoke-cpu.json").read_text())["runs"] == record["runs"]
 
 
-@pytest.mark.slow  # two fresh processes, each compiling its MJX programs (about 7 min in CI)
+@pytest.mark.slow  # four fresh processes, each compiling or loading its MJX programs (about 12 min in CI)
 def test_design_iteration_times_a_cold_and_a_warm_guided_iteration(tmp_path, monkeypatch):
-    """The cpu-smoke preset's B_rl and B, each phase a fresh process on one cache: both run the
-    stages (none found done), the parts add up to the stage's time, and the warm phase's PPO run
-    loads what the cold one compiled."""
+    """The cpu-smoke preset's B_rl and B, each phase a fresh process on one cache: all run the
+    stages (none found done), the parts add up to the stage's time, the warm phase's PPO run
+    loads what the cold one compiled, and with the programs stored (forced on here) the warm phase
+    traces less than the same warm start without them."""
     from benchmarks import design_iteration
     from dass_mjx.presets.pipeline import PRESETS
 
     monkeypatch.setenv(common.RESULTS_DIR_ENV, str(tmp_path))
-    record = design_iteration.main(["--quick"])
-    cold, warm = record["results"]["cold"], record["results"]["warm"]
-    for r in (cold, warm):
+    monkeypatch.setenv("DASS_MJX_PROGRAM_STORE", "1")
+    phases = ("cold", "warm", "cold-unstored", "warm-unstored")
+    record = design_iteration.main(["--quick", "--phases", *phases])
+    cold, warm, cold_unstored, unstored = (record["results"][p] for p in phases)
+    assert cold["program_store"] and warm["program_store"]
+    assert not cold_unstored["program_store"] and not unstored["program_store"]
+    traced = lambda r: sum(p["trace_s"] + p["lower_s"] for p in r["programs"].values())  # noqa: E731
+    assert traced(warm) < 0.5 * traced(unstored)
+    assert unstored["parts"]["ppo_compile_s"] < cold_unstored["parts"]["ppo_compile_s"]
+    assert record["results"]["summary"]["warm_unstored_design_iteration_s"] == unstored["design_iteration_s"]
+    for r in (cold, warm, cold_unstored, unstored):
         stages, parts = r["stages"], r["parts"]
         assert not stages["B_rl"]["skipped"] and not stages["B"]["skipped"]
         assert parts["ppo_iterations"] == PRESETS["cpu-smoke"].iterations
