@@ -879,37 +879,39 @@ def test_a_run_recorded_with_the_whole_preset_is_upgraded_and_stays_done(tiny_ru
     assert stages.upgraded(today, stages.STAGE["F"], "cpu-smoke") is None
 
 
+def _laid_over(out: Path, *runs: str) -> Path:
+    """The shipped runs docs/RUN copied into OUT in order, each over the ones before (as their
+    commands run)."""
+    for run in runs:
+        shutil.copytree(REPO / "docs" / run, out, dirs_exist_ok=True)
+    return out
+
+
+def _stages_in(run: str) -> set[str]:
+    return {d.name for d in (REPO / "docs" / run).iterdir() if (d / design.STAGE_FILE).is_file()}
+
+
 def test_the_shipped_gpu_run_is_finished_at_the_gpu_preset(tmp_path, monkeypatch):
     """docs/pipeline-gpu, run again at its preset, skips every stage (nothing simulated or fitted)."""
-    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "gpu")
+    out = _laid_over(tmp_path / "gpu", "pipeline-gpu")
     _assert_every_stage_is_done(monkeypatch, "gpu", out)
 
 
 def test_the_shipped_relabel_run_is_finished_at_its_variant(tmp_path, monkeypatch):
     """docs/pipeline-gpu-relabel holds the stages gpu-relabel changed and its report; laid over
     docs/pipeline-gpu, as its command runs, every stage is up to date at the variant's configs."""
-    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "relabel")
-    relabelled = REPO / "docs" / "pipeline-gpu-relabel"
-    shutil.copytree(relabelled, out, dirs_exist_ok=True)
+    out = _laid_over(tmp_path / "relabel", "pipeline-gpu", "pipeline-gpu-relabel")
     _assert_every_stage_is_done(monkeypatch, "gpu-relabel", out)
     unchanged = {"A", "B_finetune"}
-    changed = set(stages.STAGE_NAMES) - unchanged
-    assert {d.name for d in relabelled.iterdir() if (d / design.STAGE_FILE).is_file()} == changed
+    assert _stages_in("pipeline-gpu-relabel") == set(stages.STAGE_NAMES) - unchanged
 
 
 def test_the_shipped_three_round_run_is_finished_at_its_variant(tmp_path, monkeypatch):
     """docs/pipeline-gpu-relabel-b3 holds B_rl (three rounds), B and the report; laid over the gpu
     and gpu-relabel runs, as its command runs, every stage is up to date at gpu-relabel-b3."""
-    out = shutil.copytree(REPO / "docs" / "pipeline-gpu", tmp_path / "b3")
-    shutil.copytree(REPO / "docs" / "pipeline-gpu-relabel", out, dirs_exist_ok=True)
-    three_rounds = REPO / "docs" / "pipeline-gpu-relabel-b3"
-    shutil.copytree(three_rounds, out, dirs_exist_ok=True)
+    out = _laid_over(tmp_path / "b3", "pipeline-gpu", "pipeline-gpu-relabel", "pipeline-gpu-relabel-b3")
     _assert_every_stage_is_done(monkeypatch, "gpu-relabel-b3", out)
-    assert {d.name for d in three_rounds.iterdir() if (d / design.STAGE_FILE).is_file()} == {
-        "B_rl",
-        "B",
-        "report",
-    }
+    assert _stages_in("pipeline-gpu-relabel-b3") == {"B_rl", "B", "report"}
     record = design.read_record(out / "B_rl" / design.STAGE_FILE)
     assert record["config"]["stage"]["iteration"]["relabelling"]["rounds"] == 3
 
