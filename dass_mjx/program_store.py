@@ -225,9 +225,9 @@ class StoredJit:
         dynamic = tuple(a for i, a in enumerate(args) if i not in self._static)
         return statics, dynamic
 
-    def _program(self, args) -> tuple[tuple, _Program] | None:
-        """(signature, program) of these arguments from the store (traced and stored if absent), or
-        None where the jitted function serves."""
+    def _program(self, args) -> tuple[tuple, _Program, tuple] | None:
+        """(signature, program, dynamic arguments) of these arguments from the store (traced and
+        stored if absent), or None where the jitted function serves."""
         if not enabled():
             return None
         statics, dynamic = self._split(args)
@@ -239,7 +239,13 @@ class StoredJit:
         if signature not in self._lowered:
             self._lowered[signature] = self._stored(args, statics, dynamic, treedef, avals)
         program = self._lowered[signature]
-        return (signature, program) if program is not None else None
+        return (signature, program, dynamic) if program is not None else None
+
+    def _compiled_for(self, signature, program: _Program):
+        """The stored program compiled, once per signature in this process."""
+        if signature not in self._compiled:
+            self._compiled[signature] = program.compile()
+        return self._compiled[signature]
 
     def _donated_leaves(self, dynamic) -> tuple[int, ...]:
         positions = [i for i in range(len(dynamic) + len(self._static)) if i not in self._static]
@@ -255,10 +261,7 @@ class StoredJit:
         try:
             key = program_key(self._name, statics, treedef, avals)
         except Exception as err:  # static fields pickle cannot write (a recursive one)
-            warnings.warn(
-                f"{self._name}: not stored ({type(err).__name__}: {err})", RuntimeWarning, stacklevel=3
-            )
-            return None
+            return self._not_stored(err)
         path = folder() / f"{self._fun.__qualname__.replace('.<locals>', '').strip('_')}-{key[:24]}.program"
         donate = self._donated_leaves(dynamic)
         try:
@@ -270,16 +273,16 @@ class StoredJit:
             exported = None
         try:
             if exported is None:
-                exported, out_tree = self._export(args, treedef, donate)
+                exported, out_tree = self._export(args, treedef, dynamic, donate)
                 save(path, key, exported, out_tree)
             return _Program(exported, out_tree, donate, self._fun.__name__)
         except Exception as err:  # a program jax.export cannot keep (a custom call, an effect)
-            warnings.warn(
-                f"{self._name}: not stored ({type(err).__name__}: {err})", RuntimeWarning, stacklevel=3
-            )
-            return None
+            return self._not_stored(err)
 
-    def _export(self, args, treedef, donate):
+    def _not_stored(self, err: Exception) -> None:
+        warnings.warn(f"{self._name}: not stored ({type(err).__name__}: {err})", RuntimeWarning, stacklevel=4)
+
+    def _export(self, args, treedef, dynamic, donate):
         """Trace and lower the function (jax.export) on the arguments' shapes: (program, output tree)."""
         trees = []
 
@@ -291,31 +294,29 @@ class StoredJit:
             return out_leaves
 
         flat.__name__ = flat.__qualname__ = self._fun.__name__
-        shapes = [_shape(x) for x in jax.tree.leaves(self._split(args)[1])]
+        shapes = [_shape(x) for x in jax.tree.leaves(dynamic)]
         return jax.export.export(jax.jit(flat, donate_argnums=donate))(*shapes), trees[-1]
 
     def __call__(self, *args, **kwargs):
         found = None if kwargs else self._program(args)
         if found is None:
             return self._jitted(*args, **kwargs)
-        signature, program = found
-        if signature not in self._compiled:
-            self._compiled[signature] = program.compile()
-        return self._compiled[signature](*self._split(args)[1])
+        signature, program, dynamic = found
+        return self._compiled_for(signature, program)(*dynamic)
 
     def lower(self, *args, **kwargs):
         found = None if kwargs else self._program(args)
         if found is None:
             return self._jitted.lower(*args, **kwargs)
-        signature, program = found
-        return _Lowered(self, signature, program)
+        signature, program, _ = found
+        return _Lowered(lambda: self._compiled_for(signature, program))
 
     def eval_shape(self, *args):
         """The outputs' shapes and dtypes, from the stored program where there is one (no trace)."""
         found = self._program(args)
         if found is None:
             return jax.eval_shape(self._jitted, *args)
-        _, program = found
+        _, program, _ = found
         return jax.tree.unflatten(program.out_tree, [_shape(a) for a in program.out_avals])
 
     def _cache_size(self) -> int:
@@ -324,14 +325,10 @@ class StoredJit:
 
 
 class _Lowered:
-    def __init__(self, owner: StoredJit, signature, program: _Program):
-        self._owner, self._signature, self._program = owner, signature, program
+    """What StoredJit.lower returns: compile() as jax's Lowered has, sharing the calls' compiled program."""
 
-    def compile(self):
-        compiled = self._owner._compiled.get(self._signature)
-        if compiled is None:
-            compiled = self._owner._compiled[self._signature] = self._program.compile()
-        return compiled
+    def __init__(self, compile_once):
+        self.compile = compile_once
 
 
 def forget() -> None:

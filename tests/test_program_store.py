@@ -8,24 +8,12 @@ import jax
 import jax.numpy as jp
 import numpy as np
 import pytest
+from test_ppo import TINY as PPO_TINY
 
 from dass_mjx import env as env_lib
 from dass_mjx import ppo, program_store, train
 
-TINY = train.TrainConfig(
-    env=env_lib.EnvConfig(gaits=("in_place",), max_steps=20),
-    ppo=ppo.PPOConfig(
-        num_envs=4,
-        unroll_length=4,
-        num_minibatches=2,
-        update_epochs=1,
-        actor_hidden=(16,),
-        critic_hidden=(16,),
-    ),
-    iterations=2,
-    checkpoint_every=1,
-    eval_every=0,
-)
+TINY = dataclasses.replace(PPO_TINY, iterations=2)
 
 
 @pytest.fixture
