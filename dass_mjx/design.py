@@ -670,14 +670,26 @@ def design_iteration(
     return policy, history
 
 
+def guide_capacity(it: Iteration, tuples: int, speeds: int) -> int:
+    """The DASS buffer of a guided run on `tuples` tuples at `speeds` speeds: room for every
+    relabelling round from the start (the buffer keeps its shape, the compiled iteration its program)."""
+    rl = it.relabelling
+    return ppo.dass_capacity(tuples + rl.rounds * speeds * rl.tuples_per_speed)
+
+
+def compile_ahead(it: Iteration, base: train.TrainConfig, tuples: int, speeds: int) -> None:
+    """train.compile_ahead for a guided design iteration's run, before its guide of `tuples` tuples
+    at `speeds` speeds is collected: the collection overlaps the run's compiles."""
+    train.compile_ahead(iteration_train_config(it, base, None), guide_capacity(it, tuples, speeds))
+
+
 def relabelled_guide(
     it: Iteration, cfg: train.TrainConfig, base: dass.Dataset, run_dir: Path, r: Relabeller, resume: bool
 ):
     """(initial DASS data, dass_hook, guide) of a run with relabelling rounds: a resumed run starts
     from the guide it had at its checkpoint, rebuilt from the saved rounds."""
     rl = it.relabelling
-    # Room for every round from the start: the buffer keeps its shape, the compiled iteration its program.
-    capacity = ppo.dass_capacity(len(base) + rl.rounds * len(guide_speeds(base)) * rl.tuples_per_speed)
+    capacity = guide_capacity(it, len(base), len(guide_speeds(base)))
     start = latest_checkpoint(run_dir) if resume else 0
     if start == 0:  # a run from scratch relabels with its own learner: rounds of an earlier start go
         shutil.rmtree(Path(run_dir) / "relabel", ignore_errors=True)

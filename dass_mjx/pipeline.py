@@ -158,7 +158,8 @@ class Pipeline:
         it = stages.iteration_of(stage, self.name)
         if stage.kind == "fine_tune":
             return self.iterate(d, it, None, stage.inputs[0], stage.seed)
-        return self.iterate(d, it, lambda: self.guide_set(stage), None, stage.seed, self.sources(stage))
+        guide = lambda: self.guide_set(stage)  # noqa: E731
+        return self.iterate(d, it, guide, None, stage.seed, self.sources(stage), self.guide_size(stage))
 
     def measure_finished(self, measure: bool = True) -> list[str]:
         """The measures of every report policy whose stage has finished (no training), and their
@@ -235,6 +236,12 @@ class Pipeline:
         total = self.p.guide_total
         return dass.subset(data, total, stage.seed) if total and len(data) > total else data
 
+    def guide_size(self, stage: Stage) -> tuple[int, int]:
+        """(tuples, speeds) of the stage's guide_set, before it is collected."""
+        speeds = len(stages.collect_speeds(stage, self.p))
+        tuples = speeds * self.p.guide_per_speed
+        return (min(tuples, self.p.guide_total) if self.p.guide_total else tuples), speeds
+
     @staticmethod
     def stage_guide(stage_dir: Path, make_guide: Callable[[], dass.Dataset]) -> dass.Dataset:
         """The guide set of a design iteration, kept in its stage folder: a resumed sitting trains on
@@ -246,6 +253,19 @@ class Pipeline:
         guide = make_guide()
         dass.save_dataset(path, guide)
         return guide
+
+    def train_base(self, seed: int) -> train.TrainConfig:
+        """A design iteration's PPO run as the preset sets it, within the sitting's time left."""
+        remaining = self.remaining_s()
+        return train.TrainConfig(
+            ppo=self.p.ppo,
+            iterations=self.p.iterations,
+            checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations),
+            eval_every=0,
+            seed=seed,
+            checkpoint_env_state=not self.p.portable_checkpoints,
+            time_budget_s=None if remaining is None else max(remaining, 0.0),
+        )
 
     def relabeller(self, guides_by_speed: Callable[[float], str]) -> design.Relabeller:
         """Who labels a relabelling round's states: at each speed, the policy that guides it."""
@@ -264,20 +284,15 @@ class Pipeline:
         previous: str | None,
         seed: int,
         guides_by_speed: Callable[[float], str] | None = None,
+        guide_size: tuple[int, int] | None = None,
     ) -> dict:
         """One design iteration in the stage folder: guided by make_guide's tuples (kept in the
-        folder), or fine-tuning the policy PREVIOUS."""
+        folder; guide_size, their (tuples, speeds), lets the run's programs compile while they are
+        collected), or fine-tuning the policy PREVIOUS."""
+        if make_guide is not None and guide_size is not None and not (stage_dir / "guide.npz").is_file():
+            design.compile_ahead(it, self.train_base(seed), *guide_size)
         guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
-        remaining = self.remaining_s()
-        base = train.TrainConfig(
-            ppo=self.p.ppo,
-            iterations=self.p.iterations,
-            checkpoint_every=min(CHECKPOINT_EVERY, self.p.iterations),
-            eval_every=0,
-            seed=seed,
-            checkpoint_env_state=not self.p.portable_checkpoints,
-            time_budget_s=None if remaining is None else max(remaining, 0.0),
-        )
+        base = self.train_base(seed)
         prev = self.policy(previous) if it.fine_tune else None
         relabeller = self.relabeller(guides_by_speed) if it.relabelling.rounds else None
         _, history = design.design_iteration(

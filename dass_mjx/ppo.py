@@ -166,9 +166,11 @@ class DassData:
         return DassData(pad(obs), pad(action), jp.int32(n))
 
     @staticmethod
-    def empty(obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE) -> DassData:
+    def empty(
+        obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE, capacity: int | None = None
+    ) -> DassData:
         # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
-        return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)))
+        return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)), capacity)
 
 
 def dass_capacity(n: int) -> int:
@@ -275,6 +277,13 @@ def reset_pool(env_params: env_lib.EnvParams, key, num_envs: int) -> env_lib.Env
     second copy of MJX's forward into the iteration's program (on a 2-core CPU a scan of env steps
     compiled in 51 s with it, 32 s without) and runs it at every step."""
     return strong_types(_reset_batch(env_params, jax.random.split(key, num_envs)))
+
+
+def compile_reset_ahead(env_params: env_lib.EnvParams, key, num_envs: int) -> bool:
+    """The program of reset_pool(env_params, key, num_envs), compiled in a background thread where
+    programs are stored (program_store.StoredJit.compile_ahead); False where they are not."""
+    keys = jax.eval_shape(lambda k: jax.random.split(k, num_envs), key)
+    return _reset_batch.compile_ahead(env_params, keys)
 
 
 def reset_pool_key(seed: int, iteration: int):

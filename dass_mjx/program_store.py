@@ -25,12 +25,14 @@ jax.jit's function would).
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import hashlib
 import importlib.metadata
 import io
 import os
 import pickle
+import threading
 import warnings
 import weakref
 from pathlib import Path
@@ -212,7 +214,8 @@ class StoredJit:
         )
         self._name = f"{fun.__module__}.{fun.__qualname__}({closure})"
         self._lowered: dict[tuple, _Program] = {}  # by signature, this process's
-        self._compiled: dict[tuple, object] = {}
+        self._compiled: dict[tuple, concurrent.futures.Future] = {}
+        self._lock = threading.Lock()  # a compile ahead (a background thread) and a call may meet
         functools.update_wrapper(self, fun)
         _ALL.add(self)
 
@@ -242,10 +245,37 @@ class StoredJit:
         return (signature, program, dynamic) if program is not None else None
 
     def _compiled_for(self, signature, program: _Program):
-        """The stored program compiled, once per signature in this process."""
-        if signature not in self._compiled:
-            self._compiled[signature] = program.compile()
-        return self._compiled[signature]
+        """The stored program compiled, once per signature in this process: a second thread that
+        asks while the first compiles waits for its result."""
+        with self._lock:
+            future = self._compiled.get(signature)
+            owner = future is None
+            if owner:
+                future = self._compiled[signature] = concurrent.futures.Future()
+        if owner:
+            try:
+                future.set_result(program.compile())
+            except BaseException as err:
+                with self._lock:
+                    del self._compiled[signature]
+                future.set_exception(err)
+        return future.result()
+
+    def compile_ahead(self, *args) -> bool:
+        """Compile (or load from the persistent cache) the program of these arguments (arrays or
+        their ShapeDtypeStructs) in a background thread; a later call with their shapes runs it,
+        waiting for the compile if need be. Lowered here, in the caller's thread (a trace beside
+        another thread's gives other text each time, which the persistent cache never finds).
+        False, doing nothing, where the store is off: a jitted function keeps no program compiled
+        apart from its calls."""
+        found = self._program(args)
+        if found is None:
+            return False
+        signature, program, _ = found
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"{self._fun.__name__}-compile")
+        pool.submit(self._compiled_for, signature, program)
+        pool.shutdown(wait=False)
+        return True
 
     def _donated_leaves(self, dynamic) -> tuple[int, ...]:
         positions = [i for i in range(len(dynamic) + len(self._static)) if i not in self._static]

@@ -77,6 +77,16 @@ def regression_loss(hidden, actor, normalizer, obs, action):
     return jp.mean(jp.sum((mean - action) ** 2, axis=-1))
 
 
+@program_store.jit(static_argnums=(0, 1, 2))
+def _start(hidden, learning_rate, action_size, key, obs):
+    """The student's normalizer (fitted to obs), network, optimizer state and training key in one
+    program: run op by op, they were dozens of small compiles (or cache loads) in every process,
+    about 5 s of a warm design iteration on an H200."""
+    k_init, k_train = jax.random.split(key)
+    actor = networks.actor_net(hidden, action_size).init(k_init, obs[:1])
+    return networks.fitted_normalizer(obs), actor, optax.adam(learning_rate).init(actor), k_train
+
+
 @program_store.jit(static_argnums=(0, 1, 2, 3))
 def _chunk(hidden, learning_rate, batch_size, steps, actor, opt_state, normalizer, obs, action, key):
     """`steps` Adam iterations on minibatches drawn with replacement; then the full training loss."""
@@ -113,10 +123,9 @@ def train_policy(
             f"obs (N, D) and action (N, A) must have the same N > 0, got {obs.shape}, {action.shape}"
         )
     start = time.perf_counter()
-    k_init, k_train = jax.random.split(jax.random.PRNGKey(cfg.seed))
-    normalizer = networks.fitted_normalizer(obs)
-    actor = networks.actor_net(cfg.hidden, action.shape[1]).init(k_init, obs[:1])
-    opt_state = optax.adam(cfg.learning_rate).init(actor)
+    normalizer, actor, opt_state, k_train = _start(
+        tuple(cfg.hidden), cfg.learning_rate, action.shape[1], jax.random.PRNGKey(cfg.seed), obs
+    )
 
     history, previous, iterations, stopped_by = [], None, 0, "max_iterations"
     while iterations < cfg.max_iterations:

@@ -235,6 +235,29 @@ def _signature(args) -> tuple:
     return treedef, tuple((x.shape, x.dtype, x.sharding, x.weak_type) for x in leaves)
 
 
+def _ahead_iteration(cfg: TrainConfig, env_params, mesh: Mesh, dass: ppo.DassData) -> AheadIteration:
+    """The run's train iteration, compiling ahead on the shapes of its arguments as train() places them."""
+    ts_shapes = _train_state_shapes(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed), mesh)
+    hp = ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(0))
+    params, hp, dass = jax.tree.map(_abstract, put((env_params, hp, dass), NamedSharding(mesh, P())))
+    return AheadIteration(jitted_iteration(cfg.ppo, mesh), (params, hp, ts_shapes, dass, ts_shapes.env_state))
+
+
+def compile_ahead(cfg: TrainConfig, dass_capacity: int) -> None:
+    """Start compiling (or loading) the programs train(cfg) runs first, the train iteration and the
+    env reset, in background threads before the run's inputs exist, so that work meanwhile (a design
+    iteration collecting its guide) overlaps them; train(cfg) with a guide buffer of dass_capacity
+    rows then finds them. Only where compiles overlap (overlap_compiles); the reset only where
+    programs are stored (program_store: a jitted function keeps no program compiled apart)."""
+    if not overlap_compiles():
+        return
+    cfg.validate()
+    env_params = env_lib.program_params(env_lib.make_params(cfg.env))
+    buffer = ppo.DassData.empty(capacity=dass_capacity)  # of the guide's shapes
+    _ahead_iteration(cfg, env_params, make_mesh(cfg.num_devices), buffer)
+    ppo.compile_reset_ahead(env_params, jax.random.PRNGKey(cfg.seed), cfg.ppo.num_envs)
+
+
 def _train_state_shapes(cfg: ppo.PPOConfig, env_params, key, mesh: Mesh) -> ppo.TrainState:
     """ppo.init's result as shapes with the shardings shard_train_state gives it, without running
     it (ppo.init_shapes)."""
@@ -603,9 +626,7 @@ def train(
 
     overlap = overlap_compiles()
     if overlap:
-        ts_shapes = _train_state_shapes(cfg.ppo, env_params, init_key, mesh)
-        params_hp, dass_shapes = jax.tree.map(_abstract, ((placed_params, hparams(0)), dass))
-        iteration = AheadIteration(iteration, (*params_hp, ts_shapes, dass_shapes, ts_shapes.env_state))
+        iteration = _ahead_iteration(cfg, env_params, mesh, dass)
     ts = ppo.init(cfg.ppo, env_params, init_key)
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     restored = restore_for_training(run, ts) if resume else None

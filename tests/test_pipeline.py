@@ -699,6 +699,12 @@ def test_tiny_run_is_one_consistent_chain(tiny_run):
             atol=1e-5,
             err_msg=f"{stage} did not learn from {source}",
         )
+    # a guided stage's guide is as large as its run's programs were compiled ahead for
+    guided = [n for n, r in records.items() if "guide.npz" in r["datasets"]]
+    assert "B_rl" in guided and "F" in guided
+    for name in guided:
+        guide = dass.load_dataset(tiny_run / name / "guide.npz")
+        assert run.guide_size(stages.STAGE[name]) == (len(guide), len(design.guide_speeds(guide))), name
     # the B_rl stage's config: the preset fields a guided iteration reads, its input, its iteration
     it_b = design.Iteration(reward=stages.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
     reads = ("collection", "pad_hidden", "guide_per_speed", "guide_total", "ppo", "iterations")

@@ -313,6 +313,21 @@ def test_the_iteration_compiled_beside_the_initial_state_gives_the_same_run(tmp_
     assert (train.compiled_iterations(jitted), jitted._cache_size()) == after
 
 
+def test_a_run_compiled_ahead_of_its_guide_compiles_no_iteration_of_its_own(tmp_path, monkeypatch):
+    """train.compile_ahead(cfg, capacity) before the guide exists (a design iteration collecting
+    it), then train(cfg) with a guide of that capacity: the program compiled ahead serves the run."""
+    monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, "1")
+    cfg = dataclasses.replace(TINY, iterations=1, ppo=dataclasses.replace(TINY.ppo, dass_weight=1.0))
+    obs = jax.random.normal(jax.random.PRNGKey(5), (12, env_lib.OBS_SIZE))
+    guide = ppo.DassData.padded(obs, jp.zeros((12, 10)))
+    jitted = train.jitted_iteration(cfg.ppo, train.make_mesh(cfg.num_devices))
+    train.compile_ahead(cfg, guide.obs.shape[0])
+    ahead = (train.compiled_iterations(jitted), jitted._cache_size())
+    assert ahead[0] >= 1
+    train.train(cfg, tmp_path / "run", dass=guide, progress=False)
+    assert (train.compiled_iterations(jitted), jitted._cache_size()) == ahead
+
+
 def test_overlapped_compiles_default_to_the_gpu_and_reject_other_values(monkeypatch):
     monkeypatch.delenv(train.OVERLAP_COMPILES_ENV, raising=False)
     assert train.overlap_compiles() is (jax.default_backend() == "gpu")

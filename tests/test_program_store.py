@@ -70,6 +70,24 @@ def test_a_stored_program_gives_the_jitted_results_and_a_new_process_reads_it_wi
     assert len(list(store.iterdir())) == 3
 
 
+def test_a_program_compiled_ahead_serves_the_later_calls(store, monkeypatch):
+    """compile_ahead on the arguments' shapes compiles in a background thread; the calls then run
+    that program (no second compile, no second trace) and give the jitted results."""
+    calls = []
+    fun = _traced_function(calls)
+    expected = jax.jit(fun, static_argnums=0)(3, *_args())
+    calls.clear()
+    stored = program_store.StoredJit(fun, static_argnums=(0,))
+    jitted = stored._cache_size()  # expected's program: jax.jit shares a function's cache
+    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), _args())
+    assert stored.compile_ahead(3, *shapes)
+    _assert_same(stored(3, *_args()), expected)
+    _assert_same(stored(3, *_args()), expected)
+    assert calls == [3] and stored._cache_size() == jitted + 1
+    monkeypatch.setenv(program_store.ENV, "0")
+    assert not stored.compile_ahead(3, *shapes)  # a jitted function keeps nothing compiled apart
+
+
 def test_the_key_holds_the_code_the_static_fields_and_the_shapes(store, monkeypatch):
     params = env_lib.make_params(env_lib.EnvConfig(gaits=("in_place",)))
     leaves_tree = jax.tree.structure((params,))
@@ -140,7 +158,7 @@ def test_a_run_from_stored_programs_is_the_plain_run_and_a_warm_start_traces_non
     store, tmp_path, monkeypatch
 ):
     """train() with a guide and an evaluation, its iteration, initial state, reset pools and
-    evaluation from the store: the plain run's history; run again as a new process would, none of
+    evaluation from the store (the first two compiled ahead): the plain run's history; run again as a new process would, none of
     those programs is traced (only the stored text's call of them)."""
     cfg = dataclasses.replace(
         TINY, eval_every=2, eval_envs=2, ppo=dataclasses.replace(TINY.ppo, dass_weight=1.0)
@@ -150,9 +168,15 @@ def test_a_run_from_stored_programs_is_the_plain_run_and_a_warm_start_traces_non
     monkeypatch.setenv(program_store.ENV, "0")
     _, plain = train.train(cfg, tmp_path / "plain", dass=guide, progress=False)
     monkeypatch.setenv(program_store.ENV, "1")
+    monkeypatch.setenv(train.OVERLAP_COMPILES_ENV, "1")  # and compiled ahead, as a design iteration does
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # every program stored, none refused
+        train.compile_ahead(cfg, guide.obs.shape[0])
+        ahead = ppo._reset_batch._cache_size()
+        assert ahead >= 1
         _, stored = train.train(cfg, tmp_path / "stored", dass=guide, progress=False)
+    assert ppo._reset_batch._cache_size() == ahead  # the reset compiled ahead served the run
+    monkeypatch.delenv(train.OVERLAP_COMPILES_ENV)
     names = {p.name.split("-")[0] for p in store.iterdir()}
     assert {"reset_batch", "init_learner", "make_train_iteration.iteration", "run"} <= names
     program_store.forget()
