@@ -5,6 +5,7 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
     python -m benchmarks.time_to_walk --seeds 1 --actor-lr 2e-4 --speed-weight 0.25   # another setting
     python -m benchmarks.time_to_walk --seeds 21 --solver-iterations 4      # the model file's physics
+    python -m benchmarks.time_to_walk --seeds 24 --num-envs 4096 --num-minibatches 8   # another batch
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
 
 Cold means: a new Python process with an empty persistent compilation cache, so imports, env
@@ -49,6 +50,15 @@ QUICK_PPO = dict(
     num_envs=2, unroll_length=2, num_minibatches=1, update_epochs=1, actor_hidden=(16,), critic_hidden=(16,)
 )
 QUICK_EVAL_ENVS = 2
+# PPO settings that change the programs' shapes (so no vmapped population of experiments.sweep can
+# hold them): each is a time-to-walk setting of its own. flag -> what it sets (a PPOConfig field).
+BATCH_FLAGS = {
+    "num-envs": "simulated robots",
+    "num-minibatches": "minibatches per epoch",
+    "update-epochs": "passes over the batch per iteration",
+    "unroll-length": "control steps per env per iteration",
+}
+BATCH_LABELS = {"num_minibatches": "minibatches", "update_epochs": "epochs", "unroll_length": "unroll"}
 
 
 def parse_args(argv=None):
@@ -84,6 +94,8 @@ def parse_args(argv=None):
     parser.add_argument(
         "--sim-dt", type=float, default=None, help="train with this physics timestep (default: the model's)"
     )
+    for flag, what in BATCH_FLAGS.items():
+        parser.add_argument(f"--{flag}", type=int, default=None, help=f"{what} (default: the preset's)")
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
     parser.add_argument(
         "--max-wall-s",
@@ -122,6 +134,10 @@ def parse_args(argv=None):
         parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
     if args.solver_iterations is not None and args.solver_iterations < 1:
         parser.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
+    for flag in BATCH_FLAGS:
+        value = getattr(args, flag.replace("-", "_"))
+        if value is not None and value < 1:
+            parser.error(f"--{flag} must be >= 1, got {value}")
     if args.quick:
         args.eval_min_tracking = 0.0
     return args
@@ -148,30 +164,40 @@ def training_config(args, seed: int):
         checkpoint_env_state=False,
     )
     ppo = dict(QUICK_PPO) if args.quick else {}
+    for flag in BATCH_FLAGS:
+        field = flag.replace("-", "_")
+        if getattr(args, field) is not None:
+            ppo[field] = getattr(args, field)
     if args.actor_lr is not None:
         ppo["actor_lr"] = args.actor_lr
     physics = {"solver_iterations": args.solver_iterations, "sim_dt": args.sim_dt}
     env = dataclasses.replace(cfg.env, **{k: v for k, v in physics.items() if v is not None})
     if args.speed_weight is not None:
         env = dataclasses.replace(env, reward=rewards.with_speed_term(env.reward, args.speed_weight))
-    return dataclasses.replace(
+    cfg = dataclasses.replace(
         cfg,
         env=env,
         ppo=dataclasses.replace(cfg.ppo, **ppo),
         eval_envs=QUICK_EVAL_ENVS if args.quick else cfg.eval_envs,
     )
+    return cfg.validate()  # a batch the minibatches do not divide is named here, before any compile
 
 
-def setting_of(cfg) -> str:
+def setting_of(cfg, preset_ppo=None) -> str:
     """What a seed's time depends on besides the seed, as one label: rows with the same label
-    are one setting's sample."""
+    are one setting's sample. The batch's shape is in it where it is not preset_ppo's."""
     reward = " + ".join(f"{name} {weight:g}" for name, weight in cfg.env.reward)
     physics = "".join(
         f", {label} {value:g}"
         for label, value in (("Newton", cfg.env.solver_iterations), ("dt", cfg.env.sim_dt))
         if value is not None
     )
-    return f"{cfg.ppo.num_envs} envs, actor lr {cfg.ppo.actor_lr:g}, reward {reward}{physics}"
+    batch = "".join(
+        f", {label} {getattr(cfg.ppo, field)}"
+        for field, label in BATCH_LABELS.items()
+        if preset_ppo is not None and getattr(cfg.ppo, field) != getattr(preset_ppo, field)
+    )
+    return f"{cfg.ppo.num_envs} envs{batch}, actor lr {cfg.ppo.actor_lr:g}, reward {reward}{physics}"
 
 
 def run_seed(args) -> dict:
@@ -319,7 +345,9 @@ def main(argv=None) -> dict:
     info = common.print_device()
     path = common.result_path("time-to-walk", info=info)
     old = json.loads(path.read_text()) if path.exists() and not args.quick else {}
-    setting = setting_of(training_config(args, args.seeds[0]))
+    from dass_mjx.presets.experts import preset_config
+
+    setting = setting_of(training_config(args, args.seeds[0]), preset_config("forward", args.preset).ppo)
     # Other settings' rows stay beside this one's; a seed run again replaces its row of this setting.
     runs = [r for r in old.get("runs", []) if r.get("setting") != setting or r.get("seed") not in args.seeds]
     for seed in args.seeds:
@@ -354,6 +382,12 @@ def main(argv=None) -> dict:
                     else []
                 ),
                 *(["--sim-dt", str(args.sim_dt)] if args.sim_dt is not None else []),
+                *(
+                    a
+                    for flag in BATCH_FLAGS
+                    if getattr(args, flag.replace("-", "_")) is not None
+                    for a in (f"--{flag}", str(getattr(args, flag.replace("-", "_"))))
+                ),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",

@@ -264,6 +264,42 @@ def test_time_to_walk_trains_with_cheaper_physics_as_its_own_setting():
         time_to_walk.parse_args(["--solver-iterations", "0"])
 
 
+def test_time_to_walk_trains_another_batch_shape_as_its_own_setting():
+    """The PPO settings that change the programs' shapes are flags; a row's label names those
+    that differ from the preset's, and a batch the minibatches do not divide is refused."""
+    from benchmarks import time_to_walk
+    from dass_mjx.presets.experts import preset_config
+
+    def config(*flags):
+        return time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "24", *flags]), 24)
+
+    preset = preset_config("forward", "gpu").ppo
+    default = config()
+    other = config(
+        "--num-envs", "4096", "--num-minibatches", "8", "--update-epochs", "2", "--unroll-length", "40"
+    )
+    assert (
+        other.ppo.num_envs,
+        other.ppo.num_minibatches,
+        other.ppo.update_epochs,
+        other.ppo.unroll_length,
+    ) == (
+        4096,
+        8,
+        2,
+        40,
+    )
+    assert other.ppo.actor_lr == default.ppo.actor_lr == preset.actor_lr
+    assert time_to_walk.setting_of(default, preset) == time_to_walk.setting_of(default)  # the rows so far
+    assert time_to_walk.setting_of(other, preset).startswith(
+        "4096 envs, minibatches 8, epochs 2, unroll 40, actor lr"
+    )
+    with pytest.raises(ValueError, match="minibatch"):
+        config("--num-envs", "1000", "--num-minibatches", "3")
+    with pytest.raises(SystemExit):
+        time_to_walk.parse_args(["--update-epochs", "0"])
+
+
 @pytest.mark.slow
 def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     # Two sittings of the quick run (tiny learner): the second resumes the first's checkpoint
