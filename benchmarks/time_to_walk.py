@@ -51,14 +51,18 @@ QUICK_PPO = dict(
 )
 QUICK_EVAL_ENVS = 2
 # PPO settings that change the programs' shapes (so no vmapped population of experiments.sweep can
-# hold them): each is a time-to-walk setting of its own. flag -> what it sets (a PPOConfig field).
-BATCH_FLAGS = {
-    "num-envs": "simulated robots",
-    "num-minibatches": "minibatches per epoch",
-    "update-epochs": "passes over the batch per iteration",
-    "unroll-length": "control steps per env per iteration",
+# hold them): each is a time-to-walk setting of its own. PPOConfig field (--field-with-dashes) ->
+# (its word in a row's label, what it sets); the number of envs leads every label anyway.
+BATCH = {
+    "num_envs": (None, "simulated robots"),
+    "num_minibatches": ("minibatches", "minibatches per epoch"),
+    "update_epochs": ("epochs", "passes over the batch per iteration"),
+    "unroll_length": ("unroll", "control steps per env per iteration"),
 }
-BATCH_LABELS = {"num_minibatches": "minibatches", "update_epochs": "epochs", "unroll_length": "unroll"}
+
+
+def _flag(field: str) -> str:
+    return "--" + field.replace("_", "-")
 
 
 def parse_args(argv=None):
@@ -94,8 +98,8 @@ def parse_args(argv=None):
     parser.add_argument(
         "--sim-dt", type=float, default=None, help="train with this physics timestep (default: the model's)"
     )
-    for flag, what in BATCH_FLAGS.items():
-        parser.add_argument(f"--{flag}", type=int, default=None, help=f"{what} (default: the preset's)")
+    for field, (_, what) in BATCH.items():
+        parser.add_argument(_flag(field), type=int, default=None, help=f"{what} (default: the preset's)")
     parser.add_argument("--max-iterations", type=int, default=None, help="default 400 (--quick: 2)")
     parser.add_argument(
         "--max-wall-s",
@@ -134,13 +138,17 @@ def parse_args(argv=None):
         parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
     if args.solver_iterations is not None and args.solver_iterations < 1:
         parser.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
-    for flag in BATCH_FLAGS:
-        value = getattr(args, flag.replace("-", "_"))
-        if value is not None and value < 1:
-            parser.error(f"--{flag} must be >= 1, got {value}")
+    for field, value in _batch(args).items():
+        if value < 1:
+            parser.error(f"{_flag(field)} must be >= 1, got {value}")
     if args.quick:
         args.eval_min_tracking = 0.0
     return args
+
+
+def _batch(args) -> dict:
+    """The batch-shape settings given on the command line, by PPOConfig field."""
+    return {field: getattr(args, field) for field in BATCH if getattr(args, field) is not None}
 
 
 ROLLOUT_EVERY = 10  # iterations between the training-rollout figures kept in a row
@@ -164,10 +172,7 @@ def training_config(args, seed: int):
         checkpoint_env_state=False,
     )
     ppo = dict(QUICK_PPO) if args.quick else {}
-    for flag in BATCH_FLAGS:
-        field = flag.replace("-", "_")
-        if getattr(args, field) is not None:
-            ppo[field] = getattr(args, field)
+    ppo.update(_batch(args))
     if args.actor_lr is not None:
         ppo["actor_lr"] = args.actor_lr
     physics = {"solver_iterations": args.solver_iterations, "sim_dt": args.sim_dt}
@@ -194,8 +199,8 @@ def setting_of(cfg, preset_ppo=None) -> str:
     )
     batch = "".join(
         f", {label} {getattr(cfg.ppo, field)}"
-        for field, label in BATCH_LABELS.items()
-        if preset_ppo is not None and getattr(cfg.ppo, field) != getattr(preset_ppo, field)
+        for field, (label, _) in BATCH.items()
+        if label and preset_ppo is not None and getattr(cfg.ppo, field) != getattr(preset_ppo, field)
     )
     return f"{cfg.ppo.num_envs} envs{batch}, actor lr {cfg.ppo.actor_lr:g}, reward {reward}{physics}"
 
@@ -382,12 +387,7 @@ def main(argv=None) -> dict:
                     else []
                 ),
                 *(["--sim-dt", str(args.sim_dt)] if args.sim_dt is not None else []),
-                *(
-                    a
-                    for flag in BATCH_FLAGS
-                    if getattr(args, flag.replace("-", "_")) is not None
-                    for a in (f"--{flag}", str(getattr(args, flag.replace("-", "_"))))
-                ),
+                *(a for field, value in _batch(args).items() for a in (_flag(field), str(value))),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",

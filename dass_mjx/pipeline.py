@@ -37,6 +37,7 @@ EXPERTS = {
     name: EXPERT_DIR / f"{name}.npz" for name in ("in_place", "forward", "backward", "fast")
 }  # shipped
 CHECKPOINT_EVERY = 20  # PPO iterations: what a sitting that ends mid-stage can lose
+GUIDE_FILE = "guide.npz"  # a guided stage's DASS tuples, in its folder
 
 
 class SittingOver(Exception):
@@ -247,7 +248,7 @@ class Pipeline:
         """The guide set of a design iteration, kept in its stage folder: a resumed sitting trains on
         the tuples the stage started with and skips their collection. A guide.npz there is this
         config's: run_stage clears the folder of any other."""
-        path = stage_dir / "guide.npz"
+        path = stage_dir / GUIDE_FILE
         if path.is_file():
             return dass.load_dataset(path)
         guide = make_guide()
@@ -289,7 +290,7 @@ class Pipeline:
         """One design iteration in the stage folder: guided by make_guide's tuples (kept in the
         folder; guide_size, their (tuples, speeds), lets the run's programs compile while they are
         collected), or fine-tuning the policy PREVIOUS."""
-        if make_guide is not None and guide_size is not None and not (stage_dir / "guide.npz").is_file():
+        if make_guide is not None and guide_size is not None and not (stage_dir / GUIDE_FILE).is_file():
             design.compile_ahead(it, self.train_base(seed), *guide_size)
         guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
         base = self.train_base(seed)
@@ -315,7 +316,7 @@ class Pipeline:
         rounds = [f"run/relabel/round-{k}.npz" for k in range(1, it.relabelling.rounds + 1)]
         return {
             "outputs": ["policy.npz"],
-            "datasets": (["guide.npz"] if guide is not None else []) + rounds,
+            "datasets": ([GUIDE_FILE] if guide is not None else []) + rounds,
             "first": {k: first[k] for k in keys},
             "last": {k: last[k] for k in keys},
             "dass_tuples": len(guide) if guide is not None else 0,

@@ -235,12 +235,17 @@ def _signature(args) -> tuple:
     return treedef, tuple((x.shape, x.dtype, x.sharding, x.weak_type) for x in leaves)
 
 
-def _ahead_iteration(cfg: TrainConfig, env_params, mesh: Mesh, dass: ppo.DassData) -> AheadIteration:
-    """The run's train iteration, compiling ahead on the shapes of its arguments as train() places them."""
+def _ahead_iteration(cfg: TrainConfig, env_params, mesh: Mesh, placed: tuple) -> AheadIteration:
+    """The run's train iteration, compiling ahead on the shapes of its arguments: placed is
+    (env params, hyperparameters, DASS buffer) as train() places them."""
     ts_shapes = _train_state_shapes(cfg.ppo, env_params, jax.random.PRNGKey(cfg.seed), mesh)
-    hp = ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(0))
-    params, hp, dass = jax.tree.map(_abstract, put((env_params, hp, dass), NamedSharding(mesh, P())))
+    params, hp, dass = jax.tree.map(_abstract, placed)
     return AheadIteration(jitted_iteration(cfg.ppo, mesh), (params, hp, ts_shapes, dass, ts_shapes.env_state))
+
+
+def _hparams(cfg: TrainConfig, iteration: int, sharding) -> ppo.HParams:
+    """The traced hyperparameters of an iteration (the guide weight's schedule), placed."""
+    return put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(iteration)), sharding)
 
 
 def compile_ahead(cfg: TrainConfig, dass_capacity: int) -> None:
@@ -253,8 +258,11 @@ def compile_ahead(cfg: TrainConfig, dass_capacity: int) -> None:
         return
     cfg.validate()
     env_params = env_lib.program_params(env_lib.make_params(cfg.env))
+    mesh = make_mesh(cfg.num_devices)
+    replicated = NamedSharding(mesh, P())
     buffer = ppo.DassData.empty(capacity=dass_capacity)  # of the guide's shapes
-    _ahead_iteration(cfg, env_params, make_mesh(cfg.num_devices), buffer)
+    placed = (put(env_params, replicated), _hparams(cfg, 0, replicated), put(buffer, replicated))
+    _ahead_iteration(cfg, env_params, mesh, placed)
     ppo.compile_reset_ahead(env_params, jax.random.PRNGKey(cfg.seed), cfg.ppo.num_envs)
 
 
@@ -615,7 +623,6 @@ def train(
     replicated = NamedSharding(mesh, P())
     dass = _as_buffer(dass if dass is not None else ppo.DassData.empty(), replicated)
     placed_params = put(env_params, replicated)  # replicated, like the parameters
-    hparams = lambda it: put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(it)), replicated)  # noqa: E731
     init_key = jax.random.PRNGKey(cfg.seed)
     iteration = jitted_iteration(cfg.ppo, mesh)
 
@@ -626,7 +633,9 @@ def train(
 
     overlap = overlap_compiles()
     if overlap:
-        iteration = _ahead_iteration(cfg, env_params, mesh, dass)
+        iteration = _ahead_iteration(
+            cfg, env_params, mesh, (placed_params, _hparams(cfg, 0, replicated), dass)
+        )
     ts = ppo.init(cfg.ppo, env_params, init_key)
     ts = shard_train_state(ts if init_policy is None else start_from_policy(ts, init_policy), mesh)
     restored = restore_for_training(run, ts) if resume else None
@@ -654,7 +663,7 @@ def train(
     while int(ts.iteration) < cfg.iterations:
         t0 = time.perf_counter()
         index = int(ts.iteration)  # of the iteration about to run, from 0
-        ts, metrics = iteration(placed_params, hparams(index), ts, dass, reset_pool(index))
+        ts, metrics = iteration(placed_params, _hparams(cfg, index, replicated), ts, dass, reset_pool(index))
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         dt = time.perf_counter() - t0
         if totals["compile_s"] is None:
