@@ -23,7 +23,10 @@ phases (a device call limit), run them as two sittings on one kept cache:
 Phases `cold-unstored` and `warm-unstored` (not run by default) are the same two with the traced
 programs neither stored nor read (DASS_MJX_PROGRAM_STORE=0): the same card's baseline for what
 dass_mjx.program_store saves (`--phases cold warm cold-unstored warm-unstored`, in that order,
-or in sittings on the kept cache). Each cold phase starts from an emptied cache.
+or in sittings on the kept cache). Each cold phase starts from an emptied cache. Phase
+`warm-not-ahead`, after `cold`, is the warm phase with B_rl's PPO programs loaded once its guide is
+collected rather than while it is (Pipeline(compile_ahead=False)): the same card's baseline for
+what design.compile_ahead saves.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from pathlib import Path  # noqa: E402
 
 TAG = "DESIGN_ITERATION "
 STAGES = ("A", "B_rl", "B")  # the pipeline's order up to B; B_rl and B are the design iteration
-PHASES = ("cold", "warm", "cold-unstored", "warm-unstored")
+PHASES = ("cold", "warm", "warm-not-ahead", "cold-unstored", "warm-unstored")
 DEFAULT_PHASES = ("cold", "warm")
 COLD = ("cold", "cold-unstored")  # each starts from an empty cache
 # The same two phases with the traced programs neither stored nor read (dass_mjx.program_store):
@@ -132,7 +135,13 @@ def phase(args) -> dict:
     if shipped.is_dir():  # found done by the pipeline if its config still matches, else run again
         shutil.copytree(shipped, out / "A")
     run = pipeline.Pipeline(
-        preset, out, pipeline.EXPERTS, log=lambda *a, **k: None, stop_after="B", rerun_changed=True
+        preset,
+        out,
+        pipeline.EXPERTS,
+        log=lambda *a, **k: None,
+        stop_after="B",
+        rerun_changed=True,
+        compile_ahead=args.phase != "warm-not-ahead",
     )
     try:
         run.run()
@@ -163,6 +172,7 @@ def phase(args) -> dict:
         },
         "programs": programs.summary(),
         "program_store": program_store.enabled(),
+        "compile_ahead": run.compile_ahead,
     }
 
 
@@ -208,6 +218,7 @@ def main(argv=None) -> dict:
     result["summary"] = {
         "cold_design_iteration_s": result["cold"]["design_iteration_s"] if "cold" in result else None,
         "warm_design_iteration_s": warm,
+        "warm_not_ahead_design_iteration_s": result.get("warm-not-ahead", {}).get("design_iteration_s"),
         "cold_unstored_design_iteration_s": result.get("cold-unstored", {}).get("design_iteration_s"),
         "warm_unstored_design_iteration_s": result.get("warm-unstored", {}).get("design_iteration_s"),
         "target_warm_s": TARGET_WARM_S,

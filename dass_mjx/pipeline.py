@@ -76,6 +76,7 @@ class Pipeline:
         time_budget_s: float | None = None,
         stop_after: str | None = None,
         rerun_changed: bool = False,
+        compile_ahead: bool = True,
     ):
         if stop_after is not None and stop_after not in stages.STAGE_NAMES:
             raise ValueError(f"stop_after {stop_after!r}: expected one of {stages.STAGE_NAMES}")
@@ -89,6 +90,9 @@ class Pipeline:
         self.deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
         self.stop_after = stop_after
         self.rerun_changed = rerun_changed  # stages of another config: run again (moved aside), not refused
+        # a guided stage's PPO programs compile (or load) while its guide is collected
+        # (design.compile_ahead); off, after it: benchmarks.design_iteration's baseline
+        self.compile_ahead = compile_ahead
         self.probe = design.probe_env(max(self.p.collection.steps, self.p.eval_steps))
         self.grid = stages.grid(self.p)
         self.command = " ".join(["python -m experiments.pipeline", *sys.argv[1:]])
@@ -290,7 +294,8 @@ class Pipeline:
         """One design iteration in the stage folder: guided by make_guide's tuples (kept in the
         folder; guide_size, their (tuples, speeds), lets the run's programs compile while they are
         collected), or fine-tuning the policy PREVIOUS."""
-        if make_guide is not None and guide_size is not None and not (stage_dir / GUIDE_FILE).is_file():
+        ahead = self.compile_ahead and make_guide is not None and guide_size is not None
+        if ahead and not (stage_dir / GUIDE_FILE).is_file():
             design.compile_ahead(it, self.train_base(seed), *guide_size)
         guide = None if make_guide is None else self.stage_guide(stage_dir, make_guide)
         base = self.train_base(seed)

@@ -1055,6 +1055,37 @@ def test_iterate_names_a_bad_argument_before_compiling(tmp_path, argv, named):
     assert not (tmp_path / "it").exists()  # nothing collected or trained
 
 
+def test_a_guided_iteration_compiles_its_run_ahead_of_the_guide_unless_asked_not_to(tmp_path, monkeypatch):
+    """Pipeline.iterate starts the PPO run's programs (design.compile_ahead) before the guide's
+    collection, for the guide's size; compile_ahead=False (benchmarks.design_iteration's baseline)
+    leaves them to the run, and neither compiles ahead for a guide already collected."""
+    ahead, order = [], []
+    monkeypatch.setattr(
+        design, "compile_ahead", lambda it, base, tuples, speeds: ahead.append((tuples, speeds))
+    )
+
+    class Collected(Exception):
+        pass
+
+    def collect(stage_dir, make_guide):
+        order.append(len(ahead))
+        raise Collected
+
+    it = design.Iteration(reward=stages.STABLE, speed_range=(0.0, 0.0), min_reward=0.3)
+    for compile_ahead, guide_there in ((True, False), (False, False), (True, True)):
+        stage_dir = tmp_path / f"{compile_ahead}-{guide_there}"
+        stage_dir.mkdir()
+        if guide_there:
+            (stage_dir / pipeline.GUIDE_FILE).write_bytes(b"")
+        run = pipeline.Pipeline(
+            "cpu-smoke", tmp_path, SHIPPED_EXPERTS, log=lambda m: None, compile_ahead=compile_ahead
+        )
+        monkeypatch.setattr(run, "stage_guide", collect)
+        with pytest.raises(Collected):
+            run.iterate(stage_dir, it, lambda: None, None, seed=0, guide_size=(96, 1))
+    assert ahead == [(96, 1)] and order == [1, 1, 1]  # once, and before the collection
+
+
 def test_iterate_relabels_in_its_run_with_the_previous_policys_labels(tmp_path):
     """--relabel-rounds 1: halfway through, the learner's states labelled by --previous join the
     guide, recorded with their round; the run ends with the grown guide."""
