@@ -339,7 +339,7 @@ def solver_fidelity(rec: dict) -> list[str]:
 
 
 def design_iteration(rec: dict) -> list[str]:
-    """Per phase (cold, warm, warm-unstored where run) of one guided design iteration: its parts in seconds."""
+    """Per phase (cold, warm and the baselines run beside them) of one guided design iteration: its parts in seconds."""
     keys = (
         "guide_collection_s",
         "ppo_setup_s",
@@ -658,10 +658,13 @@ def _design_iteration_figure(rec: dict) -> str | None:
         f"(target {res['summary']['target_warm_s']:.0f} s); warm: PPO training {warm['parts']['ppo_train_s']:.0f} s "
         f"({warm['parts']['ppo_iterations']} iterations), guide collection {warm['parts']['guide_collection_s']:.0f} s, "
         f"compression {warm['parts']['compression_s']:.0f} s"
-        + (
-            f"; warm without stored programs {res['warm-unstored']['design_iteration_s']:.0f} s"
-            if "warm-unstored" in res
-            else ""
+        + "".join(
+            f"; warm {what} {res[phase]['design_iteration_s']:.0f} s"
+            for phase, what in (
+                ("warm-not-ahead", "with the PPO run's programs loaded after the guide"),
+                ("warm-unstored", "without stored programs"),
+            )
+            if phase in res
         )
     )
 
