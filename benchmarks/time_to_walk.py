@@ -4,6 +4,7 @@ control steps at speeds sampled over the forward range), one seed per fresh proc
 
     python -m benchmarks.time_to_walk --seeds 1 2          # GPU: the gpu preset (8192 envs)
     python -m benchmarks.time_to_walk --seeds 1 --actor-lr 2e-4 --speed-weight 0.25   # another setting
+    python -m benchmarks.time_to_walk --seeds 24 --actor-lr-final 2e-4 --actor-lr-decay-iterations 150
     python -m benchmarks.time_to_walk --seeds 21 --solver-iterations 4      # the model file's physics
     python -m benchmarks.time_to_walk --seeds 24 --num-envs 4096 --num-minibatches 8   # another batch
     python -m benchmarks.time_to_walk --quick              # smoke run: tiny learner, 2 iterations
@@ -84,6 +85,18 @@ def parse_args(argv=None):
         "--actor-lr", type=float, default=None, help="the actor's learning rate (default: the preset's)"
     )
     parser.add_argument(
+        "--actor-lr-final",
+        type=float,
+        default=None,
+        help="the actor's learning rate falls linearly from --actor-lr to this (default: constant)",
+    )
+    parser.add_argument(
+        "--actor-lr-decay-iterations",
+        type=int,
+        default=None,
+        help="iterations the fall takes, then the rate stays (default: --max-iterations)",
+    )
+    parser.add_argument(
         "--speed-weight",
         type=float,
         default=None,
@@ -134,6 +147,12 @@ def parse_args(argv=None):
         parser.error("--eval-min-tracking must be within [0, 1]")
     if args.actor_lr is not None and not args.actor_lr > 0:
         parser.error(f"--actor-lr must be > 0, got {args.actor_lr}")
+    if args.actor_lr_final is not None and not args.actor_lr_final > 0:
+        parser.error(f"--actor-lr-final must be > 0, got {args.actor_lr_final}")
+    if args.actor_lr_decay_iterations is not None and (
+        args.actor_lr_final is None or args.actor_lr_decay_iterations < 1
+    ):
+        parser.error("--actor-lr-decay-iterations must be >= 1, with --actor-lr-final")
     if args.speed_weight is not None and not 0.0 <= args.speed_weight <= 1.0:
         parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
     if args.solver_iterations is not None and args.solver_iterations < 1:
@@ -144,6 +163,22 @@ def parse_args(argv=None):
     if args.quick:
         args.eval_min_tracking = 0.0
     return args
+
+
+# The settings a seed's process is given where the command line sets them (by argument name).
+SETTINGS = (
+    "actor_lr",
+    "actor_lr_final",
+    "actor_lr_decay_iterations",
+    "speed_weight",
+    "solver_iterations",
+    "sim_dt",
+    *BATCH,
+)
+
+
+def _settings(args) -> dict:
+    return {name: getattr(args, name) for name in SETTINGS if getattr(args, name) is not None}
 
 
 def _batch(args) -> dict:
@@ -183,6 +218,8 @@ def training_config(args, seed: int):
         cfg,
         env=env,
         ppo=dataclasses.replace(cfg.ppo, **ppo),
+        actor_lr_final=args.actor_lr_final,
+        actor_lr_decay_iterations=args.actor_lr_decay_iterations,
         eval_envs=QUICK_EVAL_ENVS if args.quick else cfg.eval_envs,
     )
     return cfg.validate()  # a batch the minibatches do not divide is named here, before any compile
@@ -202,7 +239,12 @@ def setting_of(cfg, preset_ppo=None) -> str:
         for field, (label, _) in BATCH.items()
         if label and preset_ppo is not None and getattr(cfg.ppo, field) != getattr(preset_ppo, field)
     )
-    return f"{cfg.ppo.num_envs} envs{batch}, actor lr {cfg.ppo.actor_lr:g}, reward {reward}{physics}"
+    lr = f"{cfg.ppo.actor_lr:g}" + (
+        ""
+        if cfg.actor_lr_final is None
+        else f" -> {cfg.actor_lr_final:g} over {cfg.actor_lr_decay_iterations or cfg.iterations - 1} iterations"
+    )
+    return f"{cfg.ppo.num_envs} envs{batch}, actor lr {lr}, reward {reward}{physics}"
 
 
 def run_seed(args) -> dict:
@@ -379,15 +421,7 @@ def main(argv=None) -> dict:
                 str(args.eval_min_tracking),
                 "--max-iterations",
                 str(args.max_iterations),
-                *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []),
-                *(["--speed-weight", str(args.speed_weight)] if args.speed_weight is not None else []),
-                *(
-                    ["--solver-iterations", str(args.solver_iterations)]
-                    if args.solver_iterations is not None
-                    else []
-                ),
-                *(["--sim-dt", str(args.sim_dt)] if args.sim_dt is not None else []),
-                *(a for field, value in _batch(args).items() for a in (_flag(field), str(value))),
+                *(a for field, value in _settings(args).items() for a in (_flag(field), str(value))),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",
@@ -438,6 +472,8 @@ def main(argv=None) -> dict:
                 "preset": args.preset,
                 "setting": setting,
                 "actor_lr": args.actor_lr,
+                "actor_lr_final": args.actor_lr_final,
+                "actor_lr_decay_iterations": args.actor_lr_decay_iterations,
                 "speed_weight": args.speed_weight,
                 "quick": args.quick,
                 "eval_every": args.eval_every,

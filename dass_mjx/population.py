@@ -132,14 +132,9 @@ def reset_pools(cfg, members, env_params: env_lib.EnvParams, iteration: int) -> 
 
 
 def hparams(cfg, members, iteration: int) -> ppo.HParams:
-    """Each member's traced hyperparameters at an iteration (the config's guide-weight schedule
-    unless the member sets dass_weight)."""
-    return _stack(
-        [
-            ppo.HParams.of(cfg.ppo, **{"dass_weight": cfg.dass_weight_at(iteration), **dict(m.hparams)})
-            for m in members
-        ]
-    )
+    """Each member's traced hyperparameters at an iteration (the config's schedules: the guide
+    weight unless the member sets it, the actor's learning rate from the member's)."""
+    return _stack([cfg.hparams_at(iteration, **dict(m.hparams)) for m in members])
 
 
 def jitted_iteration(cfg: ppo.PPOConfig, env_params: env_lib.EnvParams):

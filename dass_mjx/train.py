@@ -52,6 +52,11 @@ class TrainConfig:
     # The guide weight w goes linearly from ppo.dass_weight at the first iteration to this at the
     # last (None: constant, the paper's w). Traced: a schedule compiles nothing new.
     dass_weight_final: float | None = None
+    # The actor's learning rate goes linearly from ppo.actor_lr at the first iteration to this
+    # at iteration actor_lr_decay_iterations (None: the last) and stays there (None: constant).
+    # Traced, as the guide weight: a schedule compiles nothing new.
+    actor_lr_final: float | None = None
+    actor_lr_decay_iterations: int | None = None
     num_devices: int | None = None  # devices to train on; None: all (every process's, in a run of several)
     time_budget_s: float | None = None  # s of wall clock per sitting, then stop (with a checkpoint)
     # Checkpoints hold the env state, so a resume continues exactly. False: they leave it out (a
@@ -79,6 +84,14 @@ class TrainConfig:
             raise ppo.ConfigError(f"eval_min_tracking must be within [0, 1], got {self.eval_min_tracking}")
         if self.dass_weight_final is not None and not self.dass_weight_final >= 0:
             raise ppo.ConfigError(f"dass_weight_final must be >= 0, got {self.dass_weight_final}")
+        if self.actor_lr_final is not None and not self.actor_lr_final > 0:
+            raise ppo.ConfigError(f"actor_lr_final must be > 0, got {self.actor_lr_final}")
+        if self.actor_lr_decay_iterations is not None and self.actor_lr_decay_iterations < 1:
+            raise ppo.ConfigError(
+                f"actor_lr_decay_iterations must be >= 1, got {self.actor_lr_decay_iterations}"
+            )
+        if self.actor_lr_decay_iterations is not None and self.actor_lr_final is None:
+            raise ppo.ConfigError("actor_lr_decay_iterations needs actor_lr_final: the rate to decay to")
         return self
 
     def dass_weight_at(self, iteration: int) -> float:
@@ -87,6 +100,23 @@ class TrainConfig:
             return self.ppo.dass_weight
         frac = iteration / max(self.iterations - 1, 1)
         return self.ppo.dass_weight + frac * (self.dass_weight_final - self.ppo.dass_weight)
+
+    def actor_lr_at(self, iteration: int, start: float | None = None) -> float:
+        """The actor's learning rate of the iteration that starts after `iteration` iterations,
+        on its schedule from START (default: ppo.actor_lr)."""
+        start = self.ppo.actor_lr if start is None else start
+        if self.actor_lr_final is None:
+            return start
+        frac = min(iteration / (self.actor_lr_decay_iterations or max(self.iterations - 1, 1)), 1.0)
+        return start + frac * (self.actor_lr_final - start)
+
+    def hparams_at(self, iteration: int, **overrides) -> ppo.HParams:
+        """The traced hyperparameters of the iteration that starts after `iteration` iterations:
+        the config's with OVERRIDES (a population member's), the guide weight on its schedule
+        unless overridden, and the actor's learning rate on its schedule from the overridden rate."""
+        values = {"dass_weight": self.dass_weight_at(iteration), **overrides}
+        values["actor_lr"] = self.actor_lr_at(iteration, values.get("actor_lr"))
+        return ppo.HParams.of(self.ppo, **values)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -244,8 +274,8 @@ def _ahead_iteration(cfg: TrainConfig, env_params, mesh: Mesh, placed: tuple) ->
 
 
 def _hparams(cfg: TrainConfig, iteration: int, sharding) -> ppo.HParams:
-    """The traced hyperparameters of an iteration (the guide weight's schedule), placed."""
-    return put(ppo.HParams.of(cfg.ppo, dass_weight=cfg.dass_weight_at(iteration)), sharding)
+    """The traced hyperparameters of an iteration (on their schedules), placed."""
+    return put(cfg.hparams_at(iteration), sharding)
 
 
 def compile_ahead(cfg: TrainConfig, dass_capacity: int) -> None:
@@ -696,6 +726,7 @@ def train(
             "steps_per_s": cfg.ppo.batch_size / dt,
             "iteration_s": dt,
             "dass_weight": cfg.dass_weight_at(done - 1),
+            "actor_lr": cfg.actor_lr_at(done - 1),
             "wall_s": wall_before + time.perf_counter() - t_start,
             **metrics,
         }

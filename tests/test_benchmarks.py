@@ -300,6 +300,38 @@ def test_time_to_walk_trains_another_batch_shape_as_its_own_setting():
         time_to_walk.parse_args(["--update-epochs", "0"])
 
 
+def test_time_to_walk_trains_a_falling_learning_rate_as_its_own_setting_and_hands_each_setting_on():
+    """--actor-lr-final (over --actor-lr-decay-iterations) is a setting of its own; every setting
+    given reaches a seed's process: its flags give the same training config there."""
+    from benchmarks import time_to_walk
+
+    flags = ["--actor-lr", "6e-4", "--actor-lr-final", "2e-4", "--actor-lr-decay-iterations", "150"]
+    flags += [
+        "--speed-weight",
+        "0.25",
+        "--solver-iterations",
+        "4",
+        "--num-envs",
+        "4096",
+        "--num-minibatches",
+        "8",
+    ]
+    args = time_to_walk.parse_args(["--seeds", "24", *flags])
+    cfg = time_to_walk.training_config(args, 24)
+    assert (cfg.actor_lr_at(0), cfg.actor_lr_at(75), cfg.actor_lr_at(300)) == pytest.approx(
+        (6e-4, 4e-4, 2e-4)
+    )
+    assert "actor lr 0.0006 -> 0.0002 over 150 iterations" in time_to_walk.setting_of(cfg)
+    handed = [
+        a
+        for name, value in time_to_walk._settings(args).items()
+        for a in (time_to_walk._flag(name), str(value))
+    ]
+    assert time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "24", *handed]), 24) == cfg
+    with pytest.raises(SystemExit):
+        time_to_walk.parse_args(["--actor-lr-decay-iterations", "100"])  # no rate to fall to
+
+
 @pytest.mark.slow
 def test_time_to_walk_sums_its_sittings(tmp_path, monkeypatch):
     # Two sittings of the quick run (tiny learner): the second resumes the first's checkpoint

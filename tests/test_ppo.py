@@ -249,7 +249,8 @@ def _cache_size(cfg: train.TrainConfig) -> int:
 
 def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp_path):
     """Iterations after the first, and a run with another reward, termination threshold, speed
-    command, learning rates, guide (another size, a schedule of its weight, a hook that grows it)
+    command, learning rates (and a schedule of the actor's), guide (another size, a schedule of its
+    weight, a hook that grows it)
     reuse the first run's compiled program, and give what a program jitted for that run alone gives."""
     before, resets_before = _cache_size(TINY), ppo._reset_batch._cache_size()
     train.train(dataclasses.replace(TINY, iterations=3), tmp_path / "a", progress=False)
@@ -262,7 +263,9 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
         TINY.env, reward=(("tracking", 0.75), ("speed", 0.25)), min_reward=0.2, speeds=(0.0,)
     )
     ppo_b = dataclasses.replace(TINY.ppo, actor_lr=6e-4, critic_lr=3e-3, gamma=0.95, dass_weight=3.0)
-    cfg_b = dataclasses.replace(TINY, env=env_b, ppo=ppo_b, iterations=2, dass_weight_final=1.0)
+    cfg_b = dataclasses.replace(
+        TINY, env=env_b, ppo=ppo_b, iterations=2, dass_weight_final=1.0, actor_lr_final=2e-4
+    )
     obs = jax.random.normal(jax.random.PRNGKey(5), (24, env_lib.OBS_SIZE))
     guide = ppo.DassData.padded(obs[:12], jp.zeros((12, 10)))
     grown = ppo.DassData.padded(obs, 0.1 * jp.ones((24, 10)))
@@ -279,13 +282,14 @@ def test_one_compiled_iteration_serves_every_reward_guide_and_hyperparameter(tmp
     )  # one jitted function
     assert _cache_size(TINY) == after_a  # and one compiled program in it
     assert hook_calls == [1] and [h["dass_weight"] for h in hist_b] == pytest.approx([3.0, 1.0])
+    assert [h["actor_lr"] for h in hist_b] == pytest.approx([6e-4, 2e-4])
 
     # The same two iterations through a program jitted for run B alone (its own closure and cache).
     env_params = env_lib.make_params(env_b)
     ts = ppo.init(ppo_b, env_params, jax.random.PRNGKey(cfg_b.seed))
     alone = jax.jit(ppo.make_train_iteration(ppo_b))
     for i, data in enumerate((guide, grown)):
-        hp = ppo.HParams.of(ppo_b, dass_weight=cfg_b.dass_weight_at(i))
+        hp = ppo.HParams.of(ppo_b, dass_weight=(3.0, 1.0)[i], actor_lr=(6e-4, 2e-4)[i])
         fresh = ppo.reset_pool(env_params, ppo.reset_pool_key(cfg_b.seed, i), ppo_b.num_envs)
         ts, metrics = alone(env_params, hp, ts, data, fresh)
         for key in ("loss", "reward", "dass_loss"):
@@ -370,6 +374,27 @@ def test_guide_weight_schedule_is_linear_and_validated():
     assert dataclasses.replace(cfg, dass_weight_final=None).dass_weight_at(3) == 10.0
     with pytest.raises(ppo.ConfigError, match="dass_weight_final"):
         dataclasses.replace(cfg, dass_weight_final=-1.0).validate()
+
+
+def test_actor_learning_rate_schedule_is_linear_then_flat_and_validated():
+    cfg = dataclasses.replace(
+        TINY, iterations=9, ppo=dataclasses.replace(TINY.ppo, actor_lr=6e-4), actor_lr_final=2e-4
+    )
+    assert [cfg.actor_lr_at(i) for i in (0, 4, 8)] == pytest.approx([6e-4, 4e-4, 2e-4])  # over the run
+    short = dataclasses.replace(cfg, actor_lr_decay_iterations=2)
+    assert [short.actor_lr_at(i) for i in range(4)] == pytest.approx([6e-4, 4e-4, 2e-4, 2e-4])
+    assert dataclasses.replace(cfg, actor_lr_final=None).actor_lr_at(5) == 6e-4
+    # a population member's rate starts its own schedule; its guide weight, where it sets one, stays
+    hp = short.hparams_at(1, actor_lr=1e-3, dass_weight=5.0)
+    assert (float(hp.actor_lr), float(hp.dass_weight)) == pytest.approx((6e-4, 5.0))
+    assert float(short.hparams_at(1).actor_lr) == pytest.approx(4e-4)
+    for change, named in (
+        ({"actor_lr_final": 0.0}, "actor_lr_final"),
+        ({"actor_lr_decay_iterations": 0}, "actor_lr_decay_iterations"),
+        ({"actor_lr_final": None, "actor_lr_decay_iterations": 5}, "needs actor_lr_final"),
+    ):
+        with pytest.raises(ppo.ConfigError, match=named):
+            dataclasses.replace(cfg, **change).validate()
 
 
 def test_the_evaluation_compiled_ahead_is_traced_in_the_callers_thread(monkeypatch):
