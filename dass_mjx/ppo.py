@@ -19,6 +19,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jp
+import numpy as np
 import optax
 from brax.training.acme import running_statistics
 from flax import struct
@@ -162,15 +163,20 @@ class DassData:
         capacity = capacity or dass_capacity(n)
         if capacity < n:
             raise ConfigError(f"DASS buffer capacity {capacity} is smaller than its {n} tuples")
-        pad = lambda x: jp.zeros((capacity,) + x.shape[1:], jp.float32).at[:n].set(jp.asarray(x, jp.float32))  # noqa: E731
-        return DassData(pad(obs), pad(action), jp.int32(n))
+
+        def pad(x):  # on the host: eager device ops would each load a program of their own
+            out = np.zeros((capacity,) + tuple(x.shape[1:]), np.float32)
+            out[:n] = np.asarray(x, np.float32)
+            return out
+
+        return DassData(pad(obs), pad(action), np.int32(n))
 
     @staticmethod
     def empty(
         obs_size: int = cm.OBS_SIZE, action_size: int = cm.ACTION_SIZE, capacity: int | None = None
     ) -> DassData:
         # One dummy tuple: with dass_weight 0 the term is computed and weighted by 0 (same code path).
-        return DassData.padded(jp.zeros((1, obs_size)), jp.zeros((1, action_size)), capacity)
+        return DassData.padded(np.zeros((1, obs_size)), np.zeros((1, action_size)), capacity)
 
 
 def dass_capacity(n: int) -> int:
