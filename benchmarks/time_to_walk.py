@@ -88,7 +88,7 @@ def parse_args(argv=None):
         "--actor-lr-final",
         type=float,
         default=None,
-        help="the actor's learning rate falls linearly from --actor-lr to this (default: constant)",
+        help="the actor's learning rate falls linearly from --actor-lr (or the preset's) to this (default: constant)",
     )
     parser.add_argument(
         "--actor-lr-decay-iterations",
