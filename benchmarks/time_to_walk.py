@@ -157,7 +157,7 @@ def parse_args(argv=None):
         parser.error(f"--speed-weight must be within [0, 1], got {args.speed_weight}")
     if args.solver_iterations is not None and args.solver_iterations < 1:
         parser.error(f"--solver-iterations must be >= 1, got {args.solver_iterations}")
-    for field, value in _batch(args).items():
+    for field, value in _given(args, BATCH).items():
         if value < 1:
             parser.error(f"{_flag(field)} must be >= 1, got {value}")
     if args.quick:
@@ -177,13 +177,10 @@ SETTINGS = (
 )
 
 
-def _settings(args) -> dict:
-    return {name: getattr(args, name) for name in SETTINGS if getattr(args, name) is not None}
-
-
-def _batch(args) -> dict:
-    """The batch-shape settings given on the command line, by PPOConfig field."""
-    return {field: getattr(args, field) for field in BATCH if getattr(args, field) is not None}
+def _given(args, names=SETTINGS) -> dict:
+    """The settings among NAMES given on the command line, by argument name (for BATCH's, the
+    PPOConfig field)."""
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
 ROLLOUT_EVERY = 10  # iterations between the training-rollout figures kept in a row
@@ -207,7 +204,7 @@ def training_config(args, seed: int):
         checkpoint_env_state=False,
     )
     ppo = dict(QUICK_PPO) if args.quick else {}
-    ppo.update(_batch(args))
+    ppo.update(_given(args, BATCH))
     if args.actor_lr is not None:
         ppo["actor_lr"] = args.actor_lr
     physics = {"solver_iterations": args.solver_iterations, "sim_dt": args.sim_dt}
@@ -242,7 +239,7 @@ def setting_of(cfg, preset_ppo=None) -> str:
     lr = f"{cfg.ppo.actor_lr:g}" + (
         ""
         if cfg.actor_lr_final is None
-        else f" -> {cfg.actor_lr_final:g} over {cfg.actor_lr_decay_iterations or cfg.iterations - 1} iterations"
+        else f" -> {cfg.actor_lr_final:g} over {cfg.actor_lr_decay_span} iterations"
     )
     return f"{cfg.ppo.num_envs} envs{batch}, actor lr {lr}, reward {reward}{physics}"
 
@@ -421,7 +418,7 @@ def main(argv=None) -> dict:
                 str(args.eval_min_tracking),
                 "--max-iterations",
                 str(args.max_iterations),
-                *(a for field, value in _settings(args).items() for a in (_flag(field), str(value))),
+                *(a for field, value in _given(args).items() for a in (_flag(field), str(value))),
                 "--max-wall-s",
                 str(args.max_wall_s),
                 "--out",

@@ -101,13 +101,18 @@ class TrainConfig:
         frac = iteration / max(self.iterations - 1, 1)
         return self.ppo.dass_weight + frac * (self.dass_weight_final - self.ppo.dass_weight)
 
+    @property
+    def actor_lr_decay_span(self) -> int:
+        """Iterations the actor's learning rate takes to fall to actor_lr_final."""
+        return self.actor_lr_decay_iterations or max(self.iterations - 1, 1)
+
     def actor_lr_at(self, iteration: int, start: float | None = None) -> float:
         """The actor's learning rate of the iteration that starts after `iteration` iterations,
         on its schedule from START (default: ppo.actor_lr)."""
         start = self.ppo.actor_lr if start is None else start
         if self.actor_lr_final is None:
             return start
-        frac = min(iteration / (self.actor_lr_decay_iterations or max(self.iterations - 1, 1)), 1.0)
+        frac = min(iteration / self.actor_lr_decay_span, 1.0)
         return start + frac * (self.actor_lr_final - start)
 
     def hparams_at(self, iteration: int, **overrides) -> ppo.HParams:

@@ -323,9 +323,7 @@ def test_time_to_walk_trains_a_falling_learning_rate_as_its_own_setting_and_hand
     )
     assert "actor lr 0.0006 -> 0.0002 over 150 iterations" in time_to_walk.setting_of(cfg)
     handed = [
-        a
-        for name, value in time_to_walk._settings(args).items()
-        for a in (time_to_walk._flag(name), str(value))
+        a for name, value in time_to_walk._given(args).items() for a in (time_to_walk._flag(name), str(value))
     ]
     assert time_to_walk.training_config(time_to_walk.parse_args(["--seeds", "24", *handed]), 24) == cfg
     with pytest.raises(SystemExit):
