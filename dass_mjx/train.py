@@ -98,8 +98,7 @@ class TrainConfig:
         """The guide weight of the iteration that starts after `iteration` iterations."""
         if self.dass_weight_final is None:
             return self.ppo.dass_weight
-        frac = iteration / max(self.iterations - 1, 1)
-        return self.ppo.dass_weight + frac * (self.dass_weight_final - self.ppo.dass_weight)
+        return _linear(self.ppo.dass_weight, self.dass_weight_final, iteration, max(self.iterations - 1, 1))
 
     @property
     def actor_lr_decay_span(self) -> int:
@@ -112,8 +111,7 @@ class TrainConfig:
         start = self.ppo.actor_lr if start is None else start
         if self.actor_lr_final is None:
             return start
-        frac = min(iteration / self.actor_lr_decay_span, 1.0)
-        return start + frac * (self.actor_lr_final - start)
+        return _linear(start, self.actor_lr_final, iteration, self.actor_lr_decay_span)
 
     def hparams_at(self, iteration: int, **overrides) -> ppo.HParams:
         """The traced hyperparameters of the iteration that starts after `iteration` iterations:
@@ -125,6 +123,11 @@ class TrainConfig:
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _linear(start: float, final: float, iteration: int, span: int) -> float:
+    """A schedule from START at iteration 0 to FINAL at iteration SPAN, then FINAL."""
+    return start + min(iteration / span, 1.0) * (final - start)
 
 
 class CheckpointMismatch(ValueError):
